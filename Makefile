@@ -1,0 +1,30 @@
+# Two entry points on a fresh machine: `make demo` and `make test`. Each bootstraps .venv
+# from pyproject.toml + constraints.txt (pins, incl. torch/torchvision) before running.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: venv test test-slow demo bench clean
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+demo: $(STAMP)
+	$(BIN)/python -m builders.demo --out demo-out
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_loader.py --out benchmarks/results
+
+clean:
+	rm -rf $(VENV) demo-out benchmarks/results

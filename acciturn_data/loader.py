@@ -1,0 +1,532 @@
+"""Loading a release: ``load(split, max_cali_err, ...)`` → :class:`AcciTurnDataset`.
+
+Filters are resolved on ``index.parquet`` before any shard is touched; only the shards that
+hold selected samples are opened (or downloaded, for remote sources). Map-style access
+(``ds[i]``) reads one sample's members by their byte ranges; streaming (``iter(ds)``) reads
+each run of consecutive selected samples with one read. Every member read is checked against
+the sha256 in the index and every record against the sample schema, and errors name the
+shard and member. Only JPEG, PNG and JSON members listed in the index are ever decoded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from PIL import Image
+
+from .format import INDEX, MANIFEST, SPLITS, VIDEOS
+from .schema import SchemaError, check_schema_version, schema_errors, validate
+
+
+class ReleaseError(RuntimeError):
+    """A release (or a file in it) is missing, corrupt, or cannot serve the request."""
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class LocalFiles:
+    """File access for a release on local disk."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+
+    def describe(self) -> str:
+        return str(self.root)
+
+    def manifest_bytes(self) -> bytes:
+        path = self.root / MANIFEST
+        if not self.root.is_dir():
+            raise ReleaseError(f"{self.root}: no such release directory")
+        if not path.is_file():
+            hint = ""
+            if self.root.name.endswith(".partial") or any(self.root.glob("*.tar")) or (self.root / INDEX).exists():
+                hint = " (it looks like an interrupted or incomplete write)"
+            raise ReleaseError(f"{self.root}: not a release: {MANIFEST} is missing{hint}")
+        return path.read_bytes()
+
+    def fetch(self, rel: str, sha256: Optional[str] = None, size: Optional[int] = None) -> Path:
+        path = self.root / rel
+        if not path.is_file():
+            raise ReleaseError(f"{path}: listed in the manifest but missing")
+        return path
+
+
+@dataclass
+class Release:
+    """An opened release: its manifest, index and video tables, and access to its files."""
+
+    files: Any
+    manifest: Dict[str, Any]
+    index: pa.Table
+    videos: pa.Table
+
+    @property
+    def name(self) -> str:
+        return self.manifest["name"]
+
+    @property
+    def version(self) -> str:
+        return self.manifest["version"]
+
+    @property
+    def calibrated(self) -> bool:
+        return bool(self.manifest["calibrated"])
+
+    def file_entry(self, rel: str) -> Dict[str, Any]:
+        for entry in self.manifest["files"]:
+            if entry["path"] == rel:
+                return entry
+        raise ReleaseError(f"{self.files.describe()}: {rel} is not listed in {MANIFEST}")
+
+    def fetch(self, rel: str) -> Path:
+        """Local path of release file ``rel`` (downloaded and checked first for remote sources)."""
+        entry = self.file_entry(rel)
+        return self.files.fetch(rel, entry["sha256"], entry["size"])
+
+    def select(
+        self,
+        split: Union[None, str, Sequence[str]] = "train",
+        max_cali_err: Optional[float] = None,
+        categories: Optional[Sequence[str]] = None,
+        video_ids: Optional[Sequence[str]] = None,
+    ) -> pa.Table:
+        """Rows of the index passing the filters, in release order (shard, byte offset).
+
+        ``max_cali_err`` keeps clips with ``cali_err_deg <= max_cali_err`` (degrees) and needs
+        a calibrated release.
+        """
+        table = self.index
+        mask = pc.is_valid(table["key"])
+        if split is not None:
+            splits = [split] if isinstance(split, str) else list(split)
+            bad = [s for s in splits if s not in SPLITS]
+            if bad:
+                raise ValueError(f"unknown split(s) {bad}; splits are {list(SPLITS)}")
+            mask = pc.and_(mask, pc.is_in(table["split"], pa.array(splits)))
+        if max_cali_err is not None:
+            if not self.calibrated:
+                raise ReleaseError(
+                    f"{self.files.describe()}: release {self.name} {self.version} is not calibrated "
+                    f"(manifest says calibrated: false), so max_cali_err={max_cali_err} cannot be "
+                    "applied; calibrate it with the stage-1 model (`acciturn calibrate`) or pass "
+                    "max_cali_err=None"
+                )
+            mask = pc.and_(mask, pc.less_equal(table["cali_err_deg"], float(max_cali_err)))
+        if categories is not None:
+            mask = pc.and_(mask, pc.is_in(table["category"], pa.array(list(categories))))
+        if video_ids is not None:
+            mask = pc.and_(mask, pc.is_in(table["video_id"], pa.array(list(video_ids))))
+        return table.filter(pc.fill_null(mask, False))
+
+
+def _resolve_files(source: Union[str, os.PathLike, None]) -> Any:
+    if source is None:
+        source = os.environ.get("ACCITURN_SOURCE")
+        if not source:
+            raise ReleaseError("no source given and ACCITURN_SOURCE is not set")
+    text = os.fspath(source)
+    if "://" in text:
+        from .download import RemoteFiles  # the remote client is only loaded when needed
+
+        return RemoteFiles.for_source(text)
+    return LocalFiles(Path(text).expanduser())
+
+
+def open_release(source: Union[str, os.PathLike, None] = None) -> Release:
+    """Open a release from a directory or a remote source and check its manifest.
+
+    The manifest must follow the manifest schema at the library's major version, and the
+    index and video tables must match their sha256 in it.
+    """
+    files = _resolve_files(source)
+    where = f"{files.describe()}/{MANIFEST}"
+    try:
+        manifest = json.loads(files.manifest_bytes())
+    except json.JSONDecodeError as exc:
+        raise ReleaseError(f"{where}: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != "acciturn-data":
+        raise ReleaseError(f"{where}: not an acciturn-data manifest")
+    try:
+        check_schema_version(manifest.get("schema_version", "?"), where)
+        validate("manifest", manifest, where)
+    except SchemaError as exc:
+        raise ReleaseError(str(exc)) from None
+    release = Release(files, manifest, pa.table({}), pa.table({}))
+    tables = []
+    for rel in (INDEX, VIDEOS):
+        path = release.fetch(rel)
+        entry = release.file_entry(rel)
+        data = path.read_bytes()
+        if _sha256(data) != entry["sha256"]:
+            raise ReleaseError(
+                f"{files.describe()}/{rel}: sha256 {_sha256(data)} does not match the manifest's {entry['sha256']}"
+            )
+        tables.append(pq.read_table(pa.BufferReader(data)))
+    release.index, release.videos = tables
+    return release
+
+
+def _matrix_or_none(x: Any) -> Optional[np.ndarray]:
+    return None if x is None else np.asarray(x, dtype=np.float64)
+
+
+def _default_rank() -> Tuple[int, int]:
+    """(rank, world size) from an initialised torch.distributed, else RANK/WORLD_SIZE, else (0, 1)."""
+    dist = sys.modules.get("torch.distributed")
+    if dist is not None and dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def _worker() -> Tuple[int, int]:
+    """(worker id, number of workers) inside a torch DataLoader worker, else (0, 1)."""
+    data = sys.modules.get("torch.utils.data")
+    if data is not None:
+        info = data.get_worker_info()
+        if info is not None:
+            return info.id, info.num_workers
+    return 0, 1
+
+
+class AcciTurnDataset:
+    """Selected samples of a release; map-style (``ds[i]``, ``len(ds)``) and streaming (``iter``).
+
+    A sample is a dict: ``image`` (PIL RGB crop), ``mask`` (PIL "L" or None unless
+    ``decode_mask``), ``R_sfm``, ``R_cali``, ``R_gt``, ``K`` (3×3 float64 or None),
+    ``azimuth_deg``/``elevation_deg``/``inplane_deg``/``cali_err_deg`` (float or None),
+    ``video_id``, ``frame_index``, ``key``, ``category``, ``split``, ``bbox_xyxy``.
+    ``transform`` (if given) is applied to each sample dict.
+
+    Streaming partitions one epoch's sample order into contiguous parts, one per (rank, worker),
+    so every sample is seen exactly once per epoch across ranks and DataLoader workers. With
+    ``shuffle`` the clip order is drawn from ``(seed, epoch)`` and samples are mixed in a
+    buffer of ``shuffle_buffer`` drawn from ``(seed, epoch, part)``; call :meth:`set_epoch`.
+    """
+
+    def __init__(
+        self,
+        release: Release,
+        rows: pa.Table,
+        *,
+        shuffle: bool = False,
+        seed: int = 0,
+        shuffle_buffer: int = 1000,
+        decode_mask: bool = False,
+        transform: Optional[Callable[[Dict[str, Any]], Any]] = None,
+        validate_records: bool = True,
+        rank: Optional[int] = None,
+        world_size: Optional[int] = None,
+        partition: str = "sample",
+    ) -> None:
+        if partition not in ("sample", "video"):
+            raise ValueError(f"partition must be 'sample' or 'video', not {partition!r}")
+        self.partition = partition
+        self.release = release
+        self.rows = rows
+        self.shuffle, self.seed, self.shuffle_buffer = shuffle, seed, shuffle_buffer
+        self.decode_mask, self.transform, self.validate_records = decode_mask, transform, validate_records
+        self.rank, self.world_size = rank, world_size
+        self.epoch = 0
+        cols = rows.to_pydict()
+        self.keys: List[str] = cols["key"]
+        self.video_ids: List[str] = cols["video_id"]
+        self.frame_indices = np.asarray(cols["frame_index"], dtype=np.int64)
+        self._shard: List[str] = cols["shard"]
+        self._loc = {m: (cols[f"{m}_offset"], cols[f"{m}_size"], cols[f"{m}_sha256"]) for m in ("jpg", "json", "mask")}
+        self.shards = sorted(set(self._shard))
+        self._paths: Dict[str, Path] = {}
+        self._handles: Dict[Tuple[int, str], int] = {}
+
+    # -- basics ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the epoch that seeds streaming shuffles (call before each epoch)."""
+        self.epoch = int(epoch)
+
+    def __getstate__(self) -> Dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_handles"] = {}
+        return state
+
+    def R_sfm(self) -> np.ndarray:
+        """All selected samples' SfM rotations, ``(N, 3, 3)``, from the index (no shard reads)."""
+        return np.asarray(self.rows["R_sfm"].to_pylist(), dtype=np.float64).reshape(-1, 3, 3)
+
+    def prefetch(self) -> None:
+        """Make every needed shard local (downloads them for remote sources)."""
+        for shard in self.shards:
+            self._path(shard)
+
+    # -- reading ----------------------------------------------------------------------------
+    def _path(self, shard: str) -> Path:
+        path = self._paths.get(shard)
+        if path is None:
+            path = self._paths[shard] = self.release.fetch(shard)
+        return path
+
+    def _fd(self, shard: str) -> int:
+        key = (os.getpid(), shard)
+        fd = self._handles.get(key)
+        if fd is None:
+            fd = self._handles[key] = os.open(self._path(shard), os.O_RDONLY)
+        return fd
+
+    def _read(self, shard: str, offset: int, size: int) -> bytes:
+        data = os.pread(self._fd(shard), size, offset)
+        if len(data) != size:
+            raise ReleaseError(
+                f"{self._path(shard)}: truncated: wanted {size} bytes at offset {offset}, got {len(data)}"
+            )
+        return data
+
+    def _member(self, i: int, member: str, buf: Optional[bytes] = None, base: int = 0) -> Optional[bytes]:
+        offsets, sizes, hashes = self._loc[member]
+        if offsets[i] is None:
+            return None
+        off, size = offsets[i], sizes[i]
+        shard = self._shard[i]
+        data = buf[off - base : off - base + size] if buf is not None else self._read(shard, off, size)
+        if len(data) != size:
+            raise ReleaseError(f"{self._path(shard)}: truncated in member {self.keys[i]}.{member}")
+        if _sha256(data) != hashes[i]:
+            raise ReleaseError(
+                f"{self._path(shard)}: member {self.keys[i]}.{'mask.png' if member == 'mask' else member} "
+                f"at offset {off} does not match its sha256 in {INDEX} (corrupt shard)"
+            )
+        return data
+
+    def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
+        shard, key = self._shard[i], self.keys[i]
+        raw = self._member(i, "json", buf, base)
+        try:
+            record = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.json is not JSON ({exc})") from None
+        if self.validate_records:
+            errors = schema_errors("sample", record)
+            if errors:
+                raise ReleaseError(f"{self._path(shard)}: member {key}.json violates the sample schema: " + "; ".join(errors))
+        if record["key"] != key:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.json holds the record of {record['key']}")
+        image = Image.open(io.BytesIO(self._member(i, "jpg", buf, base)))
+        image = image.convert("RGB") if image.mode != "RGB" else image
+        image.load()
+        mask = None
+        if self.decode_mask:
+            mask_bytes = self._member(i, "mask", buf, base)
+            if mask_bytes is not None:
+                mask = Image.open(io.BytesIO(mask_bytes)).convert("L")
+        sample = {
+            "key": key,
+            "video_id": record["video_id"],
+            "frame_index": record["frame_index"],
+            "category": record["category"],
+            "split": record["split"],
+            "image": image,
+            "mask": mask,
+            "R_sfm": np.asarray(record["R_sfm"], dtype=np.float64),
+            "R_cali": _matrix_or_none(record["R_cali"]),
+            "R_gt": _matrix_or_none(record["R_gt"]),
+            "K": _matrix_or_none(record["K"]),
+            "azimuth_deg": record["azimuth_deg"],
+            "elevation_deg": record["elevation_deg"],
+            "inplane_deg": record["inplane_deg"],
+            "cali_err_deg": record["cali_err_deg"],
+            "bbox_xyxy": record["bbox_xyxy"],
+        }
+        return self.transform(sample) if self.transform is not None else sample
+
+    def __getitem__(self, i: int) -> Any:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"sample {i} out of range for {n} samples")
+        return self._decode(i % n)
+
+    # -- streaming --------------------------------------------------------------------------
+    def epoch_order(self) -> np.ndarray:
+        """This epoch's sample order (positions into the selection), clips kept contiguous."""
+        n = len(self)
+        if not self.shuffle or n == 0:
+            return np.arange(n)
+        rng = np.random.default_rng([self.seed, self.epoch])
+        vids = np.asarray(self.video_ids)
+        starts = np.flatnonzero(np.r_[True, vids[1:] != vids[:-1]])
+        bounds = np.r_[starts, n]
+        order = rng.permutation(len(starts))
+        return np.concatenate([np.arange(bounds[k], bounds[k + 1]) for k in order])
+
+    def part(self) -> Tuple[np.ndarray, int]:
+        """Positions this process reads this epoch, and the part's number (rank × workers + worker)."""
+        rank, world = (self.rank, self.world_size) if self.rank is not None else _default_rank()
+        if self.world_size is not None:
+            world = self.world_size
+        worker, workers = _worker()
+        parts = world * workers
+        number = rank * workers + worker
+        order = self.epoch_order()
+        if self.partition == "sample":
+            return np.array_split(order, parts)[number], number
+        # whole clips per part: a clip goes to the part in which its first sample falls
+        vids = np.asarray(self.video_ids)[order]
+        first = np.flatnonzero(np.r_[True, vids[1:] != vids[:-1]]) if len(order) else np.zeros(0, int)
+        owner = np.repeat((first * parts) // max(len(order), 1), np.diff(np.r_[first, len(order)]))
+        return order[owner == number], number
+
+    def _runs(self, positions: np.ndarray, max_bytes: int = 64 << 20) -> Iterator[Tuple[str, int, int, List[int]]]:
+        """Group positions into runs of one shard read: (shard, start, end, positions)."""
+        run: List[int] = []
+        shard, start, end = "", 0, 0
+        for i in positions.tolist():
+            lo, hi = self._extent(i)
+            if run and self._shard[i] == shard and lo >= end and lo - end < 4096 and hi - start <= max_bytes:
+                run.append(i)
+                end = hi
+                continue
+            if run:
+                yield shard, start, end, run
+            run, shard, start, end = [i], self._shard[i], lo, hi
+        if run:
+            yield shard, start, end, run
+
+    def _extent(self, i: int) -> Tuple[int, int]:
+        lo, hi = None, 0
+        for m in ("jpg", "json", "mask"):
+            off, size = self._loc[m][0][i], self._loc[m][1][i]
+            if off is not None:
+                lo = off if lo is None else min(lo, off)
+                hi = max(hi, off + size)
+        return int(lo), int(hi)
+
+    def __iter__(self) -> Iterator[Any]:
+        positions, number = self.part()
+        rng = np.random.default_rng([self.seed, self.epoch, number]) if self.shuffle else None
+        buffer: List[Any] = []
+        for shard, start, end, run in self._runs(positions):
+            buf = self._read(shard, start, end - start)
+            for i in run:
+                sample = self._decode(i, buf, start)
+                if rng is None or self.shuffle_buffer <= 1:
+                    yield sample
+                    continue
+                buffer.append(sample)
+                if len(buffer) >= self.shuffle_buffer:
+                    j = int(rng.integers(len(buffer)))
+                    buffer[j], buffer[-1] = buffer[-1], buffer[j]
+                    yield buffer.pop()
+        if rng is not None:
+            rng.shuffle(buffer)
+        yield from buffer
+
+    def stream(self) -> "AcciTurnDataset":
+        """This dataset as a ``torch.utils.data.IterableDataset`` when torch is imported.
+
+        A DataLoader given the dataset itself uses map-style access; give it ``ds.stream()``
+        to stream shards instead. Without torch this returns the dataset unchanged.
+        """
+        data = sys.modules.get("torch.utils.data")
+        if data is None:
+            return self
+        cls = _TORCH_STREAM_CLASSES.get(id(data))
+        if cls is None:
+            cls = type("AcciTurnStream", (AcciTurnDataset, data.IterableDataset), {"__reduce__": _reduce_stream})
+            _TORCH_STREAM_CLASSES[id(data)] = cls
+        view = cls.__new__(cls)
+        view.__dict__.update(self.__getstate__())
+        return view
+
+
+_TORCH_STREAM_CLASSES: Dict[int, type] = {}
+
+
+def _reduce_stream(view: AcciTurnDataset) -> Tuple[Callable[..., Any], Tuple[Dict[str, Any]]]:
+    return _rebuild_stream, (view.__getstate__(),)
+
+
+def _rebuild_stream(state: Dict[str, Any]) -> AcciTurnDataset:
+    plain = AcciTurnDataset.__new__(AcciTurnDataset)
+    plain.__dict__.update(state)
+    return plain.stream()
+
+
+class IndexSampler:
+    """Map-style sampler: each rank gets a disjoint, contiguous share of a seeded permutation.
+
+    Unlike ``torch.utils.data.DistributedSampler`` nothing is padded or dropped, so every
+    sample is seen exactly once per epoch across ranks (shares differ in size by at most one).
+    """
+
+    def __init__(self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = True, seed: int = 0) -> None:
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} not in [0, {world_size})")
+        self.n, self.rank, self.world_size, self.shuffle, self.seed = n, rank, world_size, shuffle, seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def indices(self) -> np.ndarray:
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(self.n) if self.shuffle else np.arange(self.n)
+        return np.array_split(order, self.world_size)[self.rank]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices().tolist())
+
+    def __len__(self) -> int:
+        return len(self.indices())
+
+
+def load(
+    split: Union[None, str, Sequence[str]] = "train",
+    max_cali_err: Optional[float] = None,
+    source: Union[str, os.PathLike, None] = None,
+    *,
+    categories: Optional[Sequence[str]] = None,
+    video_ids: Optional[Sequence[str]] = None,
+    shuffle: bool = False,
+    seed: int = 0,
+    shuffle_buffer: int = 1000,
+    decode_mask: bool = False,
+    transform: Optional[Callable[[Dict[str, Any]], Any]] = None,
+    validate_records: bool = True,
+    rank: Optional[int] = None,
+    world_size: Optional[int] = None,
+    partition: str = "sample",
+) -> AcciTurnDataset:
+    """Select samples of a release and return a dataset over them.
+
+    ``source`` is a release directory, an ``http(s)://`` mirror base URL or
+    ``hf://datasets/OWNER/NAME[@REVISION]``; ``None`` reads ``ACCITURN_SOURCE``.
+    ``split`` is ``"train"``, ``"val"``, ``"test"``, a list of them, or ``None`` for all.
+    ``max_cali_err`` (degrees) keeps clips with ``cali_err_deg <= max_cali_err`` and needs a
+    calibrated release. Only shards holding selected samples are ever opened or fetched.
+    """
+    release = open_release(source)
+    rows = release.select(split=split, max_cali_err=max_cali_err, categories=categories, video_ids=video_ids)
+    return AcciTurnDataset(
+        release,
+        rows,
+        shuffle=shuffle,
+        seed=seed,
+        shuffle_buffer=shuffle_buffer,
+        decode_mask=decode_mask,
+        transform=transform,
+        validate_records=validate_records,
+        rank=rank,
+        world_size=world_size,
+        partition=partition,
+    )

@@ -1,0 +1,358 @@
+"""Writes a release directory (see :mod:`acciturn_data.format` for the layout).
+
+Output is byte-for-byte deterministic for the same input: clips are ordered by
+``(split, video_id)``, frames by ``frame_index``, tar members carry fixed metadata
+(mtime 0, uid/gid 0, mode 0644, no user names), and the manifest is canonical JSON.
+The release is assembled in ``<out>.partial`` and renamed into place after
+``manifest.json`` is written, so a directory without a manifest is never a release.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from PIL import Image
+
+from . import __version__, so3
+from .format import INDEX, MANIFEST, SPLITS, VIDEOS, check_id, sample_key, shard_name
+from .schema import SCHEMA_VERSION, validate
+
+MATRIX = pa.list_(pa.list_(pa.float64(), 3), 3)
+
+INDEX_SCHEMA = pa.schema(
+    [
+        ("key", pa.string()),
+        ("video_id", pa.string()),
+        ("frame_index", pa.int64()),
+        ("split", pa.string()),
+        ("category", pa.string()),
+        ("shard", pa.string()),
+        ("jpg_offset", pa.int64()),
+        ("jpg_size", pa.int64()),
+        ("jpg_sha256", pa.string()),
+        ("json_offset", pa.int64()),
+        ("json_size", pa.int64()),
+        ("json_sha256", pa.string()),
+        ("mask_offset", pa.int64()),
+        ("mask_size", pa.int64()),
+        ("mask_sha256", pa.string()),
+        ("R_sfm", MATRIX),
+        ("R_cali", MATRIX),
+        ("R_gt", MATRIX),
+        ("azimuth_deg", pa.float64()),
+        ("elevation_deg", pa.float64()),
+        ("inplane_deg", pa.float64()),
+        ("cali_err_deg", pa.float64()),
+    ]
+)
+
+VIDEO_SCHEMA = pa.schema(
+    [
+        ("video_id", pa.string()),
+        ("split", pa.string()),
+        ("category", pa.string()),
+        ("status", pa.string()),
+        ("failure_reason", pa.string()),
+        ("source_url", pa.string()),
+        ("license", pa.string()),
+        ("num_source_frames", pa.int64()),
+        ("num_samples", pa.int64()),
+        ("sfm_registered", pa.int64()),
+        ("sfm_num_points3d", pa.int64()),
+        ("sfm_mean_reproj_error_px", pa.float64()),
+        ("intrinsics_estimated", pa.bool_()),
+        ("cali_err_deg", pa.float64()),
+        ("delta_R", MATRIX),
+    ]
+)
+
+
+@dataclass
+class FrameSample:
+    """One kept, registered frame of a clip.
+
+    ``jpeg`` is the unmasked crop (JPEG bytes); ``mask_png`` an optional 8-bit mask of the crop
+    (255 = object). ``R_sfm``/``R_gt`` are camera-from-object (OpenCV axes). ``K`` is the
+    crop's 3×3 intrinsics in pixels; ``bbox_xyxy`` the crop box in source-frame pixels.
+    """
+
+    frame_index: int
+    jpeg: bytes
+    R_sfm: np.ndarray
+    mask_png: Optional[bytes] = None
+    R_gt: Optional[np.ndarray] = None
+    K: Optional[np.ndarray] = None
+    bbox_xyxy: Optional[Sequence[float]] = None
+
+
+@dataclass
+class VideoEntry:
+    """One clip: its record fields and, when ``status == "ok"``, its frames.
+
+    ``delta_R`` (3×3, right-multiplied: ``R_cali = R_sfm @ delta_R``) and ``cali_err_deg``
+    are set on calibrated releases and left ``None`` otherwise.
+    """
+
+    video_id: str
+    split: str
+    category: str
+    frames: List[FrameSample] = field(default_factory=list)
+    status: str = "ok"
+    failure_reason: Optional[str] = None
+    source_url: Optional[str] = None
+    license: Optional[str] = None
+    num_source_frames: Optional[int] = None
+    sfm_registered: Optional[int] = None
+    sfm_num_points3d: Optional[int] = None
+    sfm_mean_reproj_error_px: Optional[float] = None
+    intrinsics_estimated: bool = False
+    delta_R: Optional[np.ndarray] = None
+    cali_err_deg: Optional[float] = None
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def canonical_json(obj: Any) -> bytes:
+    """Sorted-key, compact, UTF-8 JSON: the form whose sha256 identifies a configuration."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
+
+
+def _matrix(x: Optional[np.ndarray]) -> Optional[List[List[float]]]:
+    return None if x is None else np.asarray(x, dtype=np.float64).reshape(3, 3).tolist()
+
+
+def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
+    info = tarfile.TarInfo(name)
+    info.size = size
+    info.mtime = 0
+    info.mode = 0o644
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    return info
+
+
+class _ShardSet:
+    """Tar shards of one split, rolled over at clip boundaries once past the size target."""
+
+    def __init__(self, root: Path, split: str, target_bytes: int) -> None:
+        self.root, self.split, self.target = root, split, target_bytes
+        self.number = -1
+        self.tar: Optional[tarfile.TarFile] = None
+        self.name = ""
+        self.names: List[str] = []
+
+    def start_video(self) -> None:
+        if self.tar is None or self.tar.fileobj.tell() >= self.target:
+            self.close()
+            self.number += 1
+            self.name = shard_name(self.split, self.number)
+            (self.root / self.name).parent.mkdir(parents=True, exist_ok=True)
+            self.tar = tarfile.open(self.root / self.name, "w", format=tarfile.GNU_FORMAT)
+            self.names.append(self.name)
+
+    def add(self, member: str, data: bytes) -> Dict[str, Any]:
+        assert self.tar is not None
+        info = _tarinfo(member, len(data))
+        self.tar.addfile(info, io.BytesIO(data))
+        # After addfile the stream sits at the end of the data padded to 512-byte blocks.
+        offset = self.tar.offset - -(-len(data) // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
+        return {"offset": offset, "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+    def close(self) -> None:
+        if self.tar is not None:
+            self.tar.close()
+            self.tar = None
+
+
+def _sample_record(video: VideoEntry, frame: FrameSample) -> Dict[str, Any]:
+    with Image.open(io.BytesIO(frame.jpeg)) as im:
+        if im.format != "JPEG":
+            raise ValueError(f"clip {video.video_id} frame {frame.frame_index}: crop is {im.format}, not JPEG")
+        width, height = im.size
+    R_sfm = so3.project_to_so3(np.asarray(frame.R_sfm, dtype=np.float64).reshape(3, 3))
+    R_cali = euler = None
+    if video.delta_R is not None:
+        R_cali = R_sfm @ np.asarray(video.delta_R, dtype=np.float64).reshape(3, 3)
+        euler = [float(v) for v in so3.matrix_to_euler(R_cali, degrees=True)]
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "key": sample_key(video.video_id, frame.frame_index),
+        "video_id": video.video_id,
+        "frame_index": int(frame.frame_index),
+        "split": video.split,
+        "category": video.category,
+        "R_sfm": _matrix(R_sfm),
+        "R_cali": _matrix(R_cali),
+        "azimuth_deg": None if euler is None else euler[0],
+        "elevation_deg": None if euler is None else euler[1],
+        "inplane_deg": None if euler is None else euler[2],
+        "cali_err_deg": None if video.cali_err_deg is None else float(video.cali_err_deg),
+        "R_gt": _matrix(frame.R_gt),
+        "K": _matrix(frame.K),
+        "bbox_xyxy": None if frame.bbox_xyxy is None else [float(v) for v in frame.bbox_xyxy],
+        "image_width": width,
+        "image_height": height,
+        "has_mask": frame.mask_png is not None,
+    }
+
+
+def _video_record(video: VideoEntry) -> Dict[str, Any]:
+    ok = video.status == "ok"
+    return {
+        "video_id": video.video_id,
+        "split": video.split,
+        "category": video.category,
+        "status": video.status,
+        "failure_reason": video.failure_reason,
+        "source_url": video.source_url,
+        "license": video.license,
+        "num_source_frames": int(video.num_source_frames if video.num_source_frames is not None else len(video.frames)),
+        "num_samples": len(video.frames) if ok else 0,
+        "sfm_registered": video.sfm_registered,
+        "sfm_num_points3d": video.sfm_num_points3d,
+        "sfm_mean_reproj_error_px": video.sfm_mean_reproj_error_px,
+        "intrinsics_estimated": bool(video.intrinsics_estimated),
+        "cali_err_deg": None if video.cali_err_deg is None else float(video.cali_err_deg),
+        "delta_R": _matrix(video.delta_R),
+    }
+
+
+def write_release(
+    out_dir: os.PathLike,
+    videos: Iterable[VideoEntry],
+    name: str,
+    version: str,
+    build_config: Dict[str, Any],
+    *,
+    license: Optional[str] = None,
+    shard_target_bytes: int = 256 * 1024 * 1024,
+    stage1_checkpoint_sha256: Optional[str] = None,
+    parent: Optional[Dict[str, str]] = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a release to ``out_dir`` and return its path.
+
+    ``videos`` may be any iterable (frames are consumed one clip at a time, but clips are
+    sorted first, so all entries are held in memory). A clip with ``status != "ok"`` is
+    recorded in ``videos.parquet`` with its reason and contributes no samples. Either every
+    ok clip carries ``delta_R``/``cali_err_deg`` (a calibrated release) or none does.
+    """
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out}: already exists (pass overwrite=True to replace it)")
+    entries = sorted(videos, key=lambda v: (SPLITS.index(v.split) if v.split in SPLITS else 99, v.video_id))
+    seen = set()
+    for v in entries:
+        check_id(v.video_id)
+        if v.split not in SPLITS:
+            raise ValueError(f"clip {v.video_id}: split {v.split!r} is not one of {SPLITS}")
+        if v.video_id in seen:
+            raise ValueError(f"clip {v.video_id}: appears twice")
+        seen.add(v.video_id)
+    ok = [v for v in entries if v.status == "ok"]
+    cal_flags = {(v.delta_R is not None) and (v.cali_err_deg is not None) for v in ok}
+    if len(cal_flags) > 1:
+        raise ValueError("some clips carry calibration (delta_R, cali_err_deg) and others do not")
+    calibrated = cal_flags == {True}
+
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+
+    rows: List[Dict[str, Any]] = []
+    video_rows: List[Dict[str, Any]] = []
+    shard_sets: Dict[str, _ShardSet] = {}
+    split_counts: Dict[str, Dict[str, int]] = {}
+    try:
+        for v in entries:
+            vrec = _video_record(v)
+            validate("video", vrec, f"clip {v.video_id}")
+            video_rows.append(vrec)
+            if v.status != "ok":
+                continue
+            if not v.frames:
+                raise ValueError(f"clip {v.video_id}: status ok but no frames")
+            shards = shard_sets.setdefault(v.split, _ShardSet(tmp, v.split, shard_target_bytes))
+            shards.start_video()
+            counts = split_counts.setdefault(v.split, {"videos": 0, "samples": 0, "shards": 0})
+            counts["videos"] += 1
+            frames = sorted(v.frames, key=lambda f: f.frame_index)
+            if len({f.frame_index for f in frames}) != len(frames):
+                raise ValueError(f"clip {v.video_id}: duplicate frame_index")
+            for frame in frames:
+                record = _sample_record(v, frame)
+                key = record["key"]
+                validate("sample", record, f"clip {v.video_id} frame {frame.frame_index}")
+                loc = {"jpg": shards.add(f"{key}.jpg", frame.jpeg)}
+                loc["json"] = shards.add(f"{key}.json", canonical_json(record))
+                if frame.mask_png is not None:
+                    loc["mask"] = shards.add(f"{key}.mask.png", frame.mask_png)
+                row = {k: record[k] for k in ("key", "video_id", "frame_index", "split", "category")}
+                row["shard"] = shards.name
+                for member in ("jpg", "json", "mask"):
+                    m = loc.get(member)
+                    row[f"{member}_offset"] = None if m is None else m["offset"]
+                    row[f"{member}_size"] = None if m is None else m["size"]
+                    row[f"{member}_sha256"] = None if m is None else m["sha256"]
+                for col in ("R_sfm", "R_cali", "R_gt", "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg"):
+                    row[col] = record[col]
+                rows.append(row)
+                counts["samples"] += 1
+        for split, shards in shard_sets.items():
+            shards.close()
+            split_counts[split]["shards"] = len(shards.names)
+
+        pq.write_table(pa.Table.from_pylist(rows, schema=INDEX_SCHEMA), tmp / INDEX)
+        pq.write_table(pa.Table.from_pylist(video_rows, schema=VIDEO_SCHEMA), tmp / VIDEOS)
+
+        files = []
+        for path in sorted(p for p in tmp.rglob("*") if p.is_file()):
+            rel = path.relative_to(tmp).as_posix()
+            role = "shard" if rel.endswith(".tar") else {INDEX: "index", VIDEOS: "videos"}.get(rel, "other")
+            files.append({"path": rel, "size": path.stat().st_size, "sha256": sha256_file(path), "role": role})
+        manifest = {
+            "format": "acciturn-data",
+            "name": name,
+            "version": version,
+            "schema_version": SCHEMA_VERSION,
+            "library_version": __version__,
+            "calibrated": calibrated,
+            "stage1_checkpoint_sha256": stage1_checkpoint_sha256,
+            "parent": parent,
+            "categories": sorted({v.category for v in ok}),
+            "splits": {s: split_counts[s] for s in SPLITS if s in split_counts},
+            "files": files,
+            "build": {"config": build_config, "config_sha256": hashlib.sha256(canonical_json(build_config)).hexdigest()},
+            "license": license,
+        }
+        validate("manifest", manifest, f"{out / MANIFEST}")
+        partial_manifest = tmp / (MANIFEST + ".tmp")
+        partial_manifest.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        os.replace(partial_manifest, tmp / MANIFEST)
+    except BaseException:
+        for shards in shard_sets.values():
+            shards.close()
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return out

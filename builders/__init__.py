@@ -1,0 +1,1 @@
+"""Producer pipeline: clips → masks → crops → SfM rotations → release (heavy dependencies)."""

@@ -1,0 +1,51 @@
+import hashlib
+import json
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from acciturn_data.testing import make_release
+
+REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+
+
+@pytest.fixture(scope="session")
+def release(tmp_path_factory):
+    """A calibrated fixture release, shared read-only by tests that do not modify it."""
+    return make_release(tmp_path_factory.mktemp("rel") / "release", videos=10, frames=12, seed=3, failed_videos=1)
+
+
+@pytest.fixture
+def fresh_release(tmp_path):
+    """A private copy to tamper with."""
+    return make_release(tmp_path / "release", videos=6, frames=8, seed=5)
+
+
+def reseal(root: Path, index_updates=None):
+    """After tampering with shards on purpose, refresh the index hashes given and the manifest,
+    so that only the tampered member (not the manifest) tells the story."""
+    root = Path(root)
+    if index_updates:
+        table = pq.read_table(root / "index.parquet")
+        rows = table.to_pylist()
+        for row in rows:
+            for (key, col), value in index_updates.items():
+                if row["key"] == key:
+                    row[col] = value
+        pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), root / "index.parquet")
+    manifest = json.loads((root / "manifest.json").read_text())
+    listed = {e["path"] for e in manifest["files"]}
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.name != "manifest.json"):
+        rel = path.relative_to(root).as_posix()
+        data = path.read_bytes()
+        entry = {"path": rel, "size": len(data), "sha256": hashlib.sha256(data).hexdigest(),
+                 "role": "shard" if rel.endswith(".tar") else {"index.parquet": "index", "videos.parquet": "videos"}.get(rel, "other")}
+        if rel in listed:
+            for e in manifest["files"]:
+                if e["path"] == rel:
+                    e.update(entry)
+        else:
+            manifest["files"].append(entry)
+    (root / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
