@@ -3,9 +3,9 @@
 Filters are resolved on ``index.parquet`` before any shard is touched; only the shards that
 hold selected samples are opened (or downloaded, for remote sources). Map-style access
 (``ds[i]``) reads one sample's members by their byte ranges; streaming (``iter(ds)``) reads
-each run of consecutive selected samples with one read. Every member read is checked against
-the sha256 in the index and every record against the sample schema, and errors name the
-shard and member. Only JPEG, PNG and JSON members listed in the index are ever decoded.
+each run of consecutive selected samples with one read. Every sample's bytes are checked
+against its sha256 in the index and every record against the sample schema, and errors name the
+shard and sample. Only JPEG, PNG and JSON members listed in the index are ever decoded.
 """
 
 from __future__ import annotations
@@ -26,11 +26,14 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from .format import INDEX, MANIFEST, SPLITS, VIDEOS
-from .schema import SchemaError, check_schema_version, schema_errors, validate
+from .schema import SchemaError, check_schema_version, fast_schema_errors, validate
 
 
 class ReleaseError(RuntimeError):
     """A release (or a file in it) is missing, corrupt, or cannot serve the request."""
+
+
+_MEMBER_SUFFIX = {"jpg": "jpg", "json": "json", "mask": "mask.png"}
 
 
 def _sha256(data: bytes) -> str:
@@ -245,8 +248,10 @@ class AcciTurnDataset:
         self.video_ids: List[str] = cols["video_id"]
         self.frame_indices = np.asarray(cols["frame_index"], dtype=np.int64)
         self._shard: List[str] = cols["shard"]
-        self._loc = {m: (cols[f"{m}_offset"], cols[f"{m}_size"], cols[f"{m}_sha256"]) for m in ("jpg", "json", "mask")}
+        self._span = (cols["sample_offset"], cols["sample_size"], cols["sample_sha256"])
+        self._loc = {m: (cols[f"{m}_offset"], cols[f"{m}_size"]) for m in _MEMBER_SUFFIX}
         self.shards = sorted(set(self._shard))
+        self._checked = bytearray(len(self.keys))  # records already validated in this process
         self._paths: Dict[str, Path] = {}
         self._handles: Dict[Tuple[int, str], int] = {}
 
@@ -294,41 +299,59 @@ class AcciTurnDataset:
             )
         return data
 
-    def _member(self, i: int, member: str, buf: Optional[bytes] = None, base: int = 0) -> Optional[bytes]:
-        offsets, sizes, hashes = self._loc[member]
-        if offsets[i] is None:
-            return None
-        off, size = offsets[i], sizes[i]
+    def _sample_bytes(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> memoryview:
+        """The sample's byte span (its members and the tar headers between them), checked
+        against ``sample_sha256``; ``buf`` is an already-read region starting at ``base``."""
+        lo, size = self._span[0][i], self._span[1][i]
         shard = self._shard[i]
-        data = buf[off - base : off - base + size] if buf is not None else self._read(shard, off, size)
+        data = memoryview(buf)[lo - base : lo - base + size] if buf is not None else memoryview(self._read(shard, lo, size))
         if len(data) != size:
-            raise ReleaseError(f"{self._path(shard)}: truncated in member {self.keys[i]}.{member}")
-        if _sha256(data) != hashes[i]:
+            raise ReleaseError(f"{self._path(shard)}: truncated in sample {self.keys[i]}")
+        if _sha256(data) != self._span[2][i]:
             raise ReleaseError(
-                f"{self._path(shard)}: member {self.keys[i]}.{'mask.png' if member == 'mask' else member} "
-                f"at offset {off} does not match its sha256 in {INDEX} (corrupt shard)"
+                f"{self._path(shard)}: sample {self.keys[i]} (bytes {lo}-{lo + size}: "
+                f"{', '.join(self._member_names(i))}) does not match its sha256 in {INDEX} (corrupt shard)"
             )
         return data
 
+    def _member_names(self, i: int) -> List[str]:
+        return [f"{self.keys[i]}.{suffix}" for m, suffix in _MEMBER_SUFFIX.items() if self._loc[m][0][i] is not None]
+
+    def raw(self, i: int) -> Dict[str, bytes]:
+        """Undecoded, checksum-verified members of sample ``i``: ``{"jpg": ..., "json": ..., "mask.png": ...}``."""
+        data = self._sample_bytes(i)
+        out = {suffix: self._member(i, m, data) for m, suffix in _MEMBER_SUFFIX.items()}
+        return {k: v for k, v in out.items() if v is not None}
+
+    def _member(self, i: int, member: str, data: memoryview) -> Optional[bytes]:
+        off, size = self._loc[member][0][i], self._loc[member][1][i]
+        if off is None:
+            return None
+        start = off - self._span[0][i]
+        return bytes(data[start : start + size])
+
     def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
         shard, key = self._shard[i], self.keys[i]
-        raw = self._member(i, "json", buf, base)
+        data = self._sample_bytes(i, buf, base)
+        raw = self._member(i, "json", data)
         try:
             record = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ReleaseError(f"{self._path(shard)}: member {key}.json is not JSON ({exc})") from None
-        if self.validate_records:
-            errors = schema_errors("sample", record)
+        if self.validate_records and not self._checked[i]:
+            errors = fast_schema_errors("sample", record)
             if errors:
                 raise ReleaseError(f"{self._path(shard)}: member {key}.json violates the sample schema: " + "; ".join(errors))
+            # the span's sha256 is checked on every read, so these exact bytes need no second check
+            self._checked[i] = 1
         if record["key"] != key:
             raise ReleaseError(f"{self._path(shard)}: member {key}.json holds the record of {record['key']}")
-        image = Image.open(io.BytesIO(self._member(i, "jpg", buf, base)))
+        image = Image.open(io.BytesIO(self._member(i, "jpg", data)))
         image = image.convert("RGB") if image.mode != "RGB" else image
         image.load()
         mask = None
         if self.decode_mask:
-            mask_bytes = self._member(i, "mask", buf, base)
+            mask_bytes = self._member(i, "mask", data)
             if mask_bytes is not None:
                 mask = Image.open(io.BytesIO(mask_bytes)).convert("L")
         sample = {
@@ -355,7 +378,7 @@ class AcciTurnDataset:
         n = len(self)
         if not -n <= i < n:
             raise IndexError(f"sample {i} out of range for {n} samples")
-        return self._decode(i % n)
+        return self._decode(i % n)  # one ranged read covers all members of the sample
 
     # -- streaming --------------------------------------------------------------------------
     def epoch_order(self) -> np.ndarray:
@@ -387,13 +410,14 @@ class AcciTurnDataset:
         owner = np.repeat((first * parts) // max(len(order), 1), np.diff(np.r_[first, len(order)]))
         return order[owner == number], number
 
-    def _runs(self, positions: np.ndarray, max_bytes: int = 64 << 20) -> Iterator[Tuple[str, int, int, List[int]]]:
-        """Group positions into runs of one shard read: (shard, start, end, positions)."""
+    def _runs(self, positions: np.ndarray, max_bytes: int = 256 << 10) -> Iterator[Tuple[str, int, int, List[int]]]:
+        """Group positions into runs served by one read each: (shard, start, end, positions)."""
         run: List[int] = []
         shard, start, end = "", 0, 0
+        offsets, sizes = self._span[0], self._span[1]
         for i in positions.tolist():
-            lo, hi = self._extent(i)
-            if run and self._shard[i] == shard and lo >= end and lo - end < 4096 and hi - start <= max_bytes:
+            lo, hi = offsets[i], offsets[i] + sizes[i]
+            if run and self._shard[i] == shard and end <= lo < end + 4096 and hi - start <= max_bytes:
                 run.append(i)
                 end = hi
                 continue
@@ -402,15 +426,6 @@ class AcciTurnDataset:
             run, shard, start, end = [i], self._shard[i], lo, hi
         if run:
             yield shard, start, end, run
-
-    def _extent(self, i: int) -> Tuple[int, int]:
-        lo, hi = None, 0
-        for m in ("jpg", "json", "mask"):
-            off, size = self._loc[m][0][i], self._loc[m][1][i]
-            if off is not None:
-                lo = off if lo is None else min(lo, off)
-                hi = max(hi, off + size)
-        return int(lo), int(hi)
 
     def __iter__(self) -> Iterator[Any]:
         positions, number = self.part()

@@ -24,9 +24,21 @@ from .writer import FrameSample, VideoEntry, write_release
 _SPLIT_CYCLE = ("train", "train", "train", "val", "test")
 
 
-def render_axes(R: np.ndarray, size: int = 64, rng: Optional[np.random.Generator] = None) -> Image.Image:
-    """A drawing of the object's x/y/z axes (red/green/blue) under camera-from-object ``R``."""
-    img = Image.new("RGB", (size, size), (20, 20, 20))
+def texture(size: int, rng: np.random.Generator) -> Image.Image:
+    """A photo-like background: smooth random colour field plus fine grain (JPEG sizes and
+    decode times close to real crops)."""
+    coarse = rng.integers(0, 256, size=(8, 8, 3), dtype=np.uint8)
+    img = np.asarray(Image.fromarray(coarse).resize((size, size), Image.BICUBIC), dtype=np.int16)
+    img = img + rng.normal(scale=18, size=img.shape)
+    return Image.fromarray(np.clip(img, 0, 255).astype(np.uint8))
+
+
+def render_axes(
+    R: np.ndarray, size: int = 64, rng: Optional[np.random.Generator] = None, textured: bool = False
+) -> Image.Image:
+    """A drawing of the object's x/y/z axes (red/green/blue) under camera-from-object ``R``,
+    on a dark or (``textured``, needs ``rng``) photo-like background."""
+    img = texture(size, rng) if textured and rng is not None else Image.new("RGB", (size, size), (20, 20, 20))
     draw = ImageDraw.Draw(img)
     c, f = size / 2, size * 0.35
     for axis, colour in zip(np.eye(3), [(230, 40, 40), (40, 220, 40), (60, 90, 240)]):
@@ -64,6 +76,7 @@ def make_release(
     seed: int = 0,
     *,
     image_size: int = 64,
+    textured: bool = False,
     categories: Sequence[str] = ("car",),
     splits: Optional[Sequence[str]] = None,
     calibrated: bool = True,
@@ -77,7 +90,8 @@ def make_release(
     """Write a schema-valid synthetic release to ``path`` and return the path.
 
     ``splits`` gives each clip's split (default cycles train, train, train, val, test);
-    ``failed_videos`` extra clips are recorded as failed with a reason and no samples.
+    ``failed_videos`` extra clips are recorded as failed with a reason and no samples;
+    ``textured`` draws on photo-like backgrounds (for benchmarks).
     Deterministic for the same arguments.
     """
     rng = np.random.default_rng(seed)
@@ -97,7 +111,7 @@ def make_release(
         K = np.array([[image_size * 1.2, 0, image_size / 2], [0, image_size * 1.2, image_size / 2], [0, 0, 1]])
         samples = []
         for i in range(frames):
-            img = render_axes(R_gt[i], image_size, rng)
+            img = render_axes(R_gt[i], image_size, rng, textured)
             mask = Image.fromarray(((np.asarray(img).max(axis=2) > 40) * 255).astype(np.uint8)) if masks else None
             samples.append(
                 FrameSample(

@@ -15,10 +15,10 @@ from collections import Counter
 from typing import Dict, List, Tuple, Union
 
 from .format import MANIFEST
-from .loader import ReleaseError, open_release
+from .loader import _MEMBER_SUFFIX, ReleaseError, open_release
 from .schema import schema_errors
 
-_INDEX_FIELDS = ("key", "video_id", "frame_index", "split", "category", "R_sfm", "R_cali", "R_gt",
+_INDEX_FIELDS = ("key", "video_id", "frame_index", "split", "category", "R_sfm", "R_cali",
                  "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
 
 
@@ -85,33 +85,33 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
         expected = set()
         with open(path, "rb") as f:
             for row in by_shard.get(shard, []):
-                for member, suffix in (("jpg", "jpg"), ("json", "json"), ("mask", "mask.png")):
-                    if row[f"{member}_offset"] is None:
-                        continue
-                    name = f"{row['key']}.{suffix}"
-                    expected.add(name)
-                    if name not in members and not tar_problems:
-                        problems.append(f"{path}: member {name} is missing")
-                        continue
-                    f.seek(row[f"{member}_offset"])
-                    data = f.read(row[f"{member}_size"])
-                    if hashlib.sha256(data).hexdigest() != row[f"{member}_sha256"]:
-                        problems.append(f"{path}: member {name} does not match its sha256 in index.parquet")
-                        continue
-                    if member != "json":
-                        continue
-                    try:
-                        record = json.loads(data)
-                    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                        problems.append(f"{path}: member {name} is not JSON ({exc})")
-                        continue
-                    errors = schema_errors("sample", record)
-                    if errors:
-                        problems.append(f"{path}: member {name} violates the sample schema: " + "; ".join(errors))
-                        continue
-                    diff = [k for k in _INDEX_FIELDS if record[k] != row[k]]
-                    if diff:
-                        problems.append(f"{path}: member {name} disagrees with index.parquet on {diff}")
+                names = {m: f"{row['key']}.{suffix}" for m, suffix in _MEMBER_SUFFIX.items() if row[f"{m}_offset"] is not None}
+                expected.update(names.values())
+                missing = [n for n in names.values() if n not in members]
+                if missing and not tar_problems:
+                    problems.append(f"{path}: member {', '.join(missing)} is missing")
+                f.seek(row["sample_offset"])
+                span = f.read(row["sample_size"])
+                if hashlib.sha256(span).hexdigest() != row["sample_sha256"]:
+                    if not missing:
+                        problems.append(f"{path}: sample {row['key']} ({', '.join(names.values())}) "
+                                        "does not match its sha256 in index.parquet")
+                    continue
+                start = row["json_offset"] - row["sample_offset"]
+                data = span[start: start + row["json_size"]]
+                name = names["json"]
+                try:
+                    record = json.loads(data)
+                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                    problems.append(f"{path}: member {name} is not JSON ({exc})")
+                    continue
+                errors = schema_errors("sample", record)
+                if errors:
+                    problems.append(f"{path}: member {name} violates the sample schema: " + "; ".join(errors))
+                    continue
+                diff = [k for k in _INDEX_FIELDS if record[k] != row[k]]
+                if diff:
+                    problems.append(f"{path}: member {name} disagrees with index.parquet on {diff}")
         for name in sorted(set(members) - expected):
             problems.append(f"{path}: unexpected member {name} (not in index.parquet; never decoded)")
 

@@ -38,18 +38,17 @@ INDEX_SCHEMA = pa.schema(
         ("split", pa.string()),
         ("category", pa.string()),
         ("shard", pa.string()),
+        ("sample_offset", pa.int64()),
+        ("sample_size", pa.int64()),
+        ("sample_sha256", pa.string()),
         ("jpg_offset", pa.int64()),
         ("jpg_size", pa.int64()),
-        ("jpg_sha256", pa.string()),
         ("json_offset", pa.int64()),
         ("json_size", pa.int64()),
-        ("json_sha256", pa.string()),
         ("mask_offset", pa.int64()),
         ("mask_size", pa.int64()),
-        ("mask_sha256", pa.string()),
         ("R_sfm", MATRIX),
         ("R_cali", MATRIX),
-        ("R_gt", MATRIX),
         ("azimuth_deg", pa.float64()),
         ("elevation_deg", pa.float64()),
         ("inplane_deg", pa.float64()),
@@ -174,7 +173,15 @@ class _ShardSet:
         self.tar.addfile(info, io.BytesIO(data))
         # After addfile the stream sits at the end of the data padded to 512-byte blocks.
         offset = self.tar.offset - -(-len(data) // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
-        return {"offset": offset, "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+        return {"offset": offset, "size": len(data)}
+
+    def span_sha256(self, start: int, end: int) -> str:
+        """sha256 of bytes [start, end) already written to the current shard."""
+        assert self.tar is not None
+        self.tar.fileobj.flush()
+        with open(self.root / self.name, "rb") as f:
+            f.seek(start)
+            return hashlib.sha256(f.read(end - start)).hexdigest()
 
     def close(self) -> None:
         if self.tar is not None:
@@ -308,12 +315,15 @@ def write_release(
                     loc["mask"] = shards.add(f"{key}.mask.png", frame.mask_png)
                 row = {k: record[k] for k in ("key", "video_id", "frame_index", "split", "category")}
                 row["shard"] = shards.name
+                start = loc["jpg"]["offset"]
+                last = loc.get("mask", loc["json"])
+                row["sample_offset"], row["sample_size"] = start, last["offset"] + last["size"] - start
+                row["sample_sha256"] = shards.span_sha256(start, start + row["sample_size"])
                 for member in ("jpg", "json", "mask"):
                     m = loc.get(member)
                     row[f"{member}_offset"] = None if m is None else m["offset"]
                     row[f"{member}_size"] = None if m is None else m["size"]
-                    row[f"{member}_sha256"] = None if m is None else m["sha256"]
-                for col in ("R_sfm", "R_cali", "R_gt", "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg"):
+                for col in ("R_sfm", "R_cali", "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg"):
                     row[col] = record[col]
                 rows.append(row)
                 counts["samples"] += 1

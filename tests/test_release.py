@@ -255,9 +255,9 @@ def test_flipped_byte_is_reported_by_verify_and_loader(fresh_release):
     shard.write_bytes(bytes(data))
     problems = verify_release(fresh_release)
     assert any(row["shard"] in p and "sha256" in p and "manifest" in p for p in problems)
-    assert any(f"{row['key']}.jpg" in p for p in problems)
+    assert any(f"sample {row['key']}" in p and f"{row['key']}.jpg" in p for p in problems)
     ds = acciturn_data.load(split=None, source=fresh_release)
-    with pytest.raises(ReleaseError, match=rf"{row['shard']}.*{row['key']}\.jpg"):
+    with pytest.raises(ReleaseError, match=rf"{row['shard']}: sample {row['key']}.*{row['key']}\.jpg"):
         ds[ds.keys.index(row["key"])]
     with pytest.raises(ReleaseError, match=row["shard"]):
         list(ds)
@@ -305,7 +305,8 @@ def test_record_violating_schema_is_reported(fresh_release):
     assert bad != member and len(bad) == len(member)
     data[row["json_offset"]: row["json_offset"] + row["json_size"]] = bad
     shard.write_bytes(bytes(data))
-    reseal(fresh_release, {(row["key"], "json_sha256"): hashlib.sha256(bad).hexdigest()})
+    span = bytes(data[row["sample_offset"]: row["sample_offset"] + row["sample_size"]])
+    reseal(fresh_release, {(row["key"], "sample_sha256"): hashlib.sha256(span).hexdigest()})
     problems = verify_release(fresh_release)
     assert any(row["shard"] in p and f"{row['key']}.json violates the sample schema" in p and "split" in p
                for p in problems)
