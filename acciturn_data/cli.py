@@ -54,6 +54,31 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .eval import evaluate, get_benchmark, parse_calibrate_on
+
+    if args.list_ids:
+        if not args.benchmark or not args.data:
+            raise ValueError("--list-ids needs --benchmark and --data")
+        bench = get_benchmark(args.benchmark)
+        cal = parse_calibrate_on(args.list_ids) if args.list_ids != "test" else None
+        items = bench.calibration_items(args.data, cal[1], args.seed) if cal else bench.items(args.data)
+        for it in items:
+            print(it.image_id)
+        return 0
+    if not args.predictions or not args.out:
+        raise ValueError("--predictions and --out are required")
+    if bool(args.ground_truth) == bool(args.benchmark):
+        raise ValueError("give either --benchmark (with --data) or --ground-truth")
+    report = evaluate(args.predictions, benchmark=args.benchmark, data=args.data, ground_truth=args.ground_truth,
+                      calibrate_on=args.calibrate_on, unit=args.unit, convention=args.convention, seed=args.seed,
+                      bootstrap=args.bootstrap, out=args.out)
+    m = report["metrics"]
+    print(f"{report['benchmark']['name']}: Acc@30 {100 * m['acc_at_30']:.1f}%  median {m['median_deg']:.2f} deg  "
+          f"(n={m['n']}); report in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="acciturn", description="Accidental Turntables dataset tools")
     parser.add_argument("--version", action="version", version=f"acciturn-data {__version__}")
@@ -64,6 +89,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help="check every checksum, member and record")
     p.add_argument("source")
     p.set_defaults(func=_cmd_verify)
+    p = sub.add_parser("eval", help="score pose predictions on a benchmark or a ground-truth file")
+    p.add_argument("--benchmark", help="pascal3d-car-voc | pascal3d-car-imagenet | turntable-heldout")
+    p.add_argument("--data", help="PASCAL3D+_release1.1 folder, or a release for turntable-heldout")
+    p.add_argument("--ground-truth", help="ground-truth file in the prediction format (custom sets)")
+    p.add_argument("--predictions", help="JSONL or CSV predictions")
+    p.add_argument("--calibrate-on", help="train:N (benchmarks) or gt:N: estimate the global rotation on N seeded items")
+    p.add_argument("--unit", default="deg", choices=["deg", "rad"], help="default unit of Euler angles")
+    p.add_argument("--convention", default="acciturn", choices=["acciturn", "pascal3d"], help="default frame of R/quat")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the confidence intervals")
+    p.add_argument("--list-ids", metavar="test|train:N", help="print the ids to predict and exit")
+    p.add_argument("--out", help="report folder")
+    p.set_defaults(func=_cmd_eval)
     for ep in sorted(entry_points(group="acciturn.commands"), key=lambda e: e.name):
         ep.load()(sub)
     return parser

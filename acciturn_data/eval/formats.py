@@ -1,0 +1,219 @@
+"""Prediction and ground-truth files: JSONL or CSV, one row per ``image_id``.
+
+A row gives one rotation as ``R`` (3×3 row-major; CSV columns ``r00..r22``), ``quat``
+(w, x, y, z; CSV ``qw, qx, qy, qz``) or ``azimuth, elevation, inplane``; ``unit`` (``deg`` |
+``rad``) and ``convention`` (``acciturn`` | ``pascal3d``) per row or as file-level defaults.
+See ``schemas/prediction.v1.schema.json`` and docs/benchmark.md.
+
+Every rotation is converted to the acciturn convention (camera-from-object, OpenCV axes):
+``R`` / ``quat`` in the ``pascal3d`` convention are in PASCAL3D+ camera axes and are mapped by
+``diag(1, -1, -1) @ R``; Euler angles mean the PASCAL3D+ viewpoint in both conventions.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Container, Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .. import so3
+from ..schema import schema_errors
+
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0])
+R_COLUMNS = [f"r{i}{j}" for i in range(3) for j in range(3)]
+QUAT_COLUMNS = ["qw", "qx", "qy", "qz"]
+EULER = ("azimuth", "elevation", "inplane")
+
+
+class PredictionFormatError(ValueError):
+    """A prediction or ground-truth file has problems; ``problems`` lists every one."""
+
+    def __init__(self, path: str, problems: List[str]) -> None:
+        self.path, self.problems = path, problems
+        shown = "\n  ".join(problems[:200])
+        more = f"\n  ... and {len(problems) - 200} more" if len(problems) > 200 else ""
+        super().__init__(f"{path}: {len(problems)} problem(s):\n  {shown}{more}")
+
+
+@dataclass
+class RotationTable:
+    """Rotations by id, converted to the acciturn convention. ``R``: ``(N, 3, 3)``."""
+
+    ids: List[str]
+    R: np.ndarray
+    scores: List[Optional[float]]
+    path: str
+    sha256: str
+
+    def lookup(self, ids: Sequence[str]) -> np.ndarray:
+        pos = {k: i for i, k in enumerate(self.ids)}
+        return self.R[[pos[k] for k in ids]]
+
+
+def _rows_jsonl(text: str) -> Iterable[Tuple[int, Any, Optional[str]]]:
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            yield n, json.loads(line), None
+        except json.JSONDecodeError as exc:
+            yield n, None, f"line {n}: not valid JSON ({exc.msg})"
+
+
+def _number(cell: str) -> Any:
+    try:
+        return float(cell)
+    except ValueError:
+        return cell  # left for the schema check to report
+
+
+def _rows_csv(text: str) -> Iterable[Tuple[int, Any, Optional[str]]]:
+    reader = csv.DictReader(text.splitlines())
+    header = reader.fieldnames or []
+    known = {"image_id", "unit", "convention", "score", *R_COLUMNS, *QUAT_COLUMNS, *EULER}
+    unknown = [c for c in header if c not in known]
+    if unknown or "image_id" not in header:
+        yield 1, None, (f"line 1: header {header} " + (f"has unknown columns {unknown}" if unknown else "lacks image_id"))
+        return
+    for n, raw in enumerate(reader, 2):
+        cells = {k: (v or "").strip() for k, v in raw.items() if k is not None}
+        row: Dict[str, Any] = {"image_id": cells.get("image_id", "")}
+        for key in ("unit", "convention"):
+            if cells.get(key):
+                row[key] = cells[key]
+        if cells.get("score"):
+            row["score"] = _number(cells["score"])
+        r = [cells.get(c, "") for c in R_COLUMNS]
+        q = [cells.get(c, "") for c in QUAT_COLUMNS]
+        if any(r):
+            vals = [_number(v) if v else None for v in r]
+            row["R"] = [vals[0:3], vals[3:6], vals[6:9]]
+        if any(q):
+            row["quat"] = [_number(v) if v else None for v in q]
+        for key in EULER:
+            if cells.get(key):
+                row[key] = _number(cells[key])
+        yield n, row, None
+
+
+def _finite(x: Any) -> bool:
+    if isinstance(x, list):
+        return all(_finite(v) for v in x)
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def read_rotations(
+    path: "str | Path",
+    *,
+    default_unit: str = "deg",
+    default_convention: str = "acciturn",
+    expected_ids: Optional[Container[str]] = None,
+    required_ids: Optional[Iterable[str]] = None,
+    orthonormal_tol: float = 1e-3,
+) -> RotationTable:
+    """Read and validate a prediction or ground-truth file; raise :class:`PredictionFormatError`
+    listing every problem (bad rows, duplicate / unknown / missing ids, NaN or inf,
+    non-orthonormal matrices, angles out of range for their unit).
+
+    ``expected_ids``: a container of the ids the benchmark knows (others are "unknown"); ``required_ids``: ids
+    that must be present (absent ones are "missing"). ``orthonormal_tol`` bounds
+    ``max |RᵀR - I|`` and ``|det R - 1|``.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    text = data.decode("utf-8-sig", errors="replace")
+    is_csv = path.suffix.lower() == ".csv"
+    problems: List[str] = []
+    ids: List[str] = []
+    mats: List[np.ndarray] = []
+    scores: List[Optional[float]] = []
+    first_line: Dict[str, int] = {}
+    euler_abs_max, euler_rows_deg = 0.0, 0
+    for n, row, error in (_rows_csv(text) if is_csv else _rows_jsonl(text)):
+        if error:
+            problems.append(error)
+            continue
+        image_id = row.get("image_id") if isinstance(row, dict) else None
+        where = f"line {n}" + (f" (image_id {image_id})" if image_id else "")
+        if not _finite([v for k, v in row.items() if k in ("R", "quat", *EULER)] if isinstance(row, dict) else []):
+            problems.append(f"{where}: NaN, inf or missing number in the rotation")
+            continue
+        errs = schema_errors("prediction", row)
+        if errs:
+            if isinstance(row, dict) and sum(k in row for k in ("R", "quat", "azimuth")) != 1:
+                errs = ["give exactly one of R, quat, or azimuth+elevation+inplane"] + [e for e in errs if "oneOf" not in e and "valid under" not in e]
+            problems.append(f"{where}: " + "; ".join(errs))
+            continue
+        if image_id in first_line:
+            problems.append(f"{where}: duplicate image_id (first on line {first_line[image_id]})")
+            continue
+        first_line[image_id] = n
+        convention = row.get("convention", default_convention)
+        unit = row.get("unit", default_unit)
+        if "R" in row:
+            R = np.asarray(row["R"], dtype=np.float64)
+            dev = float(np.abs(R.T @ R - np.eye(3)).max())
+            det = float(np.linalg.det(R))
+            if dev > orthonormal_tol or abs(det - 1) > orthonormal_tol:
+                problems.append(f"{where}: R is not a rotation (max |RᵀR - I| = {dev:.3g}, det = {det:.4g}; tolerance {orthonormal_tol})")
+                continue
+            R = so3.project_to_so3(R)
+        elif "quat" in row:
+            q = np.asarray(row["quat"], dtype=np.float64)
+            if np.linalg.norm(q) < 1e-6:
+                problems.append(f"{where}: zero quaternion")
+                continue
+            R = so3.matrix_from_quat(q)
+        else:
+            a, e, t = (float(row[k]) for k in EULER)
+            limit_e = 90.0 if unit == "deg" else math.pi / 2
+            limit = 360.0 if unit == "deg" else 2 * math.pi
+            bad = [f"{k} {v:g}" for k, v in (("azimuth", a), ("inplane", t)) if abs(v) > limit + 1e-6]
+            if abs(e) > limit_e + 1e-6:
+                bad.append(f"elevation {e:g}")
+            if bad:
+                hint = " (degrees given with unit rad?)" if unit == "rad" else ""
+                problems.append(f"{where}: {', '.join(bad)} out of range for unit {unit}{hint}")
+                continue
+            if unit == "deg":
+                euler_rows_deg += 1
+                euler_abs_max = max(euler_abs_max, abs(a), abs(e), abs(t))
+            R = so3.euler_to_matrix(a, e, t, degrees=unit == "deg")
+            convention = "acciturn"  # Euler angles mean the PASCAL3D+ viewpoint in both conventions
+        if convention == "pascal3d":
+            R = _FLIP_YZ @ R
+        ids.append(image_id)
+        mats.append(R)
+        scores.append(row.get("score"))
+    if euler_rows_deg >= 20 and euler_abs_max <= math.pi + 1e-9:
+        problems.append(f"all {euler_rows_deg} Euler rows in degrees lie within ±{math.pi:.4f}: radians given with unit deg?")
+    if expected_ids is not None:
+        for k in ids:
+            if k not in expected_ids:
+                problems.append(f"line {first_line[k]} (image_id {k}): unknown image_id for this benchmark")
+    if required_ids is not None:
+        missing = [k for k in required_ids if k not in first_line]
+        if missing:
+            shown = ", ".join(missing[:20]) + (f", ... ({len(missing)} in all)" if len(missing) > 20 else "")
+            problems.append(f"missing predictions for {len(missing)} image_id(s): {shown}")
+    if not ids and not problems:
+        problems.append("no rows")
+    if problems:
+        raise PredictionFormatError(str(path), problems)
+    return RotationTable(ids, np.stack(mats), scores, str(path), hashlib.sha256(data).hexdigest())
+
+
+def write_rotations(path: "str | Path", ids: Sequence[str], R: np.ndarray) -> Path:
+    """Write rotations (acciturn convention) as JSONL rows ``{"image_id", "R", "convention"}``."""
+    path = Path(path)
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    with open(path, "w", encoding="utf-8") as f:
+        for image_id, M in zip(ids, R):
+            f.write(json.dumps({"image_id": image_id, "R": M.tolist(), "convention": "acciturn"}) + "\n")
+    return path
