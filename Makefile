@@ -7,15 +7,19 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: venv test test-slow demo bench clean
 
+CFFCONVERT := $(VENV)/cffconvert-env/bin/cffconvert
+
+# cffconvert pins jsonschema 3, which the library cannot use: it gets a venv of its own.
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev]'
+	test -x $(CFFCONVERT) || { $(PYTHON) -m venv $(VENV)/cffconvert-env && $(VENV)/cffconvert-env/bin/pip install -q cffconvert==2.0.0; }
 	touch $(STAMP)
 
 venv: $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	CFFCONVERT=$(CFFCONVERT) $(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

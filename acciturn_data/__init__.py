@@ -7,5 +7,7 @@ Import cost is light (numpy, pyarrow, Pillow); torch is only needed by
 __version__ = "0.1.0"
 
 from .loader import AcciTurnDataset, Release, ReleaseError, load, open_release  # noqa: E402
+from .remote import download  # noqa: E402
 
-__all__ = ["__version__", "load", "open_release", "Release", "ReleaseError", "AcciTurnDataset"]
+
+__all__ = ["__version__", "load", "download", "open_release", "Release", "ReleaseError", "AcciTurnDataset"]

@@ -79,6 +79,23 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_download(args: argparse.Namespace) -> int:
+    from .remote import download
+
+    out = download(args.source, split=args.split, max_cali_err=args.max_cali_err, version=args.version, dest=args.dest)
+    print(f"release ready in {out}")
+    return 0
+
+
+def _cmd_publish(args: argparse.Namespace) -> int:
+    from .publish import publish
+
+    staged = publish(args.release, args.repo, dry_run=args.dry_run, out=args.out, private=args.private)
+    verb = "staged (dry run, nothing uploaded)" if args.dry_run else f"uploaded to hf://datasets/{args.repo}"
+    print(f"{verb}: {staged}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="acciturn", description="Accidental Turntables dataset tools")
     parser.add_argument("--version", action="version", version=f"acciturn-data {__version__}")
@@ -102,6 +119,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--list-ids", metavar="test|train:N", help="print the ids to predict and exit")
     p.add_argument("--out", help="report folder")
     p.set_defaults(func=_cmd_eval)
+    p = sub.add_parser("download", help="fetch a release's manifest, index and the shards a filter needs")
+    p.add_argument("source", help="http(s):// mirror URL(s) or hf://datasets/OWNER/NAME[@REV]")
+    p.add_argument("--split", default=None)
+    p.add_argument("--max-cali-err", type=float, default=None)
+    p.add_argument("--version", default=None)
+    p.add_argument("--dest", default=None, help="local release folder (default: in the cache)")
+    p.set_defaults(func=_cmd_download)
+    p = sub.add_parser("publish", help="upload a release to the Hub with card, croissant.json and citation")
+    p.add_argument("release")
+    p.add_argument("--repo", required=True, help="OWNER/NAME of the dataset repo")
+    p.add_argument("--dry-run", action="store_true", help="write the staged folder only")
+    p.add_argument("--out", default=None, help="staging folder (default: <release>.publish)")
+    p.add_argument("--private", action="store_true")
+    p.set_defaults(func=_cmd_publish)
     for ep in sorted(entry_points(group="acciturn.commands"), key=lambda e: e.name):
         ep.load()(sub)
     return parser

@@ -75,6 +75,7 @@ class Release:
     manifest: Dict[str, Any]
     index: pa.Table
     videos: pa.Table
+    manifest_raw: bytes = b""
 
     @property
     def name(self) -> str:
@@ -135,29 +136,33 @@ class Release:
         return table.filter(pc.fill_null(mask, False))
 
 
-def _resolve_files(source: Union[str, os.PathLike, None]) -> Any:
+Source = Union[str, os.PathLike, Sequence[str], None]
+
+
+def _resolve_files(source: Source, version: Optional[str] = None) -> Any:
     if source is None:
         source = os.environ.get("ACCITURN_SOURCE")
         if not source:
             raise ReleaseError("no source given and ACCITURN_SOURCE is not set")
-    text = os.fspath(source)
-    if "://" in text:
-        from .download import RemoteFiles  # the remote client is only loaded when needed
+    if isinstance(source, (list, tuple)) or "://" in os.fspath(source):
+        from .remote import RemoteFiles  # the remote client is only loaded when needed
 
-        return RemoteFiles.for_source(text)
-    return LocalFiles(Path(text).expanduser())
+        return RemoteFiles.for_source(source if isinstance(source, (list, tuple)) else os.fspath(source), version)
+    return LocalFiles(Path(os.fspath(source)).expanduser())
 
 
-def open_release(source: Union[str, os.PathLike, None] = None) -> Release:
+def open_release(source: Source = None, version: Optional[str] = None) -> Release:
     """Open a release from a directory or a remote source and check its manifest.
 
     The manifest must follow the manifest schema at the library's major version, and the
-    index and video tables must match their sha256 in it.
+    index and video tables must match their sha256 in it. ``version`` selects a version on a
+    remote source (see :mod:`acciturn_data.remote`) and must match the manifest's.
     """
-    files = _resolve_files(source)
+    files = _resolve_files(source, version)
     where = f"{files.describe()}/{MANIFEST}"
+    raw = files.manifest_bytes()
     try:
-        manifest = json.loads(files.manifest_bytes())
+        manifest = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise ReleaseError(f"{where}: not valid JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != "acciturn-data":
@@ -167,7 +172,9 @@ def open_release(source: Union[str, os.PathLike, None] = None) -> Release:
         validate("manifest", manifest, where)
     except SchemaError as exc:
         raise ReleaseError(str(exc)) from None
-    release = Release(files, manifest, pa.table({}), pa.table({}))
+    if version is not None and manifest["version"] != version:
+        raise ReleaseError(f"{where}: asked for version {version}, the release is version {manifest['version']}")
+    release = Release(files, manifest, pa.table({}), pa.table({}), raw)
     tables = []
     for rel in (INDEX, VIDEOS):
         path = release.fetch(rel)
@@ -508,8 +515,9 @@ class IndexSampler:
 def load(
     split: Union[None, str, Sequence[str]] = "train",
     max_cali_err: Optional[float] = None,
-    source: Union[str, os.PathLike, None] = None,
+    source: Source = None,
     *,
+    version: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
     video_ids: Optional[Sequence[str]] = None,
     shuffle: bool = False,
@@ -524,13 +532,14 @@ def load(
 ) -> AcciTurnDataset:
     """Select samples of a release and return a dataset over them.
 
-    ``source`` is a release directory, an ``http(s)://`` mirror base URL or
-    ``hf://datasets/OWNER/NAME[@REVISION]``; ``None`` reads ``ACCITURN_SOURCE``.
+    ``source`` is a release directory, an ``http(s)://`` mirror base URL (or a list of
+    mirrors) or ``hf://datasets/OWNER/NAME[@REVISION]``; ``None`` reads ``ACCITURN_SOURCE``.
+    Remote files are cached by content hash (see :mod:`acciturn_data.remote`).
     ``split`` is ``"train"``, ``"val"``, ``"test"``, a list of them, or ``None`` for all.
     ``max_cali_err`` (degrees) keeps clips with ``cali_err_deg <= max_cali_err`` and needs a
     calibrated release. Only shards holding selected samples are ever opened or fetched.
     """
-    release = open_release(source)
+    release = open_release(source, version=version)
     rows = release.select(split=split, max_cali_err=max_cali_err, categories=categories, video_ids=video_ids)
     return AcciTurnDataset(
         release,

@@ -1,0 +1,121 @@
+"""A real HTTP server on 127.0.0.1 for download tests and benchmarks: serves a directory with Range support,
+counts bytes served per path, and can cut, corrupt or refuse transfers on request. With
+``hf_repo`` set it also answers the Hugging Face Hub's ``/datasets/<repo>/resolve/<rev>/<path>``
+routes with the headers ``huggingface_hub`` reads (X-Repo-Commit, ETag, Content-Length)."""
+
+import hashlib
+import re
+import threading
+from collections import defaultdict
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+
+class FileServer:
+    def __init__(self, root, hf_repo=None, revisions=("main",)):
+        self.root = Path(root)
+        self.hf_repo, self.revisions = hf_repo, set(revisions)
+        self.bytes_served = defaultdict(int)
+        self.requests = defaultdict(int)
+        self.cut_after = {}       # path -> bytes to send before dropping the connection (once)
+        self.corrupt = set()      # paths whose body gets one flipped byte
+        self.status = {}          # path -> forced status code (e.g. 503)
+        self.range_requests = []
+        self.lock = threading.Lock()
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):
+                pass
+
+            def _resolve(self):
+                path = self.path.split("?", 1)[0]
+                if server.hf_repo:
+                    m = re.match(rf"^/datasets/{re.escape(server.hf_repo)}/resolve/([^/]+)/(.+)$", path)
+                    if not m or m.group(1) not in server.revisions:
+                        return None, None
+                    return m.group(2), server.root / m.group(2)
+                rel = path.lstrip("/")
+                return rel, server.root / rel
+
+            def _head_or_get(self, body):
+                rel, path = self._resolve()
+                with server.lock:
+                    server.requests[rel] += 1
+                forced = server.status.get(rel)
+                if forced or path is None or not path.is_file():
+                    code = forced or 404
+                    self.send_response(code)
+                    self.send_header("Content-Length", "0")
+                    self.end_headers()
+                    return
+                data = path.read_bytes()
+                if rel in server.corrupt:
+                    data = data[:-1] + bytes([data[-1] ^ 0xFF])
+                start = 0
+                rng = self.headers.get("Range")
+                if rng:
+                    m = re.match(r"bytes=(\d+)-$", rng)
+                    start = int(m.group(1))
+                    with server.lock:
+                        server.range_requests.append((rel, start))
+                    if start >= len(data):
+                        self.send_response(416)
+                        self.send_header("Content-Length", "0")
+                        self.end_headers()
+                        return
+                    self.send_response(206)
+                    self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
+                else:
+                    self.send_response(200)
+                part = data[start:]
+                self.send_header("Content-Length", str(len(part)))
+                self.send_header("Accept-Ranges", "bytes")
+                if server.hf_repo:
+                    self.send_header("X-Repo-Commit", hashlib.sha1(b"commit").hexdigest())
+                    self.send_header("ETag", f'"{hashlib.sha256(data).hexdigest()}"')
+                self.end_headers()
+                if not body:
+                    return
+                cut = server.cut_after.pop(rel, None)
+                if cut is not None:
+                    self.wfile.write(part[:cut])
+                    with server.lock:
+                        server.bytes_served[rel] += min(cut, len(part))
+                    self.wfile.flush()
+                    self.close_connection = True
+                    return
+                self.wfile.write(part)
+                with server.lock:
+                    server.bytes_served[rel] += len(part)
+
+            def do_GET(self):
+                self._head_or_get(True)
+
+            def do_HEAD(self):
+                self._head_or_get(False)
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.port = self.httpd.server_address[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+if __name__ == "__main__":  # serve a directory from its own process: python -m acciturn_data.testing_http DIR
+    import sys
+    import time
+
+    with FileServer(sys.argv[1]) as srv:
+        print(srv.url, flush=True)
+        while True:
+            time.sleep(3600)
