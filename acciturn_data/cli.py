@@ -96,6 +96,63 @@ def _cmd_publish(args: argparse.Namespace) -> int:
     return 0
 
 
+def _overrides(pairs: List[str]) -> dict:
+    import json
+
+    out = {}
+    for item in pairs or []:
+        key, _, value = item.partition("=")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .baseline.train import TrainConfig, train
+
+    cfg = TrainConfig.from_file(args.config or f"cpu_smoke_{args.stage}", _overrides(args.set))
+    ckpt = train(args.stage, args.release, args.out, cfg)
+    print(f"{args.stage}: checkpoint {ckpt}")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from .baseline.calibrate import calibrate_release, predict_release
+    from .baseline.train import sha256_file
+
+    preds = predict_release(args.checkpoint, args.release, split=None)
+    out = calibrate_release(args.release, args.out, preds, version=args.version,
+                            checkpoint_sha256=sha256_file(args.checkpoint), refine=args.refine)
+    print(f"calibrated release written to {out}")
+    return _cmd_info(argparse.Namespace(source=str(out)))
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from PIL import Image
+
+    from .baseline.calibrate import predict_release
+    from .baseline.train import load_checkpoint, predict_images
+    from .eval.formats import write_rotations
+
+    if bool(args.images) == bool(args.release):
+        raise ValueError("give either --images DIR or --release SOURCE")
+    if args.release:
+        preds = predict_release(args.checkpoint, args.release, split=args.split)
+        ids, R = list(preds), np.stack(list(preds.values()))
+    else:
+        files = sorted(p for p in Path(args.images).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+        model, state = load_checkpoint(args.checkpoint)
+        R = predict_images(model, state["stage"], [Image.open(p).convert("RGB") for p in files], state["config"]["image_size"])
+        ids = [p.stem for p in files]
+    write_rotations(args.out, ids, R)
+    print(f"{len(ids)} predictions written to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="acciturn", description="Accidental Turntables dataset tools")
     parser.add_argument("--version", action="version", version=f"acciturn-data {__version__}")
@@ -133,6 +190,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="staging folder (default: <release>.publish)")
     p.add_argument("--private", action="store_true")
     p.set_defaults(func=_cmd_publish)
+    p = sub.add_parser("train", help="train the reference baseline (needs torch)")
+    p.add_argument("stage", choices=["stage1", "stage2"])
+    p.add_argument("--release", required=True)
+    p.add_argument("--out", required=True, help="run folder; rerunning resumes from its last checkpoint")
+    p.add_argument("--config", help="JSON file or a shipped name: paper_stage1, paper_stage2, cpu_smoke_stage1, cpu_smoke_stage2")
+    p.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="override config keys (JSON values)")
+    p.set_defaults(func=_cmd_train)
+    p = sub.add_parser("calibrate", help="calibrate a release with a stage-1 checkpoint (writes a new version)")
+    p.add_argument("--release", required=True)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--version", default=None, help="version of the new release (default: minor bump)")
+    p.add_argument("--refine", action="store_true", help="Procrustes refinement after the candidate search")
+    p.set_defaults(func=_cmd_calibrate)
+    p = sub.add_parser("predict", help="write a checkpoint's predictions in the evaluator's format")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--images", help="folder of images (ids are file stems)")
+    p.add_argument("--release", help="release source (ids are sample keys)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_cmd_predict)
     for ep in sorted(entry_points(group="acciturn.commands"), key=lambda e: e.name):
         ep.load()(sub)
     return parser

@@ -265,7 +265,8 @@ def calibrate(
     C = np.swapaxes(R_ref, -1, -2) @ R_pred  # candidate j aligns frame j exactly
     errors = _mean_errors_per_candidate(C)
     best = int(np.argmin(errors))
-    delta, err = C[best], float(errors[best])
+    delta = C[best]
+    err = float(geodesic_deg(R_ref @ delta, R_pred).mean())  # arccos in the search is coarse near 0°
     if refine:
         per_frame = geodesic_deg(R_ref @ delta, R_pred)
         keep = per_frame <= max(2.0 * float(np.median(per_frame)), 1e-9)

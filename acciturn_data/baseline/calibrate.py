@@ -1,0 +1,93 @@
+"""Per-clip calibration of a release with stage-1 predictions, written as a new version.
+
+For every ok clip: ``delta, err = so3.calibrate(R_sfm, R_pred)`` (``R_pred ≈ R_sfm @ delta``);
+the new release carries ``R_cali = R_sfm @ delta``, its Euler angles and ``cali_err_deg``,
+``calibrated: true``, the stage-1 checkpoint's sha256 and the input as ``parent``. The input
+release is not modified. The numpy part needs no torch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional
+
+import numpy as np
+
+from .. import so3
+from ..loader import load, open_release
+from ..writer import FrameSample, VideoEntry, write_release
+
+
+def _bump_minor(version: str) -> str:
+    major, minor, _ = (int(v) for v in version.split("."))
+    return f"{major}.{minor + 1}.0"
+
+
+def calibrate_release(
+    source: str,
+    out_dir: "str | Path",
+    predictions: Mapping[str, np.ndarray],
+    *,
+    version: Optional[str] = None,
+    checkpoint_sha256: Optional[str] = None,
+    refine: bool = False,
+    shard_target_bytes: int = 256 * 1024 * 1024,
+) -> Path:
+    """Write the calibrated version of release ``source`` to ``out_dir``.
+
+    ``predictions`` maps every sample key to its stage-1 rotation (3×3, camera-from-object in
+    the network's frame). ``version`` defaults to the input's with the minor number bumped.
+    """
+    release = open_release(source)
+    ds = load(split=None, source=source)
+    missing = [k for k in ds.keys if k not in predictions]
+    if missing:
+        raise ValueError(f"no prediction for {len(missing)} sample(s), e.g. {missing[:3]}")
+    by_video: Dict[str, list] = {}
+    for i, vid in enumerate(ds.video_ids):
+        by_video.setdefault(vid, []).append(i)
+    R_sfm_all = ds.R_sfm()
+    entries = []
+    for video in release.videos.to_pylist():
+        base = {k: video[k] for k in ("video_id", "split", "category", "status", "failure_reason", "source_url", "license",
+                                      "num_source_frames", "sfm_registered", "sfm_num_points3d", "sfm_mean_reproj_error_px",
+                                      "intrinsics_estimated")}
+        if video["status"] != "ok":
+            entries.append(VideoEntry(**base))
+            continue
+        idx = by_video[video["video_id"]]
+        R_pred = np.stack([so3.project_to_so3(np.asarray(predictions[ds.keys[i]], dtype=np.float64)) for i in idx])
+        delta, err = so3.calibrate(R_sfm_all[idx], R_pred, refine=refine)
+        frames = []
+        for i in idx:
+            raw = ds.raw(i)
+            rec = json.loads(raw["json"])
+            frames.append(FrameSample(frame_index=rec["frame_index"], jpeg=raw["jpg"], R_sfm=np.asarray(rec["R_sfm"]),
+                                      mask_png=raw.get("mask.png"), R_gt=None if rec["R_gt"] is None else np.asarray(rec["R_gt"]),
+                                      K=None if rec["K"] is None else np.asarray(rec["K"]), bbox_xyxy=rec["bbox_xyxy"]))
+        entries.append(VideoEntry(**base, frames=frames, delta_R=delta, cali_err_deg=err))
+    manifest_sha = hashlib.sha256(release.manifest_raw).hexdigest()
+    config = dict(release.manifest["build"]["config"], calibration={"parent_manifest_sha256": manifest_sha, "refine": refine,
+                                                                     "stage1_checkpoint_sha256": checkpoint_sha256})
+    return write_release(out_dir, entries, name=release.name, version=version or _bump_minor(release.version),
+                         build_config=config, license=release.manifest.get("license"), shard_target_bytes=shard_target_bytes,
+                         stage1_checkpoint_sha256=checkpoint_sha256,
+                         parent={"name": release.name, "version": release.version, "manifest_sha256": manifest_sha})
+
+
+def predict_release(checkpoint: "str | Path", source: str, split: Any = None, batch_size: int = 64) -> Dict[str, np.ndarray]:
+    """Stage-1 (or stage-2) predictions for every selected sample of a release, by key."""
+    from tqdm import tqdm
+
+    from .train import load_checkpoint, predict_images
+
+    model, state = load_checkpoint(checkpoint)
+    ds = load(split=split, source=source)
+    out: Dict[str, np.ndarray] = {}
+    for start in tqdm(range(0, len(ds), batch_size), desc="predicting", unit="batch", disable=None):
+        idx = range(start, min(start + batch_size, len(ds)))
+        R = predict_images(model, state["stage"], [ds[i]["image"] for i in idx], state["config"]["image_size"], batch_size)
+        out.update({ds.keys[i]: r for i, r in zip(idx, R)})
+    return out

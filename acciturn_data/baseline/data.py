@@ -1,0 +1,53 @@
+"""Model inputs: resize (longer side to ``size``) and zero-pad to ``size × size``, ImageNet
+normalisation; stage-2 augmentation with the matching label transforms.
+
+Label rules (checked by projection in the tests): a horizontal flip maps azimuth → −azimuth
+and in-plane → −in-plane; rotating the image content counter-clockwise on screen by ``r``
+degrees (``PIL.Image.rotate(r)``) maps in-plane → in-plane + r.
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+import torch
+from PIL import Image, ImageOps
+
+MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+def letterbox(image: Image.Image, size: int) -> Image.Image:
+    """Resize so the longer side is ``size`` and zero-pad (centred) to a square."""
+    image = image.convert("RGB")
+    scale = size / max(image.size)
+    w, h = max(1, round(image.width * scale)), max(1, round(image.height * scale))
+    resized = image.resize((w, h), Image.BILINEAR)
+    canvas = Image.new("RGB", (size, size))
+    canvas.paste(resized, ((size - w) // 2, (size - h) // 2))
+    return canvas
+
+
+def to_tensor(image: Image.Image, size: int) -> torch.Tensor:
+    """``(3, size, size)`` float32, ImageNet-normalised."""
+    arr = (np.asarray(letterbox(image, size), dtype=np.float32) / 255.0 - MEAN) / STD
+    return torch.from_numpy(arr.transpose(2, 0, 1).copy())
+
+
+def augment(image: Image.Image, angles_deg: np.ndarray, rng: np.random.Generator, flip: bool = True,
+            max_inplane_deg: float = 0.0) -> Tuple[Image.Image, np.ndarray]:
+    """Random horizontal flip and in-plane rotation with their label transforms.
+
+    ``angles_deg`` is ``(azimuth, elevation, in-plane)``; returns the new image and angles.
+    """
+    a, e, t = (float(v) for v in angles_deg)
+    if flip and rng.random() < 0.5:
+        image = ImageOps.mirror(image)
+        a, t = -a, -t
+    if max_inplane_deg > 0:
+        r = float(rng.uniform(-max_inplane_deg, max_inplane_deg))
+        image = image.rotate(r, resample=Image.BILINEAR)
+        t = t + r
+    wrap = lambda x: (x + 180.0) % 360.0 - 180.0  # noqa: E731
+    return image, np.array([wrap(a), e, wrap(t)])

@@ -1,0 +1,72 @@
+"""Per-clip calibration (numpy only): recovery of ΔR, error tracking noise, flipped clips."""
+
+import json
+
+import numpy as np
+import pytest
+
+import acciturn_data
+from acciturn_data import so3
+from acciturn_data.baseline.calibrate import calibrate_release
+from acciturn_data.testing import make_release, noise_rotations
+
+
+def _clip(rng, n=60, step=6.0):
+    az = np.arange(n) * step
+    R_true = so3.euler_to_matrix(az, np.full(n, 15.0), np.zeros(n), degrees=True)
+    S = so3.random_rotations(1, rng)[0]
+    return R_true, R_true @ S, S
+
+
+def test_noise_free_recovers_delta_within_1_degree():
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        R_true, R_sfm, S = _clip(rng)
+        delta, err = so3.calibrate(R_sfm, R_true)
+        assert so3.geodesic_deg(delta, S.T) < 1.0 and err < 1e-6
+
+
+@pytest.mark.parametrize("noise_deg", [2.0, 5.0, 10.0, 20.0])
+def test_calibration_error_tracks_injected_noise(noise_deg):
+    rng = np.random.default_rng(1)
+    R_true, R_sfm, S = _clip(rng, n=120)
+    R_pred = R_true @ noise_rotations(120, np.full(120, noise_deg), rng)
+    delta, err = so3.calibrate(R_sfm, R_pred, refine=True)
+    assert 0.6 * noise_deg < err < 1.4 * noise_deg
+    assert so3.geodesic_deg(delta, S.T) < max(1.0, 0.5 * noise_deg)
+
+
+def test_front_back_flips_exceed_25_degrees():
+    rng = np.random.default_rng(2)
+    R_true, R_sfm, _ = _clip(rng, n=80)
+    R_pred = R_true.copy()
+    flip = so3.rot_z(np.pi)  # object turned by 180° about its up axis: front and rear swapped
+    R_pred[::3] = R_true[::3] @ flip
+    _, err = so3.calibrate(R_sfm, R_pred)
+    assert err > 25
+
+
+def test_calibrated_release_excludes_flipped_clips(tmp_path):
+    src = make_release(tmp_path / "src", videos=6, frames=20, seed=4, calibrated=False)
+    ds = acciturn_data.load(split=None, source=src)
+    rng = np.random.default_rng(5)
+    flipped = {"clip0001", "clip0004"}
+    R_canon = so3.random_rotations(1, rng)[0]  # the network's emergent frame vs the mesh frame
+    preds = {}
+    for k, s in zip(ds.keys, ds):
+        R = s["R_gt"] @ R_canon @ noise_rotations(1, [2.0], rng)[0]
+        if s["video_id"] in flipped and s["frame_index"] % 4 == 0:
+            R = s["R_gt"] @ so3.rot_z(np.pi) @ R_canon
+        preds[k] = R
+    out = calibrate_release(src, tmp_path / "cal", preds, checkpoint_sha256="ab" * 32)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["calibrated"] and manifest["version"] == "0.1.0" and manifest["parent"]["version"] == "0.0.1"
+    assert manifest["stage1_checkpoint_sha256"] == "ab" * 32
+    assert not json.loads((src / "manifest.json").read_text())["calibrated"]  # input untouched
+    videos = {v["video_id"]: v for v in acciturn_data.open_release(out).videos.to_pylist()}
+    for vid, v in videos.items():
+        assert (v["cali_err_deg"] > 25) == (vid in flipped), (vid, v["cali_err_deg"])
+    kept = acciturn_data.load(split=None, max_cali_err=7, source=out)
+    assert set(kept.video_ids) == set(videos) - flipped
+    for s in kept:  # R_cali = R_sfm @ delta lands in the network's frame: R_gt @ R_canon
+        assert so3.geodesic_deg(s["R_cali"], s["R_gt"] @ R_canon) < 5
