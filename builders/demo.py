@@ -1,8 +1,9 @@
-"""``make demo``: build a small release and load it back with ``acciturn_data.load``.
+"""``make demo``: run the real pipeline on the embedded ``synthetic-mini`` recipe, then load the
+release with ``acciturn_data.load``.
 
-The release comes from the fixture generator (``acciturn_data.testing.make_release``):
-synthetic drawings with known rotations, real calibration against simulated predictions,
-and real shards, index and manifest.
+Clips are rendered with pybullet, segmented against the static background, cropped, posed by
+pycolmap (SIFT, one child process per clip), QA-checked, written as a release, and calibrated
+with a short CPU stage-1 run of the baseline.
 """
 
 from __future__ import annotations
@@ -15,31 +16,42 @@ import numpy as np
 
 import acciturn_data
 from acciturn_data import so3
-from acciturn_data.testing import make_release
 from acciturn_data.verify import verify_release
+
+from .build import build
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", default="demo-out")
+    parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     out = Path(args.out)
     if out.exists():
         shutil.rmtree(out)
-    out.mkdir(parents=True)
-    print("demo: building the release with the fixture generator (acciturn_data.testing.make_release)")
-    release = make_release(out / "release", videos=20, frames=24, image_size=96, shard_target_bytes=512 * 1024)
+    print("demo: building the synthetic-mini recipe (render → segment → crop → SfM → QA → stage 1 → calibration)")
+    release = build("synthetic-mini", out / "release", workers=args.workers, work=out / "work")
+    print((out / "work" / "report" / "build_report.md").read_text())
     problems = verify_release(release)
     print(f"demo: verify: {'OK' if not problems else problems}")
-    ds = acciturn_data.load(split="train", max_cali_err=7, source=release)
-    everything = acciturn_data.load(split="train", source=release)
-    print(f"demo: load(split='train', max_cali_err=7): {len(ds)} of {len(everything)} train samples "
-          f"from {len(ds.shards)} of {len(everything.shards)} shards")
-    errs = []
-    for sample in ds:
-        # R_cali = R_sfm @ delta, and delta undoes the clip's SfM frame up to the canonical frame
-        errs.append(so3.geodesic_deg(sample["R_cali"], sample["R_gt"]))
-    print(f"demo: streamed {len(errs)} samples; R_cali vs ground truth: median {np.median(errs):.2f} deg")
+    for split in ("train", "test"):
+        ds = acciturn_data.load(split=split, source=release)
+        if len(ds) == 0:
+            print(f"demo: load(split={split!r}): no samples")
+            continue
+        R = ds.R_sfm()
+        errs = []
+        for vid in dict.fromkeys(ds.video_ids):
+            idx = [i for i, v in enumerate(ds.video_ids) if v == vid]
+            gt = np.stack([ds[i]["R_gt"] for i in idx])
+            errs.append(so3.pairwise_relative_errors_deg(R[idx], gt))
+        e = np.concatenate(errs)
+        print(f"demo: load(split={split!r}): {len(ds)} samples from {len(set(ds.video_ids))} clips; SfM relative-rotation "
+              f"error vs ground truth: median {np.median(e):.2f} deg, p90 {np.percentile(e, 90):.2f} deg")
+    cal = acciturn_data.open_release(release).videos.to_pylist()
+    print("demo: calibration error per clip (deg): " + ", ".join(
+        f"{v['video_id']}={v['cali_err_deg']:.1f}" for v in cal if v["cali_err_deg"] is not None))
+    print(f"demo: release in {release}; report in {out / 'work' / 'report'}")
     return 0 if not problems else 1
 
 

@@ -1,0 +1,142 @@
+"""Clip lists and frame reading.
+
+A clip list is CSV or JSONL with columns ``clip_id``, ``path`` (a video file, or a folder of
+frames taken in sorted file-name order), ``category`` and optional ``start``/``end`` (seconds),
+``source_url``, ``license``, ``fx, fy, cx, cy`` (intrinsics of the source frames, pixels),
+``segmenter`` (per-clip override: ``static-background``, ``given``, ``maskrcnn`` or ``none``),
+``split`` (default ``train``), ``stride`` and ``max_frames`` (sub-sampling). ``frame_index`` is
+the frame's position in the source (video frame number, or index in sorted file order).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, Optional, Tuple
+
+import numpy as np
+from PIL import Image
+
+from acciturn_data.format import check_id
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".avi", ".webm")
+
+
+@dataclass
+class Clip:
+    clip_id: str
+    path: str
+    category: str = "car"
+    split: str = "train"
+    start: Optional[float] = None
+    end: Optional[float] = None
+    source_url: Optional[str] = None
+    license: Optional[str] = None
+    fx: Optional[float] = None
+    fy: Optional[float] = None
+    cx: Optional[float] = None
+    cy: Optional[float] = None
+    segmenter: Optional[str] = None
+    stride: int = 1
+    max_frames: Optional[int] = None
+    extra: Dict[str, Any] = field(default_factory=dict)
+
+    def K(self) -> Optional[np.ndarray]:
+        if None in (self.fx, self.fy, self.cx, self.cy):
+            return None
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+_FLOATS = {"start", "end", "fx", "fy", "cx", "cy"}
+_INTS = {"stride", "max_frames"}
+
+
+def _clip_from_row(row: Dict[str, Any], base: Path, where: str) -> Clip:
+    missing = [k for k in ("clip_id", "path") if not row.get(k)]
+    if missing:
+        raise ValueError(f"{where}: missing {missing}")
+    check_id(str(row["clip_id"]))
+    kw: Dict[str, Any] = {}
+    known = set(Clip.__dataclass_fields__) - {"extra"}
+    for k, v in row.items():
+        if v in (None, ""):
+            continue
+        if k in _FLOATS:
+            kw[k] = float(v)
+        elif k in _INTS:
+            kw[k] = int(v)
+        elif k in known:
+            kw[k] = str(v)
+    path = Path(kw["path"])
+    kw["path"] = str(path if path.is_absolute() else (base / path))
+    kw["extra"] = {k: v for k, v in row.items() if k not in known}
+    return Clip(**kw)
+
+
+def read_clip_list(path: "str | Path") -> List[Clip]:
+    """Clips from a CSV or JSONL file; relative paths are relative to the file's folder."""
+    path = Path(path)
+    text = path.read_text()
+    if path.suffix.lower() == ".csv":
+        rows = list(csv.DictReader(text.splitlines()))
+        where = [f"{path}:{n + 2}" for n in range(len(rows))]
+    else:
+        rows, where = [], []
+        for n, line in enumerate(text.splitlines(), 1):
+            if line.strip():
+                rows.append(json.loads(line))
+                where.append(f"{path}:{n}")
+    clips = [_clip_from_row(r, path.parent, w) for r, w in zip(rows, where)]
+    ids = [c.clip_id for c in clips]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise ValueError(f"{path}: duplicate clip_id {dup}")
+    return clips
+
+
+def iter_frames(clip: Clip) -> Iterator[Tuple[int, Image.Image, str]]:
+    """``(frame_index, RGB image, source name)`` for the clip's frames after sub-sampling."""
+    src = Path(clip.path)
+    if src.is_dir():
+        files = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        picked = list(enumerate(files))[:: max(clip.stride, 1)]
+        if clip.max_frames:
+            picked = _even(picked, clip.max_frames)
+        for i, f in picked:
+            with Image.open(f) as im:
+                yield i, im.convert("RGB"), f.name
+        return
+    if not src.is_file():
+        raise FileNotFoundError(f"clip {clip.clip_id}: {src} does not exist")
+    import av
+
+    try:
+        container = av.open(str(src))
+    except Exception as exc:  # PyAV raises its own error types for unreadable files
+        raise ValueError(f"clip {clip.clip_id}: cannot read video {src}: {exc}") from None
+    with container:
+        stream = container.streams.video[0]
+        rate = float(stream.average_rate or 25)
+        frames = []
+        for n, frame in enumerate(container.decode(stream)):
+            t = n / rate
+            if clip.start is not None and t < clip.start:
+                continue
+            if clip.end is not None and t > clip.end:
+                break
+            if n % max(clip.stride, 1) == 0:
+                frames.append((n, frame.to_image().convert("RGB")))
+        if clip.max_frames:
+            frames = _even(frames, clip.max_frames)
+        for n, im in frames:
+            yield n, im, f"frame{n:06d}"
+
+
+def _even(items: List, n: int) -> List:
+    if len(items) <= n:
+        return items
+    keep = np.unique(np.linspace(0, len(items) - 1, n).round().astype(int))
+    return [items[k] for k in keep]

@@ -1,0 +1,159 @@
+"""One clip, top to bottom: frames → masks → crops → SfM (child process) → QA → a result folder.
+
+``process_clip`` writes ``<work>/<clip_id>/`` with ``crops/`` (training JPEGs), ``sfm_images/``
+and ``sfm_masks/`` (masked crops for COLMAP), ``sfm/`` (database, model) and, last,
+``result.json``: the clip's status (ok / failed / rejected) with its reason, per-frame records
+(frame_index, crop file, K, bbox, R_sfm, and R_gt for synthetic clips), drop reasons, SfM and
+QA statistics and, where ground truth exists, the pairwise relative-rotation error.
+A clip with a ``result.json`` is finished and is not redone when a build resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import traceback
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import numpy as np
+from PIL import Image
+
+from acciturn_data import so3
+
+from . import segment
+from .clips import Clip, iter_frames
+from .crops import drop_reason, estimate_intrinsics, make_crop
+from .qa import QAOptions, check
+from .sfm import SfmOptions, run_sfm_isolated
+
+
+@dataclass
+class BuildConfig:
+    segmenter: str = "static-background"
+    crop_size: int = 256
+    crop_margin: float = 0.1
+    min_side: int = 24
+    min_frames: int = 8
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    qa: QAOptions = field(default_factory=QAOptions)
+    jpeg_quality: int = 95
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "BuildConfig":
+        d = dict(d)
+        sfm = SfmOptions(**d.pop("sfm", {}))
+        qa = QAOptions(**d.pop("qa", {}))
+        return cls(**d, sfm=sfm, qa=qa)
+
+
+def _segment(clip: Clip, frames, names, cfg: BuildConfig):
+    kind = clip.segmenter or cfg.segmenter
+    src = Path(clip.path)
+    if kind == "static-background":
+        plate = src / "background.png" if src.is_dir() and (src / "background.png").exists() else None
+        if plate is None and src.is_dir() and (src.parent / "background.png").exists():
+            plate = src.parent / "background.png"
+        return segment.static_background(frames, Image.open(plate).convert("RGB") if plate else None)
+    if kind == "given":
+        mask_dir = Path(clip.extra.get("mask_dir") or (src.parent / "masks"))
+        return segment.given_masks([mask_dir / (Path(n).stem + ".png") for n in names])
+    if kind == "none":
+        return segment.no_segmentation(frames)
+    if kind == "maskrcnn":
+        return segment.maskrcnn(frames, clip.category, clip.extra.get("maskrcnn_weights"))
+    raise ValueError(f"unknown segmenter {kind!r}")
+
+
+def _ground_truth(clip: Clip) -> Optional[Dict[str, np.ndarray]]:
+    """Per source file name, R_gt from a synthetic clip's meta.json (beside or above the frames)."""
+    src = Path(clip.path)
+    for meta in (src / "meta.json", src.parent / "meta.json"):
+        if meta.is_file():
+            m = json.loads(meta.read_text())
+            return {name: np.asarray(R) for name, R in zip(m["frames"], m["R_gt"])}
+    return None
+
+
+def _write_result(folder: Path, result: Dict[str, Any]) -> Dict[str, Any]:
+    tmp = folder / "result.json.tmp"
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, folder / "result.json")
+    return result
+
+
+def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[str, Any]:
+    """Run the clip through every per-clip stage; never raises for a bad clip (the failure is
+    recorded in the result with its reason)."""
+    folder = Path(work_root) / clip.clip_id
+    if (folder / "result.json").exists():
+        return json.loads((folder / "result.json").read_text())
+    if folder.exists():
+        shutil.rmtree(folder)  # an unfinished earlier attempt: start the clip over
+    folder.mkdir(parents=True)
+    base = {"clip_id": clip.clip_id, "category": clip.category, "split": clip.split, "source_url": clip.source_url,
+            "license": clip.license, "frames": [], "timings_s": {}}
+    t0 = time.perf_counter()
+    try:
+        loaded = list(iter_frames(clip))
+        base["num_source_frames"] = len(loaded)
+        if len(loaded) < cfg.min_frames:
+            return _write_result(folder, dict(base, status="failed", reason=f"too few frames ({len(loaded)} < {cfg.min_frames})"))
+        indices, frames, names = zip(*loaded)
+        K = clip.K()
+        base["intrinsics_estimated"] = K is None
+        if K is None:
+            K = estimate_intrinsics(*frames[0].size)
+        masks = _segment(clip, frames, names, cfg)
+        base["timings_s"]["load_segment"] = time.perf_counter() - t0
+        gt = _ground_truth(clip)
+        dropped: Counter = Counter()
+        for sub in ("crops", "sfm_images", "sfm_masks"):
+            (folder / sub).mkdir()
+        kept = []
+        for idx, frame, name, mask in zip(indices, frames, names, masks):
+            reason = drop_reason(mask, cfg.min_side)
+            if reason:
+                dropped[reason] += 1
+                continue
+            crop = make_crop(frame, mask, K, cfg.crop_size, cfg.crop_margin)
+            stem = f"{idx:06d}"
+            crop.image.save(folder / "crops" / f"{stem}.jpg", quality=cfg.jpeg_quality)
+            crop.mask.save(folder / "crops" / f"{stem}.mask.png")
+            crop.masked.save(folder / "sfm_images" / f"{stem}.png")
+            crop.mask.save(folder / "sfm_masks" / f"{stem}.png.png")
+            rec = {"frame_index": int(idx), "name": f"{stem}.png", "K": crop.K.tolist(), "bbox_xyxy": list(crop.bbox_xyxy),
+                   "R_gt": gt[name].tolist() if gt is not None and name in gt else None}
+            kept.append(rec)
+        base["dropped"] = dict(dropped)
+        base["timings_s"]["crops"] = time.perf_counter() - t0 - base["timings_s"]["load_segment"]
+        if len(kept) < cfg.min_frames:
+            return _write_result(folder, dict(base, status="failed",
+                                              reason=f"too few usable frames ({len(kept)}; dropped {dict(dropped)})"))
+        sfm = run_sfm_isolated(folder / "sfm_images", [r["name"] for r in kept],
+                               {r["name"]: np.asarray(r["K"]) for r in kept}, folder / "sfm", cfg.sfm, folder / "sfm_masks")
+        base["sfm"] = {k: v for k, v in asdict(sfm).items() if k != "R"}
+        base["timings_s"]["sfm"] = sum(sfm.timings_s.values())
+        if not sfm.ok:
+            return _write_result(folder, dict(base, status="failed", reason=sfm.reason))
+        registered = [r for r in kept if r["name"] in sfm.R]
+        for r in registered:
+            r["R_sfm"] = sfm.R[r["name"]]
+        R = np.asarray([r["R_sfm"] for r in registered])
+        reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa)
+        base["qa"] = stats
+        if registered and all(r["R_gt"] is not None for r in registered):
+            err = so3.pairwise_relative_errors_deg(R, np.asarray([r["R_gt"] for r in registered]))
+            base["gt_error_deg"] = {"median": float(np.median(err)), "p90": float(np.percentile(err, 90)),
+                                    "registered_share": len(registered) / len(kept)}
+        base["frames"] = registered
+        if reason:
+            return _write_result(folder, dict(base, status="rejected", reason=reason))
+        return _write_result(folder, dict(base, status="ok", reason=None))
+    except Exception as exc:  # one bad clip must not stop the build
+        (folder / "traceback.txt").write_text(traceback.format_exc())
+        return _write_result(folder, dict(base, status="failed", reason=f"{type(exc).__name__}: {exc}"))

@@ -1,0 +1,93 @@
+"""Build report: ``build_report.json`` and ``.md`` (per-clip statistics, failures with their
+reasons, accuracy against ground truth where the clip has it) and plots: camera trajectories
+(viewing directions in each clip's frame) and pose coverage (azimuth histogram of the
+calibrated rotations, or of the SfM rotations relative to each clip's first frame)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+
+from acciturn_data import so3
+
+
+def _rows(clips, work: Path) -> List[Dict[str, Any]]:
+    rows = []
+    for c in clips:
+        r = json.loads((work / c.clip_id / "result.json").read_text())
+        sfm = r.get("sfm", {})
+        rows.append({
+            "clip_id": c.clip_id, "split": c.split, "status": r["status"], "reason": r.get("reason"),
+            "source_frames": r.get("num_source_frames"), "dropped": r.get("dropped", {}),
+            "registered": sfm.get("registered"), "sfm_images": sfm.get("num_images"), "matching": sfm.get("matching"),
+            "mean_reproj_error_px": sfm.get("mean_reproj_error_px"), "qa": r.get("qa"), "gt_error_deg": r.get("gt_error_deg"),
+            "timings_s": dict(r.get("timings_s", {}), **{f"sfm_{k}": v for k, v in sfm.get("timings_s", {}).items()}),
+        })
+    return rows
+
+
+def _fmt(v: Any, spec: str = ".2f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import acciturn_data
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = _rows(clips, work)
+    manifest = json.loads((Path(release) / "manifest.json").read_text())
+    summary = {"release": str(release), "name": manifest["name"], "version": manifest["version"],
+               "calibrated": manifest["calibrated"], "clips": rows,
+               "counts": {s: sum(r["status"] == s for r in rows) for s in ("ok", "rejected", "failed")}}
+    (folder / "build_report.json").write_text(json.dumps(summary, indent=1))
+    lines = [f"# Build report: {manifest['name']} {manifest['version']}", "",
+             f"clips ok {summary['counts']['ok']}, rejected {summary['counts']['rejected']}, failed {summary['counts']['failed']}; "
+             f"calibrated: {manifest['calibrated']}", "",
+             "| clip | split | status | frames | registered | reproj px | GT median ° | GT p90 ° | SfM s | reason |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        gt = r["gt_error_deg"] or {}
+        sfm_s = sum(v for k, v in r["timings_s"].items() if k.startswith("sfm_"))
+        lines.append(f"| {r['clip_id']} | {r['split']} | {r['status']} | {r['source_frames']} | "
+                     f"{r['registered'] if r['registered'] is not None else '-'}/{r['sfm_images'] or '-'} | "
+                     f"{_fmt(r['mean_reproj_error_px'])} | {_fmt(gt.get('median'))} | {_fmt(gt.get('p90'))} | "
+                     f"{sfm_s:.1f} | {r['reason'] or ''} |")
+    ds = acciturn_data.load(split=None, source=release)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    vids = np.asarray(ds.video_ids)
+    R_sfm = ds.R_sfm()
+    for vid in dict.fromkeys(ds.video_ids):
+        R = R_sfm[vids == vid]
+        R = R @ R[0].T @ np.eye(3) if len(R) else R
+        rel = so3.relative(R_sfm[vids == vid], R_sfm[vids == vid][:1])  # camera k from camera 0
+        d = np.einsum("kij,j->ki", np.swapaxes(rel, 1, 2), [0, 0, 1.0])  # viewing directions in camera 0's frame
+        axes[0].plot(np.degrees(np.arctan2(d[:, 0], d[:, 2])), np.degrees(np.arcsin(np.clip(-d[:, 1], -1, 1))), ".-",
+                     ms=2, label=vid)
+    axes[0].set_xlabel("yaw of viewing direction vs first frame (deg)")
+    axes[0].set_ylabel("pitch (deg)")
+    axes[0].set_title("camera trajectories")
+    axes[0].legend(fontsize=6)
+    if manifest["calibrated"]:
+        az = ds.rows.column("azimuth_deg").to_numpy()
+        axes[1].hist(az, bins=24, range=(-180, 180))
+        axes[1].set_xlabel("calibrated azimuth (deg)")
+    else:
+        ang = [float(so3.angle_of(so3.relative(R_sfm[i], R_sfm[np.flatnonzero(vids == v)[0]])))
+               for i, v in enumerate(vids)]
+        axes[1].hist(ang, bins=18, range=(0, 180))
+        axes[1].set_xlabel("rotation from the clip's first frame (deg)")
+    axes[1].set_title("pose coverage")
+    fig.tight_layout()
+    fig.savefig(folder / "poses.png", dpi=110)
+    plt.close(fig)
+    lines += ["", "![camera trajectories and pose coverage](poses.png)", ""]
+    (folder / "build_report.md").write_text("\n".join(lines) + "\n")
+    return folder
