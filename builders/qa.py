@@ -4,8 +4,10 @@ wrong poses).
 * registered share ≥ ``min_registered_share``;
 * mean reprojection error ≤ ``max_reproj_error_px``;
 * rotation steps between consecutive registered frames agree with their neighbours: the share
-  of steps differing from the median of their 5 neighbours by more than ``max(step_abs_tol_deg,
+  of steps differing from the median of the 11-step window around them by more than ``max(step_abs_tol_deg,
   step_rel_tol · median)`` must stay ≤ ``max_step_outlier_share``;
+* no step between consecutive frames exceeds ``max(max_jump_deg, max_jump_ratio · median)``
+  (a jump is the signature of a front/rear flip);
 * for turning clips (median step ≥ 0.5°), the rotation axes of consecutive steps agree: the mean
   resultant length of the sign-aligned unit axes ≥ ``min_axis_consistency``.
 """
@@ -29,6 +31,8 @@ class QAOptions:
     step_rel_tol: float = 0.5
     max_step_outlier_share: float = 0.15
     min_axis_consistency: float = 0.8
+    max_jump_deg: float = 30.0
+    max_jump_ratio: float = 8.0
 
 
 def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, float]:
@@ -39,9 +43,8 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, fl
     outliers = 0.0
     if len(steps) >= 3:
         dev = []
-        for k in range(len(steps)):
-            nb = np.r_[steps[max(0, k - 2):k], steps[k + 1:k + 3]]
-            dev.append(abs(steps[k] - np.median(nb)))
+        for k in range(len(steps)):  # against the median of an 11-step window around it
+            dev.append(abs(steps[k] - np.median(steps[max(0, k - 5):k + 6])))
         tol = np.maximum(opts.step_abs_tol_deg, opts.step_rel_tol * med)
         outliers = float(np.mean(np.asarray(dev) > tol))
     axes = Rotation.from_matrix(rel).as_rotvec()
@@ -53,7 +56,8 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, fl
         ref = u[np.argmax(norms[ok])]
         u = u * np.sign(u @ ref)[:, None]
         consistency = float(np.linalg.norm(u.mean(0)))
-    return {"median_step_deg": med, "step_outlier_share": outliers, "axis_consistency": consistency}
+    return {"median_step_deg": med, "max_step_deg": float(steps.max()) if len(steps) else 0.0,
+            "step_outlier_share": outliers, "axis_consistency": consistency}
 
 
 def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray,
@@ -67,6 +71,10 @@ def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray
         return f"QA: only {registered} of {total} frames registered ({share:.0%} < {opts.min_registered_share:.0%})", stats
     if reproj_px is not None and reproj_px > opts.max_reproj_error_px:
         return f"QA: mean reprojection error {reproj_px:.2f} px > {opts.max_reproj_error_px} px", stats
+    jump_limit = max(opts.max_jump_deg, opts.max_jump_ratio * stats.get("median_step_deg", 0.0))
+    if stats.get("max_step_deg", 0.0) > jump_limit:
+        return (f"QA: a rotation step of {stats['max_step_deg']:.1f}° between consecutive frames "
+                f"(limit {jump_limit:.1f}°; typical of front/rear confusion)"), stats
     if stats.get("step_outlier_share", 0.0) > opts.max_step_outlier_share:
         return (f"QA: {stats['step_outlier_share']:.0%} of rotation steps disagree with their neighbours "
                 f"(> {opts.max_step_outlier_share:.0%})"), stats

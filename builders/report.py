@@ -65,8 +65,6 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     vids = np.asarray(ds.video_ids)
     R_sfm = ds.R_sfm()
     for vid in dict.fromkeys(ds.video_ids):
-        R = R_sfm[vids == vid]
-        R = R @ R[0].T @ np.eye(3) if len(R) else R
         rel = so3.relative(R_sfm[vids == vid], R_sfm[vids == vid][:1])  # camera k from camera 0
         d = np.einsum("kij,j->ki", np.swapaxes(rel, 1, 2), [0, 0, 1.0])  # viewing directions in camera 0's frame
         axes[0].plot(np.degrees(np.arctan2(d[:, 0], d[:, 2])), np.degrees(np.arcsin(np.clip(-d[:, 1], -1, 1))), ".-",
@@ -74,7 +72,8 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     axes[0].set_xlabel("yaw of viewing direction vs first frame (deg)")
     axes[0].set_ylabel("pitch (deg)")
     axes[0].set_title("camera trajectories")
-    axes[0].legend(fontsize=6)
+    if axes[0].lines:
+        axes[0].legend(fontsize=6)
     if manifest["calibrated"]:
         az = ds.rows.column("azimuth_deg").to_numpy()
         axes[1].hist(az, bins=24, range=(-180, 180))

@@ -62,6 +62,7 @@ class SyntheticClipSpec:
     image_size: int = 384
     fov_deg: float = 40.0
     distance: float = 3.2
+    travel: float = 1.6  # length of the straight path of motion "pass"
     blur: float = 0.0
     noise: float = 0.0
     jpeg_quality: int = 95
@@ -142,7 +143,7 @@ def _object_poses(spec: SyntheticClipSpec) -> List[tuple]:
             radius = 0.6
             pos = radius * np.array([np.cos(yaw), np.sin(yaw), 0.0]) - [radius, 0, 0]
         elif spec.motion == "pass":
-            s = -0.8 + 1.6 * i / max(spec.frames - 1, 1)
+            s = spec.travel * (i / max(spec.frames - 1, 1) - 0.5)
             pos = np.array([0.0, s, 0.0])
         else:
             raise ValueError(f"motion {spec.motion!r}: use donut, roundabout or pass")
