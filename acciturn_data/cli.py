@@ -120,7 +120,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from .baseline.calibrate import calibrate_release, predict_release
-    from .baseline.train import sha256_file
+    from .writer import sha256_file
 
     preds = predict_release(args.checkpoint, args.release, split=None)
     out = calibrate_release(args.release, args.out, preds, version=args.version,

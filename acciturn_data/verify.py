@@ -12,11 +12,13 @@ import json
 import os
 import tarfile
 from collections import Counter
+from pathlib import Path
 from typing import Dict, List, Tuple, Union
 
 from .format import MANIFEST
 from .loader import _MEMBER_SUFFIX, ReleaseError, open_release
 from .schema import schema_errors
+from .writer import sha256_file
 
 _INDEX_FIELDS = ("key", "video_id", "frame_index", "split", "category", "R_sfm", "R_cali",
                  "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
@@ -26,15 +28,12 @@ def _check_file(path: str, size: int, sha256: str) -> List[str]:
     if not os.path.isfile(path):
         return [f"{path}: missing (listed in {MANIFEST})"]
     actual_size = os.path.getsize(path)
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    actual = sha256_file(Path(path))
     problems = []
     if actual_size != size:
         problems.append(f"{path}: size {actual_size} bytes, manifest says {size}")
-    if h.hexdigest() != sha256:
-        problems.append(f"{path}: sha256 {h.hexdigest()} does not match the manifest's {sha256}")
+    if actual != sha256:
+        problems.append(f"{path}: sha256 {actual} does not match the manifest's {sha256}")
     return problems
 
 

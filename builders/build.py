@@ -172,7 +172,8 @@ def _calibrated(entries, work: Path, out: Path, name: str, version: str, config:
                 license: Optional[str]) -> Path:
     """Global steps: stage-1 training on the uncalibrated release, then its calibration."""
     from acciturn_data.baseline.calibrate import calibrate_release, predict_release
-    from acciturn_data.baseline.train import TrainConfig, sha256_file, train
+    from acciturn_data.baseline.train import TrainConfig, train
+    from acciturn_data.writer import sha256_file
 
     raw = write_release(work / "release-uncalibrated", entries, name=name, version=version, build_config=config,
                         license=license, overwrite=True)

@@ -14,7 +14,6 @@ gradients are averaged by DDP (gloo on CPU, nccl on GPU).
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import os
 import time
@@ -124,14 +123,6 @@ def _atomic_save(obj: Dict[str, Any], path: Path) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
-
-
-def sha256_file(path: "str | Path") -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop_after_steps: Optional[int] = None) -> Path:
