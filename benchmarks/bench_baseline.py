@@ -51,8 +51,11 @@ def throughput(backbone: str, batch: int, steps: int) -> float:
 
 def method(tmp: Path, args: argparse.Namespace) -> dict:
     n = args.videos
-    splits = ["test" if v % 5 == 4 else "train" for v in range(n)]
-    src = make_release(tmp / "src", videos=n, frames=args.frames, image_size=64, calibrated=False, splits=splits, seed=3)
+    if args.release:  # e.g. a release built from rendered meshes by `acciturn build`
+        src = Path(args.release)
+    else:
+        splits = ["test" if v % 5 == 4 else "train" for v in range(n)]
+        src = make_release(tmp / "src", videos=n, frames=args.frames, image_size=64, calibrated=False, splits=splits, seed=3)
     base = dict(backbone="resnet18", init="random", image_size=64, batch_size=32, num_workers=0, lr=1e-3,
                 checkpoint_every=0, seed=0)
     t0 = time.perf_counter()
@@ -76,7 +79,8 @@ def method(tmp: Path, args: argparse.Namespace) -> dict:
         rep = evaluate(path, ground_truth=gt, calibrate_on=f"gt:{args.calib_n}", bootstrap=1000)
         results[name] = {k: rep["metrics"][k] for k in ("n", "acc_at_30", "median_deg", "ci95")}
         results[name]["global_fit_error_deg"] = rep["calibration"]["fit_error_deg"]
-    return {"videos": n, "frames": args.frames, "train_clip_cali_err_deg": {"median": float(np.median(errs)),
+    return {"release": str(args.release or "acciturn_data.testing.make_release"), "videos": len(videos),
+            "frames": args.frames, "train_clip_cali_err_deg": {"median": float(np.median(errs)),
             "share_within_threshold": float(np.mean(np.array(errs) <= threshold))}, "max_cali_err": threshold,
             "stage1_train_s": t1 - t0, "stage2_train_s": t2 - t1, "results": results}
 
@@ -93,15 +97,18 @@ def main() -> int:
     parser.add_argument("--max-cali-err", type=float, default=30.0)
     parser.add_argument("--calib-n", type=int, default=50)
     parser.add_argument("--skip-method", action="store_true")
+    parser.add_argument("--release", default=None, help="run the method on this (uncalibrated) release instead of the fixture")
+    parser.add_argument("--skip-throughput", action="store_true")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {"device": "cuda" if torch.cuda.is_available() else "cpu", "threads": torch.get_num_threads(),
-           "throughput_images_per_s_224": {b: throughput(b, args.batch, args.steps) for b in ("resnet18", "resnet50")}}
+    res = {"device": "cuda" if torch.cuda.is_available() else "cpu", "threads": torch.get_num_threads()}
+    if not args.skip_throughput:
+        res["throughput_images_per_s_224"] = {b: throughput(b, args.batch, args.steps) for b in ("resnet18", "resnet50")}
     if not args.skip_method:
         with tempfile.TemporaryDirectory() as tmp:
             res["method"] = method(Path(tmp), args)
-    (out / "baseline.json").write_text(json.dumps(res, indent=2))
+    (out / ("baseline_renders.json" if args.release else "baseline.json")).write_text(json.dumps(res, indent=2))
     print(json.dumps(res, indent=2))
     return 0
 
