@@ -29,6 +29,9 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_loader.py --out benchmarks/results
+	$(BIN)/python benchmarks/bench_download.py --out benchmarks/results
+	$(BIN)/python benchmarks/bench_sfm.py --out benchmarks/results
+	$(BIN)/python benchmarks/bench_baseline.py --out benchmarks/results
 
 clean:
 	rm -rf $(VENV) demo-out benchmarks/results
