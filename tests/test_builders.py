@@ -273,3 +273,20 @@ def test_aliked_lightglue_path(tmp_path):
     build(str(path), tmp_path / "out")
     r = json.loads((tmp_path / "out.work" / "box" / "result.json").read_text())
     assert r["status"] == "ok" and r["gt_error_deg"]["median"] <= 1.0
+
+
+def test_global_mapping_path_runs(tmp_path, rendered):
+    import acciturn_data
+
+    K = json.loads((rendered / "meta.json").read_text())["K"]
+    (tmp_path / "clips.csv").write_text("clip_id,path,category,fx,fy,cx,cy\n"
+                                        f"g,{rendered / 'frames'},car,{K[0][0]},{K[1][1]},{K[0][2]},{K[1][2]}\n")
+    recipe = tmp_path / "r.json"
+    recipe.write_text(json.dumps({"name": "global-test", "version": "0.1.0", "config": {"crop_size": 160,
+                                  "sfm": {"mapper": "global", "num_threads": 2}}}))
+    from builders.build import build as run_build
+
+    rel = run_build(str(recipe), tmp_path / "out", work=tmp_path / "work", clips_file=str(tmp_path / "clips.csv"))
+    r = json.loads((tmp_path / "work" / "g" / "result.json").read_text())
+    assert r["sfm"]["registered"] >= 0.8 * r["sfm"]["num_images"], r.get("reason")
+    assert acciturn_data.open_release(rel).videos.to_pylist()[0]["sfm_registered"] == r["sfm"]["registered"]
