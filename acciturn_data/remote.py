@@ -106,22 +106,22 @@ def _write_all(f: "io.RawIOBase", data: memoryview) -> None:
         data = data[f.write(data) or 0:]
 
 
-def _http_get(url: str, partial: Path, h: "hashlib._Hash", bar: Optional[tqdm], timeout: float) -> None:
-    """Fetch ``url`` into ``partial``, resuming from its current length with a Range request
-    and feeding ``h`` (already holding the partial bytes). Raises on a cut transfer."""
+def _http_get(url: str, partial: Path, bar: Optional[tqdm], timeout: float) -> "hashlib._Hash":
+    """Fetch ``url`` into ``partial``, resuming from its current length with a Range request;
+    returns the sha256 of the whole file. Raises on a cut transfer (the partial file stays)."""
     have = partial.stat().st_size if partial.exists() else 0
+    h = _sha256_file(partial) if have else hashlib.sha256()
     request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
     try:
         response = urllib.request.urlopen(request, timeout=timeout)
     except urllib.error.HTTPError as exc:
         if exc.code == 416 and have:  # nothing left to send: the partial file is complete
-            return
+            return h
         raise
     with response:
         if have and response.status != 206:  # the server ignored Range: start over
             partial.unlink()
-            h.__init__()  # type: ignore[misc]
-            have = 0
+            h = hashlib.sha256()
             if bar is not None:
                 bar.reset()
         expected = response.headers.get("Content-Length")
@@ -139,6 +139,7 @@ def _http_get(url: str, partial: Path, h: "hashlib._Hash", bar: Optional[tqdm], 
                     bar.update(n)
         if expected is not None and got < int(expected):
             raise http.client.IncompleteRead(b"", int(expected) - got)
+    return h
 
 
 def fetch_urls(
@@ -176,12 +177,11 @@ def fetch_urls(
         errors: List[str] = []
         for url in urls:
             for attempt in range(retries + 1):
-                h = _sha256_file(partial) if partial.exists() else hashlib.sha256()
                 have = partial.stat().st_size if partial.exists() else 0
                 bar = tqdm(total=size, initial=have, unit="B", unit_scale=True, desc=name or sha256[:12],
                            disable=None if progress is None else not progress, leave=False)
                 try:
-                    _http_get(url, partial, h, bar, timeout_s)
+                    h = _http_get(url, partial, bar, timeout_s)
                 except Exception as exc:  # noqa: BLE001 - classified below
                     errors.append(f"{url}: {type(exc).__name__}: {exc}")
                     if not _transient(exc) or attempt == retries:

@@ -21,6 +21,7 @@ class FileServer:
         self.corrupt = set()      # paths whose body gets one flipped byte
         self.status = {}          # path -> forced status code (e.g. 503)
         self.range_requests = []
+        self.ignore_range = False  # answer Range requests with the whole body (200), like some servers
         self.lock = threading.Lock()
         server = self
 
@@ -55,7 +56,7 @@ class FileServer:
                 if rel in server.corrupt:
                     data = data[:-1] + bytes([data[-1] ^ 0xFF])
                 start = 0
-                rng = self.headers.get("Range")
+                rng = None if server.ignore_range else self.headers.get("Range")
                 if rng:
                     m = re.match(r"bytes=(\d+)-$", rng)
                     start = int(m.group(1))

@@ -65,7 +65,7 @@ def method(tmp: Path, args: argparse.Namespace) -> dict:
     preds = predict_release(ck1, str(src), split=None)
     cal = calibrate_release(str(src), tmp / "cal", preds, checkpoint_sha256=sha256_file(ck1))
     videos = acciturn_data.open_release(cal).videos.to_pylist()
-    errs = [v["cali_err_deg"] for v in videos if v["split"] == "train"]
+    errs = [v["cali_err_deg"] for v in videos if v["split"] == "train" and v["status"] == "ok"]
     threshold = args.max_cali_err
     ck2 = train("stage2", str(cal), tmp / "stage2", TrainConfig(**base, epochs=args.epochs2, max_cali_err=threshold,
                                                                 max_inplane_deg=0.0, flip=False))

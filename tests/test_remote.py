@@ -81,6 +81,17 @@ def test_cut_transfer_is_resumed_with_range(env, rel):
     assert hashlib.sha256(path.read_bytes()).hexdigest() == e["sha256"]
 
 
+def test_server_without_range_support_restarts_cleanly(env, rel):
+    shard = "shards/train-000002.tar"
+    e = _entry(rel, shard)
+    with FileServer(rel) as srv:
+        srv.ignore_range = True
+        srv.cut_after[shard] = 2000
+        path = fetch_urls([f"{srv.url}/{shard}"], e["sha256"], e["size"], name=shard)
+        assert srv.bytes_served[shard] == 2000 + e["size"]
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == e["sha256"]
+
+
 def test_interrupted_download_resumes_in_a_later_call(env, rel):
     shard = "shards/train-000001.tar"
     e = _entry(rel, shard)
