@@ -15,7 +15,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, so3
 from .benchmarks import BENCHMARKS, Benchmark, Item, get_benchmark, ids_sha256
 from .formats import PredictionFormatError, RotationTable, read_rotations, write_rotations
 from .metrics import by_azimuth, global_alignment, relative_pair_errors_deg, rotation_errors_deg, summarize
@@ -52,8 +52,6 @@ class _KnownIds:
 
 
 def _custom_items(gt: RotationTable) -> List[Item]:
-    from .. import so3
-
     az = so3.matrix_to_euler(gt.R, degrees=True)[0]
     return [Item(k, R, float(a), None, lambda: None) for k, R, a in zip(gt.ids, gt.R, az)]
 
