@@ -14,6 +14,29 @@ import numpy as np
 from acciturn_data import so3
 
 
+def turntable_angles(R: np.ndarray) -> tuple:
+    """Camera azimuth (unwrapped) and elevation, degrees, about a clip's turn axis.
+
+    ``R`` are one clip's cam_from_world rotations ``(K, 3, 3)``. The axis is the sign-aligned mean
+    of the world-frame axes of consecutive camera motions; viewing directions ``R_kᵀ ẑ`` are
+    expressed in a basis around it.
+    """
+    from scipy.spatial.transform import Rotation
+
+    d = np.swapaxes(R, 1, 2)[:, :, 2]  # viewing directions in the world frame
+    if len(R) < 2:
+        return np.zeros(len(R)), np.zeros(len(R))
+    v = Rotation.from_matrix(np.swapaxes(R[:-1], 1, 2) @ R[1:]).as_rotvec()
+    ref = v[np.argmax(np.linalg.norm(v, axis=1))]
+    axis = (v * np.sign(v @ ref)[:, None]).sum(0)
+    axis = axis / (np.linalg.norm(axis) or 1.0)
+    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    az = np.degrees(np.unwrap(np.arctan2(d @ e2, d @ e1)))
+    return az - az[0], np.degrees(np.arcsin(np.clip(d @ axis, -1, 1)))
+
+
 def _rows(clips, work: Path) -> List[Dict[str, Any]]:
     rows = []
     for c in clips:
@@ -65,12 +88,11 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     vids = np.asarray(ds.video_ids)
     R_sfm = ds.R_sfm()
     for vid in dict.fromkeys(ds.video_ids):
-        rel = so3.relative(R_sfm[vids == vid], R_sfm[vids == vid][:1])  # camera k from camera 0
-        d = np.einsum("kij,j->ki", np.swapaxes(rel, 1, 2), [0, 0, 1.0])  # viewing directions in camera 0's frame
-        axes[0].plot(np.degrees(np.arctan2(d[:, 0], d[:, 2])), np.degrees(np.arcsin(np.clip(-d[:, 1], -1, 1))), ".-",
-                     ms=2, label=vid)
-    axes[0].set_xlabel("yaw of viewing direction vs first frame (deg)")
-    axes[0].set_ylabel("pitch (deg)")
+        az, el = turntable_angles(R_sfm[vids == vid])
+        frames = np.asarray(ds.frame_indices)[vids == vid]
+        axes[0].plot(frames, az, ".-", ms=2, label=f"{vid} (elev. {np.median(el):.0f}°)")
+    axes[0].set_xlabel("frame index")
+    axes[0].set_ylabel("camera azimuth about the clip's turn axis (deg)")
     axes[0].set_title("camera trajectories")
     if axes[0].lines:
         axes[0].legend(fontsize=6)

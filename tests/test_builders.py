@@ -290,3 +290,14 @@ def test_global_mapping_path_runs(tmp_path, rendered):
     r = json.loads((tmp_path / "work" / "g" / "result.json").read_text())
     assert r["sfm"]["registered"] >= 0.8 * r["sfm"]["num_images"], r.get("reason")
     assert acciturn_data.open_release(rel).videos.to_pylist()[0]["sfm_registered"] == r["sfm"]["registered"]
+
+
+def test_turntable_angles_recover_turn_and_elevation():
+    from builders.report import turntable_angles
+
+    n = 40
+    R = so3.euler_to_matrix(np.arange(n) * 3.0, np.full(n, 25.0), np.zeros(n), degrees=True)
+    S = so3.random_rotations(1, np.random.default_rng(1))[0]
+    az, el = turntable_angles(R @ S)  # any SfM world frame
+    np.testing.assert_allclose(np.abs(np.diff(az)), 3.0, atol=1e-6)
+    np.testing.assert_allclose(np.abs(el), 25.0, atol=1e-6)
