@@ -169,6 +169,18 @@ def test_killed_run_resumes_to_identical_weights(calibrated, tmp_path):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_rank_shares_are_disjoint_and_equal(calibrated):
+    import acciturn_data
+    from acciturn_data.baseline.train import rank_share
+    from acciturn_data.pairs import PairSampler
+
+    pairs = PairSampler.from_dataset(acciturn_data.load(source=str(calibrated)), seed=0).epoch_pairs()
+    shares = [rank_share(pairs, r, 3) for r in range(3)]
+    assert len({len(s) for s in shares}) == 1 and sum(len(s) for s in shares) > len(pairs) - 3
+    flat = np.concatenate(shares)
+    np.testing.assert_array_equal(flat, pairs[: len(flat)])  # contiguous shares in epoch order: no overlap
+
+
 def test_ddp_two_ranks_with_gloo(calibrated, tmp_path):
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(json.dumps(dict(TINY, epochs=1, steps_per_epoch=2)))

@@ -119,6 +119,14 @@ class _EulerItems(torch.utils.data.Dataset):
         return to_tensor(image, self.cfg.image_size), torch.from_numpy(idx[0]), torch.from_numpy(off[0]).float()
 
 
+def rank_share(items: np.ndarray, rank: int, world: int) -> np.ndarray:
+    """Rank ``rank``'s contiguous share of an epoch's items; shares are disjoint and of equal
+    length (DDP needs the same number of steps on every rank), so up to ``world - 1`` items of
+    the epoch are left out."""
+    per_rank = len(items) // world
+    return items[rank * per_rank : (rank + 1) * per_rank]
+
+
 def _atomic_save(obj: Dict[str, Any], path: Path) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(obj, tmp)
@@ -167,8 +175,7 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop
             everything = sampler.epoch_pairs()
         else:
             everything = sampler.indices()
-        per_rank = len(everything) // world  # equal shares: DDP needs the same number of steps per rank
-        share = everything[rank * per_rank : (rank + 1) * per_rank]
+        share = rank_share(everything, rank, world)
         return _PairBatches(ds, share, cfg.image_size) if stage == "stage1" else _EulerItems(ds, share, cfg, epoch)
 
     metrics_path = out / "metrics.csv"
