@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
 from .format import INDEX, MANIFEST, SPLITS, VIDEOS
 from .schema import SchemaError, check_schema_version, fast_schema_errors, validate
@@ -353,14 +353,18 @@ class AcciTurnDataset:
             self._checked[i] = 1
         if record["key"] != key:
             raise ReleaseError(f"{self._path(shard)}: member {key}.json holds the record of {record['key']}")
-        image = Image.open(io.BytesIO(self._member(i, "jpg", data)))
+        # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
+        try:
+            image = Image.open(io.BytesIO(self._member(i, "jpg", data)), formats=("JPEG",))
+        except UnidentifiedImageError:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.jpg is not a JPEG image") from None
         image = image.convert("RGB") if image.mode != "RGB" else image
         image.load()
         mask = None
         if self.decode_mask:
             mask_bytes = self._member(i, "mask", data)
             if mask_bytes is not None:
-                mask = Image.open(io.BytesIO(mask_bytes)).convert("L")
+                mask = Image.open(io.BytesIO(mask_bytes), formats=("PNG",)).convert("L")
         sample = {
             "key": key,
             "video_id": record["video_id"],

@@ -349,3 +349,29 @@ def test_pickle_member_is_never_unpickled(fresh_release, tmp_path):
 
 def test_verify_passes_on_intact_release(release):
     assert verify_release(release) == []
+
+
+def test_non_jpeg_crop_is_refused_not_decoded(tmp_path):
+    """A .jpg member holding another format is refused: only the JPEG decoder runs on it."""
+    from PIL import Image as PILImage
+
+    from acciturn_data.writer import FrameSample, VideoEntry, write_release
+
+    buf = io.BytesIO()
+    PILImage.new("RGB", (8, 8)).save(buf, format="JPEG")
+    rel = write_release(tmp_path / "r", [VideoEntry("v", "train", "car", frames=[FrameSample(0, buf.getvalue(), np.eye(3))])],
+                        name="x", version="0.0.1", build_config={})
+    row = _row(rel, 0)
+    shard = rel / row["shard"]
+    png = io.BytesIO()
+    PILImage.new("RGB", (8, 8)).save(png, format="GIF")
+    data = bytearray(shard.read_bytes())
+    fake = png.getvalue()[: row["jpg_size"]].ljust(row["jpg_size"], b"\0")
+    data[row["jpg_offset"]: row["jpg_offset"] + row["jpg_size"]] = fake
+    shard.write_bytes(bytes(data))
+    from conftest import reseal
+
+    span = bytes(data[row["sample_offset"]: row["sample_offset"] + row["sample_size"]])
+    reseal(rel, {(row["key"], "sample_sha256"): hashlib.sha256(span).hexdigest()})
+    with pytest.raises(ReleaseError, match=r"v__000000\.jpg is not a JPEG"):
+        acciturn_data.load(source=rel)[0]
