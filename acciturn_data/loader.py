@@ -201,6 +201,16 @@ def _default_rank() -> Tuple[int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
 
 
+def part_number(rank: Optional[int] = None, world_size: Optional[int] = None) -> Tuple[int, int]:
+    """(this process's part, number of parts) over ranks × DataLoader workers; ``None`` takes
+    the rank / world size from :func:`_default_rank`."""
+    default_rank, default_world = _default_rank()
+    rank = default_rank if rank is None else rank
+    world = default_world if world_size is None else world_size
+    worker, workers = _worker()
+    return rank * workers + worker, world * workers
+
+
 def _worker() -> Tuple[int, int]:
     """(worker id, number of workers) inside a torch DataLoader worker, else (0, 1)."""
     data = sys.modules.get("torch.utils.data")
@@ -406,12 +416,7 @@ class AcciTurnDataset:
 
     def part(self) -> Tuple[np.ndarray, int]:
         """Positions this process reads this epoch, and the part's number (rank × workers + worker)."""
-        rank, world = (self.rank, self.world_size) if self.rank is not None else _default_rank()
-        if self.world_size is not None:
-            world = self.world_size
-        worker, workers = _worker()
-        parts = world * workers
-        number = rank * workers + worker
+        number, parts = part_number(self.rank, self.world_size)
         order = self.epoch_order()
         if self.partition == "sample":
             return np.array_split(order, parts)[number], number

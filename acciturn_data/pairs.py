@@ -22,7 +22,7 @@ from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tupl
 import numpy as np
 
 from . import so3
-from .loader import _default_rank, _worker
+from .loader import part_number
 
 
 def eligible_pairs(
@@ -113,10 +113,8 @@ class PairSampler:
         return pairs[rng.permutation(len(pairs))]
 
     def _part(self) -> np.ndarray:
-        rank, world = (self.rank, self.world_size) if self.rank is not None else _default_rank()
-        world = self.world_size if self.world_size is not None else world
-        worker, workers = _worker()
-        return np.array_split(self.epoch_pairs(), world * workers)[rank * workers + worker]
+        number, parts = part_number(self.rank, self.world_size)
+        return np.array_split(self.epoch_pairs(), parts)[number]
 
     def __len__(self) -> int:
         return len(self._part())

@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from .format import INDEX, MANIFEST, VIDEOS
 from .loader import ReleaseError, open_release
+from .writer import file_hash, write_atomic
 
 CHUNK = 1 << 20
 _TRUE = {"1", "true", "yes", "on"}
@@ -87,14 +88,6 @@ def blob_path(sha256: str) -> Path:
     return cache_dir() / "blobs" / sha256[:2] / sha256
 
 
-def _sha256_file(path: Path) -> "hashlib._Hash":
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(CHUNK), b""):
-            h.update(block)
-    return h
-
-
 def _transient(exc: BaseException) -> bool:
     if isinstance(exc, urllib.error.HTTPError):
         return exc.code >= 500 or exc.code in (408, 429)
@@ -110,7 +103,7 @@ def _http_get(url: str, partial: Path, bar: Optional[tqdm], timeout: float) -> "
     """Fetch ``url`` into ``partial``, resuming from its current length with a Range request;
     returns the sha256 of the whole file. Raises on a cut transfer (the partial file stays)."""
     have = partial.stat().st_size if partial.exists() else 0
-    h = _sha256_file(partial) if have else hashlib.sha256()
+    h = file_hash(partial) if have else hashlib.sha256()
     request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
     try:
         response = urllib.request.urlopen(request, timeout=timeout)
@@ -202,7 +195,7 @@ def fetch_urls(
 
 def _store_verified(path: Path, sha256: str, name: str) -> Path:
     """Move an already-downloaded file into the blob store after checking its sha256."""
-    actual = _sha256_file(path).hexdigest()
+    actual = file_hash(path).hexdigest()
     if actual != sha256:
         path.unlink(missing_ok=True)
         raise ChecksumError(f"{name}: sha256 mismatch: expected {sha256}, got {actual}; the download was deleted")
@@ -252,9 +245,7 @@ class RemoteFiles:
             return cached.read_bytes()
         data = self._fetch_unhashed(MANIFEST)
         cached.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cached.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, cached)
+        write_atomic(cached, data)
         return data
 
     def _fetch_unhashed(self, rel: str) -> bytes:
@@ -332,8 +323,6 @@ def download(
         if target.is_symlink() or target.exists():
             target.unlink()
         os.symlink(os.path.abspath(blob), target)
-    tmp = out / (MANIFEST + ".tmp")
-    tmp.write_bytes(release.manifest_raw)
-    os.replace(tmp, out / MANIFEST)
+    write_atomic(out / MANIFEST, release.manifest_raw)
     return out
 

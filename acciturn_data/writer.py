@@ -120,13 +120,28 @@ class VideoEntry:
     cali_err_deg: Optional[float] = None
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
+def file_hash(path: Path, chunk: int = 1 << 20) -> "hashlib._Hash":
+    """sha256 hash object over a file's bytes (callers may keep feeding it, e.g. to resume)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(chunk), b""):
             h.update(block)
-    return h.hexdigest()
+    return h
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    return file_hash(path).hexdigest()
+
+
+def write_atomic(path: Path, data: "bytes | str") -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and an atomic
+    rename, so readers see either the old file or the whole new one."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
+    os.replace(tmp, path)
+    return path
 
 
 def canonical_json(obj: Any) -> bytes:
@@ -355,9 +370,7 @@ def write_release(
             "license": license,
         }
         validate("manifest", manifest, f"{out / MANIFEST}")
-        partial_manifest = tmp / (MANIFEST + ".tmp")
-        partial_manifest.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        os.replace(partial_manifest, tmp / MANIFEST)
+        write_atomic(tmp / MANIFEST, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     except BaseException:
         for shards in shard_sets.values():
             shards.close()

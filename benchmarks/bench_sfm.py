@@ -53,15 +53,13 @@ def main() -> int:
             K = json.loads((src / "meta.json").read_text())["K"]
             clip = Clip(mesh, str(src / "frames"), fx=K[0][0], fy=K[1][1], cx=K[0][2], cy=K[1][2])
             r = process_clip(clip, tmp / "work", BuildConfig(sfm=SfmOptions(num_threads=args.threads)))
-            frames = r["frames"] if r["status"] == "ok" else []
-            work = tmp / "work" / mesh
-            res_all = json.loads((work / "result.json").read_text())
-            names = [f"{f['frame_index']:06d}.png" for f in res_all["frames"]] or sorted(p.name for p in (work / "sfm_images").iterdir())
-            meta = json.loads((src / "meta.json").read_text())
-            R_gt = {f"{i:06d}.png": np.asarray(R) for i, R in enumerate(meta["R_gt"])}
-            Ks = {n: np.asarray(next(f["K"] for f in frames if f["name"] == n)) for n in names} if frames else None
-            if Ks is None:
+            if r["status"] != "ok":  # the crops and intrinsics below come from a successful pass
+                print(json.dumps({"clip": mesh, "skipped": r["reason"]}))
                 continue
+            work = tmp / "work" / mesh
+            names = [f["name"] for f in r["frames"]]
+            Ks = {f["name"]: np.asarray(f["K"]) for f in r["frames"]}
+            R_gt = {f["name"]: np.asarray(f["R_gt"]) for f in r["frames"]}
             for features, matching in (("sift", "sequential"), ("sift", "exhaustive"), ("aliked+lightglue", "sequential")):
                 # one pass, no fallback; "exhaustive" = every frame with every later frame
                 opts = SfmOptions(features=features, num_threads=args.threads, exhaustive_max_frames=0,

@@ -33,7 +33,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 from tqdm import tqdm
 
-from acciturn_data.writer import FrameSample, VideoEntry, canonical_json, write_release
+from acciturn_data.writer import FrameSample, VideoEntry, canonical_json, write_atomic, write_release
 
 from .clips import Clip, read_clip_list
 from .pipeline import BuildConfig, process_clip
@@ -77,9 +77,7 @@ def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor
     def record(result: Dict[str, Any]) -> None:
         state = json.loads(state_path.read_text())
         state["clips"][result["clip_id"]] = {"status": result["status"], "reason": result.get("reason")}
-        tmp = state_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(state, indent=1))
-        os.replace(tmp, state_path)
+        write_atomic(state_path, json.dumps(state, indent=1))
 
     bar = tqdm(total=len(clips), initial=len(clips) - len(pending), desc="clips", unit="clip", disable=None)
     if executor == "ray":

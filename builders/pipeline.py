@@ -11,7 +11,6 @@ A clip with a ``result.json`` is finished and is not redone when a build resumes
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 import traceback
@@ -24,6 +23,7 @@ import numpy as np
 from PIL import Image
 
 from acciturn_data import so3
+from acciturn_data.writer import write_atomic
 
 from . import segment
 from .clips import Clip, iter_frames
@@ -80,9 +80,7 @@ def _ground_truth(clip: Clip) -> Optional[Dict[str, np.ndarray]]:
 
 
 def _write_result(folder: Path, result: Dict[str, Any]) -> Dict[str, Any]:
-    tmp = folder / "result.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, folder / "result.json")
+    write_atomic(folder / "result.json", json.dumps(result, indent=1))
     return result
 
 

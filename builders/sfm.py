@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -284,6 +283,8 @@ def _pairs_file(work: Path, pairs: List[tuple]) -> str:
 
 
 def _child(image_dir: str, names: List[str], Ks: Dict[str, list], work: str, opts: dict, mask_dir: Optional[str]) -> None:
+    from acciturn_data.writer import write_atomic
+
     out = Path(work) / "sfm_result.json"
     try:
         res = run_sfm(Path(image_dir), names, {k: np.asarray(v) for k, v in Ks.items()}, Path(work), SfmOptions(**opts),
@@ -291,9 +292,7 @@ def _child(image_dir: str, names: List[str], Ks: Dict[str, list], work: str, opt
     except Exception as exc:  # reported to the parent as the clip's failure reason
         res = SfmResult(False, f"SfM raised {type(exc).__name__}: {exc}", num_images=len(names))
         (Path(work) / "sfm_traceback.txt").write_text(traceback.format_exc())
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(asdict(res)))
-    os.replace(tmp, out)
+    write_atomic(out, json.dumps(asdict(res)))
 
 
 def run_sfm_isolated(image_dir: Path, names: List[str], Ks: Dict[str, np.ndarray], work: Path, opts: SfmOptions,

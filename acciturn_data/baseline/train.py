@@ -29,6 +29,7 @@ from tqdm import tqdm
 from .. import load
 from ..loader import IndexSampler
 from ..pairs import PairSampler
+from .bins import encode
 from .data import augment, to_tensor
 from .losses import bin_loss, relative_loss, rotation_from_6d
 from .models import build_model
@@ -113,8 +114,6 @@ class _EulerItems(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.cfg.seed, self.epoch, i])
         angles = np.array([s["azimuth_deg"], s["elevation_deg"], s["inplane_deg"]])
         image, angles = augment(s["image"], angles, rng, self.cfg.flip, self.cfg.max_inplane_deg)
-        from .bins import encode
-
         idx, off = encode(angles[None])
         return to_tensor(image, self.cfg.image_size), torch.from_numpy(idx[0]), torch.from_numpy(off[0]).float()
 
