@@ -5,15 +5,22 @@ Output is byte-for-byte deterministic for the same input: clips are ordered by
 (mtime 0, uid/gid 0, mode 0644, no user names), and the manifest is canonical JSON.
 The release is assembled in ``<out>.partial`` and renamed into place after
 ``manifest.json`` is written, so a directory without a manifest is never a release.
+
+Every command that writes decides with :func:`check_output` whether its output path may be
+written: a missing path or an empty folder may; an existing one is replaced only when it holds
+our output (a release whose manifest lists every file in it, a report, a run, ...) and the
+caller asked (``overwrite``); an output equal to, inside or above an input is refused.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
 import os
 import shutil
+import sys
 import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,6 +151,230 @@ def write_atomic(path: Path, data: "bytes | str") -> Path:
     return path
 
 
+# --- Output paths: what may be written or replaced -------------------------------------------
+
+PARTIAL_MARKER = ".acciturn-partial"  # inside a ``<release>.partial`` folder while it is written
+REPORT_FILES = ("report.json", "report.md", "per_image.csv", "error_cdf.png", "error_vs_azimuth.png", "predictions.jsonl")
+STAGING_FILES = ("README.md", "croissant.json", "CITATION.cff")
+
+
+class OutputError(FileExistsError):
+    """An output path that may not be written; the message is one line naming the path."""
+
+
+def _read_json(path: Path) -> Optional[Dict[str, Any]]:
+    try:
+        obj = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def _files_under(folder: Path) -> List[str]:
+    """Relative POSIX paths of every non-directory entry under ``folder`` (symlinks not followed)."""
+    out = []
+    for root, dirs, files in os.walk(folder, followlinks=False):
+        rel = Path(root).relative_to(folder)
+        out += [(rel / d).as_posix() for d in dirs if (Path(root) / d).is_symlink()]
+        out += [(rel / f).as_posix() for f in files]
+    return sorted(out)
+
+
+def release_problem(folder: "str | os.PathLike", extra: Sequence[str] = ()) -> Optional[str]:
+    """``None`` when ``folder`` is a release this library wrote (an acciturn ``manifest.json``
+    and no file the manifest does not list, besides the names in ``extra``); otherwise why not."""
+    folder = Path(folder)
+    manifest = _read_json(folder / MANIFEST)
+    if manifest is None or manifest.get("format") != "acciturn-data":
+        return "is not an acciturn release (no acciturn manifest.json)"
+    listed = {e.get("path") for e in manifest.get("files", []) if isinstance(e, dict)} | {MANIFEST, *extra}
+    unlisted = [p for p in _files_under(folder) if p not in listed]
+    if unlisted:
+        return f"holds {len(unlisted)} file(s) its manifest does not list (e.g. {unlisted[0]})"
+    return None
+
+
+def _partial_problem(folder: Path) -> Optional[str]:
+    if (folder / PARTIAL_MARKER).is_file() or release_problem(folder) is None:
+        return None
+    return "is not an unfinished release written by acciturn"
+
+
+def _staging_problem(folder: Path) -> Optional[str]:
+    return release_problem(folder, STAGING_FILES)
+
+
+def _report_problem(folder: Path) -> Optional[str]:
+    names = _files_under(folder)
+    unknown = [n for n in names if n not in REPORT_FILES]
+    if unknown:
+        return f"is not an acciturn report folder (it holds {unknown[0]})"
+    report = _read_json(folder / "report.json")
+    if report is not None and {"benchmark", "metrics", "library_version"} <= set(report):
+        return None
+    if names == ["predictions.jsonl"] and _predictions_problem(folder / "predictions.jsonl") is None:
+        return None
+    return "is not an acciturn report folder (no acciturn report.json)"
+
+
+def _run_problem(folder: Path) -> Optional[str]:
+    config = _read_json(folder / "config.json")
+    if config is not None and {"stage", "release"} <= set(config):
+        return None
+    return "is not an acciturn training run (no config.json written by acciturn train)"
+
+
+def _predictions_problem(path: Path) -> Optional[str]:
+    if not path.is_file():
+        return "is not a file"
+    try:
+        with open(path, encoding="utf-8") as f:
+            first = json.loads(f.readline())
+    except (OSError, ValueError):
+        first = None
+    if isinstance(first, dict) and {"image_id", "R", "convention"} <= set(first):
+        return None
+    return "is not a prediction file written by acciturn"
+
+
+OWNERS: Dict[str, Any] = {
+    "release": release_problem,
+    "partial": _partial_problem,
+    "staging": _staging_problem,
+    "report": _report_problem,
+    "run": _run_problem,
+    "predictions": _predictions_problem,
+}
+KIND_WORDS = {"release": "a release", "partial": "an unfinished release", "staging": "a publish staging folder",
+              "report": "an evaluation report", "run": "a training run", "predictions": "predictions",
+              "work": "a build work folder", "demo": "demo output"}
+
+
+def _inside(a: Path, b: Path) -> bool:
+    return a == b or b in a.parents
+
+
+def check_output(
+    path: "str | os.PathLike",
+    kind: str,
+    *,
+    overwrite: bool = False,
+    inputs: Iterable["str | os.PathLike"] = (),
+    resume: bool = False,
+    owner: Optional[Any] = None,
+) -> Path:
+    """Decide whether the output ``path`` may be written; return it or raise :class:`OutputError`.
+
+    ``path`` may be written when it does not exist or is an empty folder. An existing one may be
+    replaced only when it holds our output of ``kind`` (``OWNERS[kind]``, or ``owner``: a function
+    of the path returning ``None`` when it is ours, else the reason) *and* ``overwrite`` is set;
+    with ``resume`` our output is reused as it is (a training run goes on). A path equal to,
+    inside or above any of ``inputs`` is refused, as is a symbolic link. Every refusal is one
+    line naming the path and the flag (``--overwrite`` on the command line, ``overwrite=True``
+    in Python).
+    """
+    path = Path(path)
+    here = path.resolve()
+    for inp in inputs:
+        if inp is None:
+            continue
+        there = Path(inp).resolve()
+        if _inside(here, there) or _inside(there, here):
+            where = "is" if here == there else ("is inside" if _inside(here, there) else "contains")
+            raise OutputError(f"{path}: output {where} the input {inp}; choose an output outside the inputs")
+    if path.is_symlink():
+        raise OutputError(f"{path}: is a symbolic link; give the real path as the output")
+    if not path.exists():
+        return path
+    if path.is_dir() and kind != "predictions" and not any(path.iterdir()):
+        return path
+    check = owner or OWNERS[kind]
+    problem = check(path)
+    if problem:
+        raise OutputError(f"{path}: {problem}; refusing to replace it (choose another output or move it away)")
+    if resume:
+        return path
+    if not overwrite:
+        raise OutputError(f"{path}: already holds {KIND_WORDS.get(kind, kind)}; pass --overwrite (overwrite=True in Python) "
+                          "to replace it")
+    return path
+
+
+def remove_ours(folder: Path, marker: str = PARTIAL_MARKER) -> None:
+    """Delete ``folder`` (already recognised as ours), writing ``marker`` into it first and
+    deleting the marker last, so a folder killed half-way is still recognisable as ours."""
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    (folder / marker).touch()
+    for entry in folder.iterdir():
+        if entry.name == marker:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+    (folder / marker).unlink()
+    folder.rmdir()
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    fn = getattr(libc, "renameat2", None)
+    if fn is None:
+        return False
+    at_fdcwd = -100
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a))
+
+
+def _old_name(out: Path) -> Path:
+    return out.with_name(out.name + ".old")
+
+
+def recover_release(out: "str | os.PathLike") -> None:
+    """Finish a replacement killed between its two renames (where no atomic exchange exists):
+    the old release is renamed back when ``out`` is missing, and leftovers that are ours go."""
+    out = Path(out)
+    old = _old_name(out)
+    if old.exists() and _partial_problem(old) is None:
+        if not out.exists():
+            os.replace(old, out)
+        else:
+            remove_ours(old)
+
+
+def replace_release(tmp: Path, out: Path) -> Path:
+    """Move the finished release ``tmp`` to ``out``, replacing a release there. Atomic where
+    the OS can exchange two directories (Linux): ``out`` is always a whole release, old or new.
+    Elsewhere the old release is renamed to ``<out>.old`` first (put back by
+    :func:`recover_release` if killed in between)."""
+    (tmp / PARTIAL_MARKER).unlink(missing_ok=True)
+    if not out.exists():
+        os.replace(tmp, out)
+        return out
+    if _exchange(tmp, out):
+        remove_ours(tmp)  # now the old release
+        return out
+    old = _old_name(out)
+    os.replace(out, old)
+    os.replace(tmp, out)
+    remove_ours(old)
+    return out
+
+
 def canonical_json(obj: Any) -> bytes:
     """Sorted-key, compact, UTF-8 JSON: the form whose sha256 identifies a configuration."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
@@ -151,6 +382,23 @@ def canonical_json(obj: Any) -> bytes:
 
 def _matrix(x: Optional[np.ndarray]) -> Optional[List[List[float]]]:
     return None if x is None else np.asarray(x, dtype=np.float64).reshape(3, 3).tolist()
+
+
+def _rotation(x: Any, what: str, tol: float = 1e-3) -> np.ndarray:
+    """``x`` as a 3×3 float64 rotation, refusing NaN/inf, a reflection (det < 0) or a matrix
+    further than ``tol`` from orthonormal (``max |RᵀR - I|``), with ``what`` in the message."""
+    try:
+        R = np.asarray(x, dtype=np.float64).reshape(3, 3)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} is not a 3x3 matrix") from None
+    if not np.isfinite(R).all():
+        raise ValueError(f"{what} holds NaN or inf")
+    dev, det = float(np.abs(R.T @ R - np.eye(3)).max()), float(np.linalg.det(R))
+    if det <= 0:
+        raise ValueError(f"{what} is a reflection, not a rotation (det = {det:.4g})")
+    if dev > tol:
+        raise ValueError(f"{what} is not a rotation (max |RᵀR - I| = {dev:.3g}, tolerance {tol})")
+    return R
 
 
 def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
@@ -209,10 +457,11 @@ def _sample_record(video: VideoEntry, frame: FrameSample) -> Dict[str, Any]:
         if im.format != "JPEG":
             raise ValueError(f"clip {video.video_id} frame {frame.frame_index}: crop is {im.format}, not JPEG")
         width, height = im.size
-    R_sfm = so3.project_to_so3(np.asarray(frame.R_sfm, dtype=np.float64).reshape(3, 3))
+    where = f"clip {video.video_id} frame {frame.frame_index}"
+    R_sfm = so3.project_to_so3(_rotation(frame.R_sfm, f"{where}: R_sfm"))
     R_cali = euler = None
     if video.delta_R is not None:
-        R_cali = R_sfm @ np.asarray(video.delta_R, dtype=np.float64).reshape(3, 3)
+        R_cali = R_sfm @ so3.project_to_so3(_rotation(video.delta_R, f"clip {video.video_id}: delta_R"))
         euler = [float(v) for v in so3.matrix_to_euler(R_cali, degrees=True)]
     return {
         "schema_version": SCHEMA_VERSION,
@@ -275,11 +524,20 @@ def write_release(
     ``videos`` may be any iterable (frames are consumed one clip at a time, but clips are
     sorted first, so all entries are held in memory). A clip with ``status != "ok"`` is
     recorded in ``videos.parquet`` with its reason and contributes no samples. Either every
-    ok clip carries ``delta_R``/``cali_err_deg`` (a calibrated release) or none does.
+    ok clip carries ``delta_R``/``cali_err_deg`` (a calibrated release) or none does. Every
+    ``R_sfm`` (and ``delta_R``) must be a finite rotation: NaN and reflections are refused,
+    naming the clip and frame.
+
+    ``out_dir`` must not exist, be empty, or (with ``overwrite=True``) hold a release this
+    library wrote with no file its manifest does not list (:func:`check_output`); anything else
+    raises :class:`OutputError`. A replaced release is swapped atomically where the OS allows it
+    (:func:`replace_release`).
     """
     out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: already exists (pass overwrite=True to replace it)")
+    recover_release(out)
+    check_output(out, "release", overwrite=overwrite)
+    tmp = out.with_name(out.name + ".partial")
+    check_output(tmp, "partial", overwrite=True)
     entries = sorted(videos, key=lambda v: (SPLITS.index(v.split) if v.split in SPLITS else 99, v.video_id))
     seen = set()
     for v in entries:
@@ -295,10 +553,10 @@ def write_release(
         raise ValueError("some clips carry calibration (delta_R, cali_err_deg) and others do not")
     calibrated = cal_flags == {True}
 
-    tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
-        shutil.rmtree(tmp)
+        remove_ours(tmp)
     tmp.mkdir(parents=True)
+    (tmp / PARTIAL_MARKER).touch()
 
     rows: List[Dict[str, Any]] = []
     video_rows: List[Dict[str, Any]] = []
@@ -350,7 +608,7 @@ def write_release(
         pq.write_table(pa.Table.from_pylist(video_rows, schema=VIDEO_SCHEMA), tmp / VIDEOS)
 
         files = []
-        for path in sorted(p for p in tmp.rglob("*") if p.is_file()):
+        for path in sorted(p for p in tmp.rglob("*") if p.is_file() and p.name != PARTIAL_MARKER):
             rel = path.relative_to(tmp).as_posix()
             role = "shard" if rel.endswith(".tar") else {INDEX: "index", VIDEOS: "videos"}.get(rel, "other")
             files.append({"path": rel, "size": path.stat().st_size, "sha256": sha256_file(path), "role": role})
@@ -374,8 +632,6 @@ def write_release(
     except BaseException:
         for shards in shard_sets.values():
             shards.close()
+        remove_ours(tmp)
         raise
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return out
+    return replace_release(tmp, out)
