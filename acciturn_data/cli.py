@@ -72,7 +72,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         raise ValueError("give either --benchmark (with --data) or --ground-truth")
     report = evaluate(args.predictions, benchmark=args.benchmark, data=args.data, ground_truth=args.ground_truth,
                       calibrate_on=args.calibrate_on, unit=args.unit, convention=args.convention, seed=args.seed,
-                      bootstrap=args.bootstrap, out=args.out)
+                      bootstrap=args.bootstrap, out=args.out, overwrite=args.overwrite)
     m = report["metrics"]
     print(f"{report['benchmark']['name']}: Acc@30 {100 * m['acc_at_30']:.1f}%  median {m['median_deg']:.2f} deg  "
           f"(n={m['n']}); report in {args.out}")
@@ -90,7 +90,15 @@ def _cmd_download(args: argparse.Namespace) -> int:
 def _cmd_publish(args: argparse.Namespace) -> int:
     from .publish import publish
 
-    staged = publish(args.release, args.repo, dry_run=args.dry_run, out=args.out, private=args.private)
+    from pathlib import Path
+
+    from .writer import check_output, remove_ours
+
+    staging = Path(args.out) if args.out else Path(args.release).with_name(Path(args.release).name + ".publish")
+    check_output(staging, "staging", overwrite=args.overwrite, inputs=[args.release])
+    if staging.exists():
+        remove_ours(staging)  # an earlier staging of ours, replaced as asked
+    staged = publish(args.release, args.repo, dry_run=args.dry_run, out=staging, private=args.private)
     verb = "staged (dry run, nothing uploaded)" if args.dry_run else f"uploaded to hf://datasets/{args.repo}"
     print(f"{verb}: {staged}")
     return 0
@@ -122,9 +130,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from .baseline.calibrate import calibrate_release, predict_release
     from .writer import sha256_file
 
-    preds = predict_release(args.checkpoint, args.release, split=None)
+    from .writer import check_output
+
+    check_output(args.out, "release", overwrite=args.overwrite, inputs=[args.release, args.checkpoint])
+    preds = predict_release(args.checkpoint, args.release, split=None, require_stage="stage1")
     out = calibrate_release(args.release, args.out, preds, version=args.version,
-                            checkpoint_sha256=sha256_file(args.checkpoint), refine=args.refine)
+                            checkpoint_sha256=sha256_file(args.checkpoint), refine=args.refine, overwrite=args.overwrite)
     print(f"calibrated release written to {out}")
     return _cmd_info(argparse.Namespace(source=str(out)))
 
@@ -138,8 +149,12 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     from .baseline.train import load_checkpoint, predict_images
     from .eval.formats import write_rotations
 
+    from .writer import check_output
+
     if bool(args.images) == bool(args.release):
         raise ValueError("give either --images DIR or --release SOURCE")
+    check_output(args.out, "predictions", overwrite=args.overwrite,
+                 inputs=[p for p in (args.checkpoint, args.images, args.release) if p and Path(p).exists()])
     if args.release:
         preds = predict_release(args.checkpoint, args.release, split=args.split)
         ids, R = list(preds), np.stack(list(preds.values()))
@@ -175,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the confidence intervals")
     p.add_argument("--list-ids", metavar="test|train:N", help="print the ids to predict and exit")
     p.add_argument("--out", help="report folder")
+    p.add_argument("--overwrite", action="store_true", help="replace a report written earlier at --out")
     p.set_defaults(func=_cmd_eval)
     p = sub.add_parser("download", help="fetch a release's manifest, index and the shards a filter needs")
     p.add_argument("source", help="http(s):// mirror URL(s) or hf://datasets/OWNER/NAME[@REV]")
@@ -189,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true", help="write the staged folder only")
     p.add_argument("--out", default=None, help="staging folder (default: <release>.publish)")
     p.add_argument("--private", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace a staging folder written earlier")
     p.set_defaults(func=_cmd_publish)
     p = sub.add_parser("train", help="train the reference baseline (needs torch)")
     p.add_argument("stage", choices=["stage1", "stage2"])
@@ -203,13 +220,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--version", default=None, help="version of the new release (default: minor bump)")
     p.add_argument("--refine", action="store_true", help="Procrustes refinement after the candidate search")
+    p.add_argument("--overwrite", action="store_true", help="replace a release written earlier at --out")
     p.set_defaults(func=_cmd_calibrate)
     p = sub.add_parser("predict", help="write a checkpoint's predictions in the evaluator's format")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--images", help="folder of images (ids are file stems)")
     p.add_argument("--release", help="release source (ids are sample keys)")
     p.add_argument("--split", default="test")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="predictions file (JSONL)")
+    p.add_argument("--overwrite", action="store_true", help="replace a prediction file written earlier at --out")
     p.set_defaults(func=_cmd_predict)
     for ep in sorted(entry_points(group="acciturn.commands"), key=lambda e: e.name):
         ep.load()(sub)

@@ -162,7 +162,7 @@ class OutputError(FileExistsError):
     """An output path that may not be written; the message is one line naming the path."""
 
 
-def _read_json(path: Path) -> Optional[Dict[str, Any]]:
+def read_json_dict(path: Path) -> Optional[Dict[str, Any]]:
     try:
         obj = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -184,7 +184,7 @@ def release_problem(folder: "str | os.PathLike", extra: Sequence[str] = ()) -> O
     """``None`` when ``folder`` is a release this library wrote (an acciturn ``manifest.json``
     and no file the manifest does not list, besides the names in ``extra``); otherwise why not."""
     folder = Path(folder)
-    manifest = _read_json(folder / MANIFEST)
+    manifest = read_json_dict(folder / MANIFEST)
     if manifest is None or manifest.get("format") != "acciturn-data":
         return "is not an acciturn release (no acciturn manifest.json)"
     listed = {e.get("path") for e in manifest.get("files", []) if isinstance(e, dict)} | {MANIFEST, *extra}
@@ -209,7 +209,7 @@ def _report_problem(folder: Path) -> Optional[str]:
     unknown = [n for n in names if n not in REPORT_FILES]
     if unknown:
         return f"is not an acciturn report folder (it holds {unknown[0]})"
-    report = _read_json(folder / "report.json")
+    report = read_json_dict(folder / "report.json")
     if report is not None and {"benchmark", "metrics", "library_version"} <= set(report):
         return None
     if names == ["predictions.jsonl"] and _predictions_problem(folder / "predictions.jsonl") is None:
@@ -218,7 +218,7 @@ def _report_problem(folder: Path) -> Optional[str]:
 
 
 def _run_problem(folder: Path) -> Optional[str]:
-    config = _read_json(folder / "config.json")
+    config = read_json_dict(folder / "config.json")
     if config is not None and {"stage", "release"} <= set(config):
         return None
     return "is not an acciturn training run (no config.json written by acciturn train)"

@@ -202,3 +202,81 @@ def test_predict_cli_writes_evaluator_format(calibrated, tmp_path):
 
     rep = evaluate(out, benchmark="turntable-heldout", data=str(calibrated), bootstrap=0)
     assert rep["metrics"]["n"] > 0
+
+
+@pytest.fixture(scope="module")
+def checkpoints(calibrated, tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpts")
+    tiny = dict(TINY, epochs=1, steps_per_epoch=1)
+    return {"stage1": train("stage1", str(calibrated), root / "s1", TrainConfig(**tiny)),
+            "stage2": train("stage2", str(calibrated), root / "s2", TrainConfig(**dict(tiny, max_cali_err=30.0)))}
+
+
+def _cli(*args):
+    res = subprocess.run([sys.executable, "-m", "acciturn_data.cli", *map(str, args)], capture_output=True, text=True)
+    return res.returncode, res.stderr.strip()
+
+
+def _user_folder(path):
+    path.mkdir()
+    (path / "config.json").write_text('{"mine": true}')
+    return path
+
+
+def test_calibrate_refuses_a_stage2_checkpoint(calibrated, checkpoints, tmp_path):
+    rc, err = _cli("calibrate", "--release", calibrated, "--checkpoint", checkpoints["stage2"], "--out", tmp_path / "cal")
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert f"{checkpoints['stage2']}: is a stage2 checkpoint" in err and "stage1" in err
+    assert not (tmp_path / "cal").exists()
+
+
+def test_calibrate_never_replaces_a_users_folder_or_its_input(calibrated, checkpoints, tmp_path):
+    out = _user_folder(tmp_path / "mine")
+    for extra in ([], ["--overwrite"]):
+        rc, err = _cli("calibrate", "--release", calibrated, "--checkpoint", checkpoints["stage1"], "--out", out, *extra)
+        assert rc == 2 and len(err.splitlines()) == 1 and str(out) in err and "not an acciturn release" in err, err
+    assert (out / "config.json").read_text() == '{"mine": true}'
+    rc, err = _cli("calibrate", "--release", calibrated, "--checkpoint", checkpoints["stage1"], "--out", calibrated, "--overwrite")
+    assert rc == 2 and "is the input" in err and len(err.splitlines()) == 1, err
+    import acciturn_data
+
+    assert acciturn_data.open_release(calibrated).version == "0.0.1"
+
+
+def test_train_never_writes_into_a_users_folder(calibrated, tmp_path):
+    out = _user_folder(tmp_path / "mine")
+    rc, err = _cli("train", "stage1", "--release", calibrated, "--out", out, "--config", "cpu_smoke_stage1")
+    assert rc == 2 and len(err.splitlines()) == 1 and str(out) in err and "not an acciturn training run" in err, err
+    assert sorted(p.name for p in out.iterdir()) == ["config.json"] and (out / "config.json").read_text() == '{"mine": true}'
+    with pytest.raises(FileExistsError, match="is inside the input"):
+        train("stage1", str(calibrated), Path(calibrated) / "run", TrainConfig(**TINY))
+    assert not (Path(calibrated) / "run").exists()
+
+
+def test_predict_never_replaces_a_users_file(calibrated, checkpoints, tmp_path):
+    mine = tmp_path / "preds.jsonl"
+    mine.write_text("my results\n")
+    for extra in ([], ["--overwrite"]):
+        rc, err = _cli("predict", "--checkpoint", checkpoints["stage2"], "--release", calibrated, "--out", mine, *extra)
+        assert rc == 2 and len(err.splitlines()) == 1 and str(mine) in err and "not a prediction file" in err, err
+    assert mine.read_text() == "my results\n"
+    ours = tmp_path / "ours.jsonl"
+    assert _cli("predict", "--checkpoint", checkpoints["stage2"], "--release", calibrated, "--out", ours)[0] == 0
+    rc, err = _cli("predict", "--checkpoint", checkpoints["stage2"], "--release", calibrated, "--out", ours)
+    assert rc == 2 and "--overwrite" in err and len(err.splitlines()) == 1
+    assert _cli("predict", "--checkpoint", checkpoints["stage2"], "--release", calibrated, "--out", ours, "--overwrite")[0] == 0
+
+
+def test_checkpoint_errors_name_the_file(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match=f"{junk}: not a checkpoint written by acciturn train"):
+        load_checkpoint(junk)
+    torch.save({"model": {}, "config": {}}, tmp_path / "nostage.pt")
+    with pytest.raises(ValueError, match=r"nostage.pt: not a checkpoint written by acciturn train \(no stage\)"):
+        load_checkpoint(tmp_path / "nostage.pt")
+    with pytest.raises(FileNotFoundError, match="missing.pt: checkpoint not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "images").mkdir()
+    rc, err = _cli("predict", "--checkpoint", junk, "--images", tmp_path / "images", "--out", tmp_path / "p.jsonl")
+    assert rc == 2 and len(err.splitlines()) == 1 and str(junk) in err, err

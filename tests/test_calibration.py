@@ -70,3 +70,35 @@ def test_calibrated_release_excludes_flipped_clips(tmp_path):
     assert set(kept.video_ids) == set(videos) - flipped
     for s in kept:  # R_cali = R_sfm @ delta lands in the network's frame: R_gt @ R_canon
         assert so3.geodesic_deg(s["R_cali"], s["R_gt"] @ R_canon) < 5
+
+
+def _identity_predictions(src):
+    ds = acciturn_data.load(split=None, source=src)
+    return {k: np.eye(3) for k in ds.keys}
+
+
+def test_calibrate_release_never_replaces_a_users_folder(tmp_path):
+    src = make_release(tmp_path / "src", videos=2, frames=4, seed=1, calibrated=False)
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "data.csv").write_text("mine")
+    preds = _identity_predictions(src)
+    for overwrite in (False, True):
+        with pytest.raises(FileExistsError, match="not an acciturn release") as err:
+            calibrate_release(src, out, preds, overwrite=overwrite)
+        assert "\n" not in str(err.value) and str(out) in str(err.value)
+    assert (out / "data.csv").read_text() == "mine" and len(list(out.iterdir())) == 1
+    with pytest.raises(FileExistsError, match="is the input"):
+        calibrate_release(src, src, preds, overwrite=True)
+    assert not json.loads((src / "manifest.json").read_text())["calibrated"]
+
+
+def test_calibrate_release_replaces_its_own_output_only_when_asked(tmp_path):
+    src = make_release(tmp_path / "src", videos=2, frames=4, seed=1, calibrated=False)
+    preds = _identity_predictions(src)
+    out = calibrate_release(src, tmp_path / "cal", preds, version="0.1.0")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        calibrate_release(src, out, preds, version="0.2.0")
+    assert acciturn_data.open_release(out).version == "0.1.0"
+    calibrate_release(src, out, preds, version="0.2.0", overwrite=True)
+    assert acciturn_data.open_release(out).version == "0.2.0"

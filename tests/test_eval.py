@@ -230,5 +230,97 @@ def test_cli_custom_ground_truth(tmp_path):
     bad = tmp_path / "bad.jsonl"
     bad.write_text(json.dumps({"image_id": "img0", "R": [[2, 0, 0], [0, 1, 0], [0, 0, 1]]}) + "\n")
     res = subprocess.run([sys.executable, "-m", "acciturn_data.cli", "eval", "--ground-truth", str(gt),
-                          "--predictions", str(bad), "--out", str(out)], capture_output=True, text=True)
+                          "--predictions", str(bad), "--out", str(tmp_path / "report2")], capture_output=True, text=True)
     assert res.returncode == 2 and "R is not a rotation" in res.stderr and "missing predictions for 49" in res.stderr
+
+
+@pytest.mark.parametrize("rows", [1, 3, 19])
+def test_radians_given_as_degrees_are_flagged_whatever_the_count(tmp_path, rows):
+    path = tmp_path / "p.jsonl"
+    path.write_text("".join(json.dumps({"image_id": f"i{k}", "azimuth": 0.5 + 0.1 * k, "elevation": 0.2, "inplane": 0.0}) + "\n"
+                            for k in range(rows)))
+    with pytest.raises(PredictionFormatError, match=rf"all {rows} Euler row\(s\) in degrees lie within"):
+        read_rotations(path)
+    path.write_text(path.read_text().replace('"inplane": 0.0', '"inplane": 0.0, "unit": "rad"'))
+    assert len(read_rotations(path).ids) == rows  # the same numbers, declared radians, are fine
+
+
+def test_degree_rows_beyond_pi_are_accepted(tmp_path):
+    path = tmp_path / "p.jsonl"
+    path.write_text(json.dumps({"image_id": "a", "azimuth": 45.0, "elevation": 2.0, "inplane": 0.0}) + "\n")
+    assert read_rotations(path).ids == ["a"]
+
+
+def _csv_header():
+    return "image_id," + ",".join(f"r{i}{j}" for i in range(3) for j in range(3))
+
+
+def test_csv_row_with_extra_or_missing_cells_is_refused(tmp_path):
+    eye = "1,0,0,0,1,0,0,0,1"
+    path = tmp_path / "p.csv"
+    path.write_text(f"{_csv_header()}\na,{eye}\nb,{eye},0.5\nc,1,0,0\n")
+    with pytest.raises(PredictionFormatError) as exc:
+        read_rotations(path)
+    assert "line 3: 11 cells, the header has 10" in exc.value.problems
+    assert "line 4: 4 cells, the header has 10" in exc.value.problems
+    assert str(path) in str(exc.value)
+
+
+def test_csv_duplicate_header_is_refused(tmp_path):
+    path = tmp_path / "p.csv"
+    path.write_text(f"{_csv_header()},r00\na,1,0,0,0,1,0,0,0,1,-1\n")
+    with pytest.raises(PredictionFormatError, match=r"line 1: header .* repeats column\(s\) \['r00'\]"):
+        read_rotations(path)
+
+
+def test_jsonl_duplicate_keys_are_refused(tmp_path):
+    path = tmp_path / "p.jsonl"
+    eye = json.dumps(np.eye(3).tolist())
+    path.write_text('{"image_id": "a", "R": %s}\n{"image_id": "b", "R": %s, "R": %s}\n' % (eye, eye, json.dumps((-np.eye(3)).tolist())))
+    with pytest.raises(PredictionFormatError) as exc:
+        read_rotations(path)
+    assert exc.value.problems == ["line 2: key 'R' appears twice (which one is meant is ambiguous)"]
+
+
+def _gt_and_pred(tmp_path):
+    R = so3.random_rotations(5, np.random.default_rng(0))
+    ids = [f"img{k}" for k in range(5)]
+    return write_rotations(tmp_path / "gt.jsonl", ids, R), write_rotations(tmp_path / "pred.jsonl", ids, R)
+
+
+def _eval_cli(gt, pred, out, *extra):
+    return subprocess.run([sys.executable, "-m", "acciturn_data.cli", "eval", "--ground-truth", str(gt),
+                           "--predictions", str(pred), "--out", str(out), "--bootstrap", "10", *extra],
+                          capture_output=True, text=True)
+
+
+def test_eval_never_writes_into_a_users_folder(tmp_path):
+    gt, pred = _gt_and_pred(tmp_path)
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / "report.json").write_text("my own notes")
+    for extra in ([], ["--overwrite"]):
+        res = _eval_cli(gt, pred, out, *extra)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert str(out) in res.stderr and "not an acciturn report folder" in res.stderr
+    assert (out / "report.json").read_text() == "my own notes" and len(list(out.iterdir())) == 1
+
+
+def test_eval_replaces_its_own_report_only_when_asked(tmp_path):
+    gt, pred = _gt_and_pred(tmp_path)
+    out = tmp_path / "rep"
+    assert _eval_cli(gt, pred, out).returncode == 0
+    res = _eval_cli(gt, pred, out)
+    assert res.returncode == 2 and "--overwrite" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert _eval_cli(gt, pred, out, "--overwrite").returncode == 0
+
+
+def test_eval_report_inside_the_input_is_refused(tmp_path):
+    gt, pred = _gt_and_pred(tmp_path)
+    data = tmp_path / "data"
+    data.mkdir()
+    gt2 = data / "gt.jsonl"
+    gt2.write_bytes(gt.read_bytes())
+    res = _eval_cli(gt2, pred, data)
+    assert res.returncode == 2 and "contains the input" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert sorted(p.name for p in data.iterdir()) == ["gt.jsonl"]

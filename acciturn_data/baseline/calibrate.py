@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import so3
 from ..loader import load, open_release
-from ..writer import FrameSample, VideoEntry, write_release
+from ..writer import FrameSample, VideoEntry, check_output, write_release
 
 
 def _bump_minor(version: str) -> str:
@@ -34,12 +34,16 @@ def calibrate_release(
     checkpoint_sha256: Optional[str] = None,
     refine: bool = False,
     shard_target_bytes: int = 256 * 1024 * 1024,
+    overwrite: bool = False,
 ) -> Path:
     """Write the calibrated version of release ``source`` to ``out_dir``.
 
     ``predictions`` maps every sample key to its stage-1 rotation (3×3, camera-from-object in
     the network's frame). ``version`` defaults to the input's with the minor number bumped.
+    ``out_dir`` follows :func:`acciturn_data.writer.check_output` (a release of ours is replaced
+    only with ``overwrite``; never the input or a folder around it).
     """
+    check_output(out_dir, "release", overwrite=overwrite, inputs=[source] if Path(str(source)).exists() else [])
     release = open_release(source)
     ds = load(split=None, source=source)
     missing = [k for k in ds.keys if k not in predictions]
@@ -73,17 +77,22 @@ def calibrate_release(
                                                                      "stage1_checkpoint_sha256": checkpoint_sha256})
     return write_release(out_dir, entries, name=release.name, version=version or _bump_minor(release.version),
                          build_config=config, license=release.manifest.get("license"), shard_target_bytes=shard_target_bytes,
-                         stage1_checkpoint_sha256=checkpoint_sha256,
+                         stage1_checkpoint_sha256=checkpoint_sha256, overwrite=overwrite,
                          parent={"name": release.name, "version": release.version, "manifest_sha256": manifest_sha})
 
 
-def predict_release(checkpoint: "str | Path", source: str, split: Any = None, batch_size: int = 64) -> Dict[str, np.ndarray]:
-    """Stage-1 (or stage-2) predictions for every selected sample of a release, by key."""
+def predict_release(checkpoint: "str | Path", source: str, split: Any = None, batch_size: int = 64,
+                    require_stage: Optional[str] = None) -> Dict[str, np.ndarray]:
+    """Stage-1 (or stage-2) predictions for every selected sample of a release, by key.
+    ``require_stage`` refuses a checkpoint of another stage (calibration needs stage 1)."""
     from tqdm import tqdm
 
     from .train import load_checkpoint, predict_images
 
     model, state = load_checkpoint(checkpoint)
+    if require_stage and state["stage"] != require_stage:
+        raise ValueError(f"{checkpoint}: is a {state['stage']} checkpoint; this needs a {require_stage} checkpoint "
+                         f"(acciturn train {require_stage})")
     ds = load(split=split, source=source)
     out: Dict[str, np.ndarray] = {}
     for start in tqdm(range(0, len(ds), batch_size), desc="predicting", unit="batch", disable=None):

@@ -2,7 +2,9 @@
 
 A run folder holds ``config.json``, ``last.pt`` (model, optimiser, epoch and step; written
 atomically every ``checkpoint_every`` steps and at every epoch end), ``epoch_NNN.pt``,
-``metrics.csv`` and, when the ``tensorboard`` package is installed, TensorBoard events.
+``metrics.csv`` and, when the ``tensorboard`` package is installed, TensorBoard events. The run
+folder must be new, empty or a run of ours (``config.json`` with ``stage`` and ``release``),
+and never inside or above the release; a folder holding anything else is refused.
 Rerunning the same command resumes from ``last.pt``: the data order of an epoch is a function
 of ``(seed, epoch, rank)`` and augmentation of ``(seed, epoch, sample)``, so a run killed
 mid-epoch and resumed ends with the same weights as an uninterrupted run.
@@ -29,6 +31,7 @@ from tqdm import tqdm
 from .. import load
 from ..loader import IndexSampler
 from ..pairs import PairSampler
+from ..writer import check_output, write_atomic
 from .bins import encode
 from .data import augment, to_tensor
 from .losses import bin_loss, relative_loss, rotation_from_6d
@@ -140,6 +143,8 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop
         raise ValueError(f"stage must be stage1 or stage2, not {stage!r}")
     rank, world = _dist()
     out = Path(out)
+    if rank == 0:  # only rank 0 writes into the run folder
+        check_output(out, "run", resume=True, inputs=[release] if Path(str(release)).exists() else [])
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
@@ -154,7 +159,7 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop
         opt.load_state_dict(state["optimizer"])
         start_epoch, start_step, global_step = state["epoch"], state["step"], state["global_step"]
     elif rank == 0:
-        (out / "config.json").write_text(json.dumps(dict(asdict(cfg), stage=stage, release=str(release)), indent=2))
+        write_atomic(out / "config.json", json.dumps(dict(asdict(cfg), stage=stage, release=str(release)), indent=2))
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
     if stage == "stage1":
@@ -253,10 +258,25 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop
 
 def load_checkpoint(path: "str | Path") -> Tuple[torch.nn.Module, Dict[str, Any]]:
     """Model (eval mode, CPU) and the checkpoint's metadata (``stage``, ``config``)."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:  # weights_only: tensors and plain containers, never arbitrary pickled objects
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(f"{path}: not a checkpoint written by acciturn train ({type(exc).__name__}: {first[:160]})") from None
+    missing = [k for k in ("model", "stage", "config") if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise ValueError(f"{path}: not a checkpoint written by acciturn train (no {', '.join(missing)})")
+    if state["stage"] not in ("stage1", "stage2"):
+        raise ValueError(f"{path}: unknown stage {state['stage']!r} (expected stage1 or stage2)")
     cfg = state["config"]
     model = build_model(state["stage"], cfg["backbone"], "random")
-    model.load_state_dict(state["model"])
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        raise ValueError(f"{path}: weights do not fit a {state['stage']} {cfg['backbone']} model "
+                         f"({str(exc).strip().splitlines()[0][:160]})") from None
     model.eval()
     return model, state
 

@@ -19,6 +19,7 @@ from .. import __version__, so3
 from .benchmarks import BENCHMARKS, Benchmark, Item, get_benchmark, ids_sha256
 from .formats import PredictionFormatError, RotationTable, read_rotations, write_rotations
 from .metrics import by_azimuth, global_alignment, relative_pair_errors_deg, rotation_errors_deg, summarize
+from ..writer import check_output
 from .report import write_report
 
 __all__ = ["evaluate", "evaluate_model", "parse_calibrate_on", "BENCHMARKS", "get_benchmark",
@@ -68,6 +69,7 @@ def evaluate(
     seed: int = 0,
     bootstrap: int = 1000,
     out: Optional["str | Path"] = None,
+    overwrite: bool = False,
 ) -> Dict[str, Any]:
     """Score a prediction file and return the report dict (written to ``out`` if given).
 
@@ -76,7 +78,14 @@ def evaluate(
     global ``ΔR`` (``R_gt ≈ R_pred @ ΔR``) on 100 seeded train items, whose predictions must
     be in the file too; ``"gt:N"`` uses N seeded ground-truth rows of a custom set.
     ``unit``/``convention`` are the file-level defaults for rows that do not say.
+    ``out`` must be new, empty, or (with ``overwrite``) a report folder of ours, and not inside
+    or above an input (:func:`acciturn_data.writer.check_output`).
     """
+    if out is not None:  # predictions.jsonl in the report folder is never rewritten by the report
+        own = (Path(out) / "predictions.jsonl").resolve()
+        check_output(out, "report", overwrite=overwrite,
+                     inputs=[p for p in (predictions, ground_truth, data)
+                             if p is not None and Path(str(p)).exists() and Path(str(p)).resolve() != own])
     cal_spec = parse_calibrate_on(calibrate_on)
     cal_items: List[Item] = []
     if ground_truth is not None:
@@ -150,12 +159,15 @@ def evaluate_model(
     seed: int = 0,
     bootstrap: int = 1000,
     out: Optional["str | Path"] = None,
+    overwrite: bool = False,
 ) -> Dict[str, Any]:
     """Run ``model`` (list of PIL RGB crops → array ``(B, 3, 3)``, camera-from-object, OpenCV
     axes) over the benchmark's items (and calibration items), write its predictions to
     ``out/predictions.jsonl`` and score them like :func:`evaluate`."""
     from tqdm import tqdm
 
+    if out is not None:
+        check_output(out, "report", overwrite=overwrite, inputs=[data] if Path(str(data)).exists() else [])
     bench = get_benchmark(benchmark)
     items = bench.items(data)
     cal = parse_calibrate_on(calibrate_on)
@@ -175,4 +187,4 @@ def evaluate_model(
     out_dir.mkdir(parents=True, exist_ok=True)
     pred_path = write_rotations(out_dir / "predictions.jsonl", ids, np.concatenate(mats))
     return evaluate(pred_path, benchmark=benchmark, data=data, calibrate_on=calibrate_on, seed=seed,
-                    bootstrap=bootstrap, out=out)
+                    bootstrap=bootstrap, out=out, overwrite=True)

@@ -56,12 +56,27 @@ class RotationTable:
         return self.R[[pos[k] for k in ids]]
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicate_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
+    seen: Dict[str, Any] = {}
+    for key, value in pairs:
+        if key in seen:
+            raise _DuplicateKey(key)
+        seen[key] = value
+    return seen
+
+
 def _rows_jsonl(text: str) -> Iterable[Tuple[int, Any, Optional[str]]]:
     for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         try:
-            yield n, json.loads(line), None
+            yield n, json.loads(line, object_pairs_hook=_no_duplicate_keys), None
+        except _DuplicateKey as exc:
+            yield n, None, f"line {n}: key {exc.args[0]!r} appears twice (which one is meant is ambiguous)"
         except json.JSONDecodeError as exc:
             yield n, None, f"line {n}: not valid JSON ({exc.msg})"
 
@@ -74,15 +89,24 @@ def _number(cell: str) -> Any:
 
 
 def _rows_csv(text: str) -> Iterable[Tuple[int, Any, Optional[str]]]:
-    reader = csv.DictReader(text.splitlines())
-    header = reader.fieldnames or []
+    reader = csv.reader(text.splitlines())
+    header = [h.strip() for h in next(reader, [])]
     known = {"image_id", "unit", "convention", "score", *R_COLUMNS, *QUAT_COLUMNS, *EULER}
     unknown = [c for c in header if c not in known]
-    if unknown or "image_id" not in header:
-        yield 1, None, (f"line 1: header {header} " + (f"has unknown columns {unknown}" if unknown else "lacks image_id"))
+    repeated = sorted({c for c in header if header.count(c) > 1})
+    if unknown or repeated or "image_id" not in header:
+        why = (f"has unknown columns {unknown}" if unknown else
+               f"repeats column(s) {repeated}" if repeated else "lacks image_id")
+        yield 1, None, f"line 1: header {header} {why}"
         return
-    for n, raw in enumerate(reader, 2):
-        cells = {k: (v or "").strip() for k, v in raw.items() if k is not None}
+    for values in reader:
+        n = reader.line_num
+        if not any(v.strip() for v in values):
+            continue
+        if len(values) != len(header):
+            yield n, None, f"line {n}: {len(values)} cells, the header has {len(header)}"
+            continue
+        cells = {k: v.strip() for k, v in zip(header, values)}
         row: Dict[str, Any] = {"image_id": cells.get("image_id", "")}
         for key in ("unit", "convention"):
             if cells.get(key):
@@ -191,8 +215,9 @@ def read_rotations(
         ids.append(image_id)
         mats.append(R)
         scores.append(row.get("score"))
-    if euler_rows_deg >= 20 and euler_abs_max <= math.pi + 1e-9:
-        problems.append(f"all {euler_rows_deg} Euler rows in degrees lie within ±{math.pi:.4f}: radians given with unit deg?")
+    if euler_rows_deg and euler_abs_max <= math.pi + 1e-9:
+        problems.append(f"all {euler_rows_deg} Euler row(s) in degrees lie within ±{math.pi:.4f}: radians given with unit deg? "
+                        "(give unit rad)")
     if expected_ids is not None:
         for k in ids:
             if k not in expected_ids:
@@ -211,9 +236,8 @@ def read_rotations(
 
 def write_rotations(path: "str | Path", ids: Sequence[str], R: np.ndarray) -> Path:
     """Write rotations (acciturn convention) as JSONL rows ``{"image_id", "R", "convention"}``."""
-    path = Path(path)
+    from ..writer import write_atomic
+
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-    with open(path, "w", encoding="utf-8") as f:
-        for image_id, M in zip(ids, R):
-            f.write(json.dumps({"image_id": image_id, "R": M.tolist(), "convention": "acciturn"}) + "\n")
-    return path
+    rows = [json.dumps({"image_id": image_id, "R": M.tolist(), "convention": "acciturn"}) + "\n" for image_id, M in zip(ids, R)]
+    return write_atomic(Path(path), "".join(rows))
