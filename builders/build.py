@@ -8,6 +8,12 @@ and the release is rewritten from the results, so it is byte-identical to an uni
 build (SfM runs single-threaded per clip with a fixed seed for that reason; parallelism comes
 from ``--workers``). One failed clip is recorded with its reason and the build goes on.
 
+Outputs: an existing ``--out`` is replaced only when it is a release this library wrote and
+``--overwrite`` is given; a foreign folder, or an output inside or above an input, is refused
+before any work starts. One build at a time: ``build.lock`` in the work folder is an OS file
+lock (released when its process ends, even when killed); a second build on the same work folder
+exits with an error naming the holder's pid and host (``build.lock.json``).
+
 Executors: ``local`` (a process pool of ``--workers``) or ``ray`` (the same per-clip task as a
 Ray remote function; ``ray.init`` is called with ``num_cpus=--workers`` unless Ray is already
 initialised or ``RAY_ADDRESS`` points at a cluster).
@@ -21,24 +27,34 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import contextlib
+import datetime
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import shutil
+import socket
+import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Iterator, List, Optional
 
 import numpy as np
 from tqdm import tqdm
 
-from acciturn_data.writer import FrameSample, VideoEntry, canonical_json, write_atomic, write_release
+import filelock
+
+from acciturn_data.writer import (FrameSample, OutputError, VideoEntry, read_json_dict, canonical_json, check_output, write_atomic,
+                                  write_release)
 
 from .clips import Clip, read_clip_list
 from .pipeline import BuildConfig, process_clip
 
 RECIPES_DIR = Path(__file__).resolve().parent / "recipes"
+STATE_FILE = "state.json"
+LOCK_FILE = "build.lock"
+HOLDER_FILE = "build.lock.json"
 
 
 def _recipe_clips(recipe: Dict[str, Any], work: Path, clips_file: Optional[str]) -> List[Clip]:
@@ -130,33 +146,126 @@ def _entries(clips: List[Clip], work: Path) -> List[VideoEntry]:
 
 
 def build(source: str, out: "str | Path", *, workers: int = 1, executor: str = "local", work: Optional["str | Path"] = None,
-          clips_file: Optional[str] = None, stage1_config: Optional[str] = None, overwrite: bool = True) -> Path:
-    """Build a release from a recipe name/file or a clip list; returns the release path."""
+          clips_file: Optional[str] = None, stage1_config: Optional[str] = None, overwrite: bool = False) -> Path:
+    """Build a release from a recipe name/file or a clip list; returns the release path.
+
+    ``out`` must be new, empty, or (with ``overwrite``) a release this library wrote; the work
+    folder must be new, empty, or a work folder of ours (resumed when its configuration matches,
+    started over with ``overwrite`` when it does not). Neither may be inside or above an input
+    or each other. One build at a time holds the work folder (:func:`work_lock`).
+    """
     out = Path(out)
     work = Path(work) if work else out.with_name(out.name + ".work")
-    work.mkdir(parents=True, exist_ok=True)
     recipe = load_recipe(source)
     if recipe is None:
         recipe = {"name": Path(source).stem.replace(".", "-"), "version": "0.1.0", "config": {}}
         clips_file = clips_file or source
+    if _overlap(out, work):
+        raise OutputError(f"{out}: the release and the work folder {work} overlap; give --work outside --out")
+    list_files = [p for p in (source, clips_file) if p and Path(p).is_file()]
+    check_output(out, "release", overwrite=overwrite, inputs=list_files)
+    check_output(work, "work", resume=True, owner=_work_problem, inputs=list_files)
     cfg = BuildConfig.from_dict(recipe.get("config", {}))
+    work.mkdir(parents=True, exist_ok=True)
+    with work_lock(work):
+        return _build_locked(recipe, out, work, cfg, workers, executor, clips_file, stage1_config, overwrite)
+
+
+def _overlap(a: Path, b: Path) -> bool:
+    a, b = a.resolve(), b.resolve()
+    return a == b or a in b.parents or b in a.parents
+
+
+def _work_problem(work: Path) -> Optional[str]:
+    """None when ``work`` is a build work folder of ours (a state file, or a build holding it)."""
+    state = read_json_dict(work / STATE_FILE)
+    if (state is not None and "config_sha256" in state) or (work / LOCK_FILE).exists():
+        return None
+    return "is not an acciturn build work folder (no state.json written by acciturn build)"
+
+
+_WORK_NAMES = {STATE_FILE, "sources", "report", "stage1", "release-uncalibrated", "release-uncalibrated.partial",
+               "release-uncalibrated.old"}
+
+
+def _reset_work(work: Path, state: Dict[str, Any]) -> None:
+    """Remove what an earlier build with another configuration left in ``work`` (ours only: any
+    entry a build does not write stops the reset before anything is deleted)."""
+    ours = _WORK_NAMES | set(state.get("clip_ids", [])) | set(state.get("clips", {}))
+    entries = [p for p in work.iterdir() if p.name not in (LOCK_FILE, HOLDER_FILE)]
+    clip_like = {p.name for p in entries if p.is_dir() and any((p / n).exists() for n in ("result.json", "crops", "traceback.txt"))}
+    foreign = sorted(p.name for p in entries if p.name not in ours | clip_like)
+    if foreign:
+        raise OutputError(f"{work}: holds {foreign[0]}, which a build does not write; refusing to start the work folder over "
+                          "(give another --work)")
+    for p in entries:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+class BuildLocked(RuntimeError):
+    """Another build holds the work folder."""
+
+
+@contextlib.contextmanager
+def work_lock(work: Path) -> Iterator[None]:
+    """Hold ``<work>/build.lock`` (an OS file lock, released when the process ends, even when
+    killed) for the duration; the holder's pid, host and start time are in ``build.lock.json``.
+    A second build on the same folder raises :class:`BuildLocked` naming the holder."""
+    lock = filelock.FileLock(str(work / LOCK_FILE))
+    try:
+        lock.acquire(timeout=0)
+    except filelock.Timeout:
+        holder = None
+        for _ in range(20):  # the holder writes its record right after locking
+            holder = read_json_dict(work / HOLDER_FILE)
+            if holder:
+                break
+            time.sleep(0.05)
+        who = (f"pid {holder.get('pid')} on {holder.get('host')}, started {holder.get('started')}" if holder
+               else "holder not recorded")
+        raise BuildLocked(f"{work}: another build is running in this work folder ({who}); wait for it to end "
+                          "or give another --work") from None
+    try:
+        write_atomic(work / HOLDER_FILE, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                                     "started": datetime.datetime.now().isoformat(timespec="seconds")}))
+        yield
+    finally:
+        (work / HOLDER_FILE).unlink(missing_ok=True)
+        lock.release()
+
+
+def _build_locked(recipe: Dict[str, Any], out: Path, work: Path, cfg: BuildConfig, workers: int, executor: str,
+                  clips_file: Optional[str], stage1_config: Optional[str], overwrite: bool) -> Path:
     clips = _recipe_clips(recipe, work, clips_file)
+    sources = work / "sources"
+    inputs = [c.path for c in clips if not _overlap(Path(c.path), sources)]
+    check_output(out, "release", overwrite=overwrite, inputs=inputs)
+    for path in inputs:
+        if _overlap(work, Path(path)):
+            raise OutputError(f"{work}: the work folder overlaps the input {path}; give --work outside the inputs")
     stage1 = stage1_config or recipe.get("stage1")
     config = {"recipe": recipe.get("name"), "build": asdict(cfg), "stage1": stage1,
               "clips": [dict(asdict(c), path=os.path.relpath(c.path, work)) for c in clips]}
     config_sha = hashlib.sha256(canonical_json(config)).hexdigest()
-    state_path = work / "state.json"
-    if state_path.exists():
-        state = json.loads(state_path.read_text())
-        if state["config_sha256"] != config_sha:
-            raise ValueError(f"{work}: holds a build with another configuration; use another --work folder or delete it")
-    else:
-        state_path.write_text(json.dumps({"config_sha256": config_sha, "clips": {}}, indent=1))
+    state_path = work / STATE_FILE
+    state = read_json_dict(state_path)
+    if state is not None and state.get("config_sha256") != config_sha:
+        if not overwrite:
+            raise OutputError(f"{work}: holds a build with another configuration; pass --overwrite to start it over, "
+                              "or give another --work")
+        _reset_work(work, state)
+        state = None
+    if state is None:
+        write_atomic(state_path, json.dumps({"config_sha256": config_sha, "clip_ids": [c.clip_id for c in clips],
+                                             "clips": {}}, indent=1))
     _run(clips, work, cfg, workers, executor)
     entries = _entries(clips, work)
     name, version = recipe.get("name", "acciturn"), recipe.get("version", "0.1.0")
     if stage1 and any(e.status == "ok" for e in entries):
-        release = _calibrated(entries, work, out, name, version, config, stage1, recipe.get("license"))
+        release = _calibrated(entries, work, out, name, version, config, stage1, recipe.get("license"), overwrite)
     else:
         release = write_release(out, entries, name=name, version=version, build_config=config,
                                 license=recipe.get("license"), overwrite=overwrite)
@@ -167,7 +276,7 @@ def build(source: str, out: "str | Path", *, workers: int = 1, executor: str = "
 
 
 def _calibrated(entries, work: Path, out: Path, name: str, version: str, config: Dict[str, Any], stage1: Any,
-                license: Optional[str]) -> Path:
+                license: Optional[str], overwrite: bool = False) -> Path:
     """Global steps: stage-1 training on the uncalibrated release, then its calibration."""
     from acciturn_data.baseline.calibrate import calibrate_release, predict_release
     from acciturn_data.baseline.train import TrainConfig, train
@@ -178,10 +287,8 @@ def _calibrated(entries, work: Path, out: Path, name: str, version: str, config:
     cfg = TrainConfig.from_file(stage1 if isinstance(stage1, str) else None, stage1 if isinstance(stage1, dict) else None)
     run = work / "stage1"
     ckpt = train("stage1", str(raw), run, cfg)
-    preds = predict_release(ckpt, str(raw), split=None)
-    if out.exists():
-        shutil.rmtree(out)
-    return calibrate_release(str(raw), out, preds, version=version, checkpoint_sha256=sha256_file(ckpt))
+    preds = predict_release(ckpt, str(raw), split=None, require_stage="stage1")
+    return calibrate_release(str(raw), out, preds, version=version, checkpoint_sha256=sha256_file(ckpt), overwrite=overwrite)
 
 
 def register(sub: Any) -> None:
@@ -194,10 +301,12 @@ def register(sub: Any) -> None:
     p.add_argument("--work", default=None, help="work folder (default <out>.work)")
     p.add_argument("--clips", default=None, help="clip list for recipes that need one")
     p.add_argument("--stage1-config", default=None, help="train stage 1 and calibrate (config name or file)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a release written earlier at --out (and start over a work folder of another configuration)")
 
     def run(args: argparse.Namespace) -> int:
         release = build(args.source, args.out, workers=args.workers, executor=args.executor, work=args.work,
-                        clips_file=args.clips, stage1_config=args.stage1_config)
+                        clips_file=args.clips, stage1_config=args.stage1_config, overwrite=args.overwrite)
         report = Path(args.work or Path(args.out).with_name(Path(args.out).name + ".work")) / "report" / "build_report.md"
         print(report.read_text())
         print(f"release: {release}\nreport: {report}")
