@@ -9,28 +9,62 @@ with a short CPU stage-1 run of the baseline.
 from __future__ import annotations
 
 import argparse
-import shutil
+import sys
 from pathlib import Path
+from typing import List, Optional
 
 import numpy as np
 
 import acciturn_data
 from acciturn_data import so3
 from acciturn_data.verify import verify_release
+from acciturn_data.writer import OWNERS, OutputError, check_output, read_json_dict
 
-from .build import build
+from .build import STATE_FILE, BuildLocked, _reset_work, _work_problem, build, work_lock
+
+DEMO_ENTRIES = ("release", "release.partial", "release.old", "work")
 
 
-def main() -> int:
+def _demo_problem(out: Path) -> Optional[str]:
+    """None when ``out`` holds only what an earlier demo wrote (its release and work folder)."""
+    for entry in sorted(out.iterdir()):
+        if entry.name not in DEMO_ENTRIES:
+            return f"is not demo output (it holds {entry.name})"
+        check = {"release": OWNERS["release"], "work": _work_problem}.get(entry.name, OWNERS["partial"])
+        problem = check(entry)
+        if problem:
+            return f"is not demo output ({entry.name} {problem})"
+    return None
+
+
+def prepare_output(out: Path) -> None:
+    """Make ``out`` ready for a fresh demo: new, empty, or an earlier demo's output, whose work
+    folder is cleared (its release is replaced atomically by the build); anything else raises
+    :class:`OutputError` and nothing is touched."""
+    check_output(out, "demo", resume=True, owner=_demo_problem)
+    work = out / "work"
+    if work.exists():
+        with work_lock(work):
+            _reset_work(work, read_json_dict(work / STATE_FILE) or {})
+
+
+def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--out", default="demo-out")
+    parser.add_argument("--out", default="demo-out", help="demo folder; an earlier demo's output there is replaced")
     parser.add_argument("--workers", type=int, default=2)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     out = Path(args.out)
-    if out.exists():
-        shutil.rmtree(out)
+    try:
+        prepare_output(out)
+        return _run(out, args.workers)
+    except (OutputError, BuildLocked) as exc:
+        print(f"demo: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(out: Path, workers: int) -> int:
     print("demo: building the synthetic-mini recipe (render → segment → crop → SfM → QA → stage 1 → calibration)")
-    release = build("synthetic-mini", out / "release", workers=args.workers, work=out / "work")
+    release = build("synthetic-mini", out / "release", workers=workers, work=out / "work", overwrite=True)
     print((out / "work" / "report" / "build_report.md").read_text())
     problems = verify_release(release)
     print(f"demo: verify: {'OK' if not problems else problems}")
