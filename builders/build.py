@@ -165,6 +165,8 @@ def build(source: str, out: "str | Path", *, workers: int = 1, executor: str = "
     list_files = [p for p in (source, clips_file) if p and Path(p).is_file()]
     check_output(out, "release", overwrite=overwrite, inputs=list_files)
     check_output(work, "work", resume=True, owner=_work_problem, inputs=list_files)
+    if clips_file and not recipe.get("synthetic"):  # a bad clip list fails before the work folder exists
+        check_output(out, "release", overwrite=overwrite, inputs=[c.path for c in read_clip_list(clips_file)])
     cfg = BuildConfig.from_dict(recipe.get("config", {}))
     work.mkdir(parents=True, exist_ok=True)
     with work_lock(work):

@@ -12,7 +12,7 @@ previous frame's object.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from PIL import Image
@@ -59,13 +59,23 @@ def static_background(frames: Sequence[Image.Image], background: Optional[Image.
     return out
 
 
-def given_masks(mask_files: Sequence[Optional[Path]]) -> List[Optional[np.ndarray]]:
+def given_masks(mask_files: Sequence[Optional[Path]],
+                sizes: Optional[Sequence[Tuple[int, int]]] = None) -> List[Optional[np.ndarray]]:
+    """Masks shipped with a clip (8-bit, > 127 = object); a missing file or an empty mask is
+    None (the frame is dropped). ``sizes`` (``(width, height)`` per frame) are checked against
+    each mask's size. An unreadable mask or a size mismatch raises ``ValueError`` naming the file."""
     out = []
-    for f in mask_files:
+    for k, f in enumerate(mask_files):
         if f is None or not Path(f).exists():
             out.append(None)
             continue
-        m = np.asarray(Image.open(f).convert("L")) > 127
+        try:
+            with Image.open(f) as im:
+                m = np.asarray(im.convert("L")) > 127
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{f}: not a readable mask image ({type(exc).__name__}: {exc})") from None
+        if sizes is not None and (m.shape[1], m.shape[0]) != tuple(sizes[k]):
+            raise ValueError(f"{f}: mask is {m.shape[1]}x{m.shape[0]} px, its frame is {sizes[k][0]}x{sizes[k][1]} px")
         out.append(m if m.any() else None)
     return out
 
