@@ -6,6 +6,10 @@
   (2712 in the paper).
 * ``turntable-heldout`` (v1): a release's test split, scored on relative rotations
   ``R_i R_jᵀ`` of all frame pairs within each clip (no calibration needed).
+* ``synthetic-cars-heldout`` (v1): single rendered images of procedural cars that no training
+  recipe uses (written by ``python -m builders.heldout --out DIR``; 300 test images), scored on
+  absolute rotations; its 100 calibration images (other unseen instances) serve
+  ``--calibrate-on train:100``. The input is the tight box crop of the object mask.
 
 Each result records the sha256 of the sorted selected ids, so a report states exactly which
 items were scored.
@@ -14,6 +18,8 @@ items were scored.
 from __future__ import annotations
 
 import hashlib
+import io
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -21,6 +27,7 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 from PIL import Image
 
+from .. import so3
 from .pascal3d import select_objects
 
 
@@ -40,14 +47,17 @@ def ids_sha256(ids: List[str]) -> str:
     return hashlib.sha256("\n".join(sorted(ids)).encode()).hexdigest()
 
 
+def _crop(source: "Path | io.BytesIO", bbox: tuple) -> Image.Image:
+    """The box ``(x1, y1, x2, y2)`` (pixel edges, rounded, clipped to the image) of an RGB image."""
+    with Image.open(source) as im:
+        im = im.convert("RGB")
+        x1, y1, x2, y2 = bbox
+        box = (max(0, int(round(x1))), max(0, int(round(y1))), min(im.width, int(round(x2))), min(im.height, int(round(y2))))
+        return im.crop(box)
+
+
 def _crop_loader(path: Path, bbox: tuple) -> Callable[[], Image.Image]:
-    def load() -> Image.Image:
-        with Image.open(path) as im:
-            im = im.convert("RGB")
-            x1, y1, x2, y2 = bbox
-            box = (max(0, int(round(x1))), max(0, int(round(y1))), min(im.width, int(round(x2))), min(im.height, int(round(y2))))
-            return im.crop(box)
-    return load
+    return lambda: _crop(path, bbox)
 
 
 class Benchmark:
@@ -108,12 +118,92 @@ class TurntableHeldout(Benchmark):
         return out
 
 
+class SyntheticHeldout(Benchmark):
+    """A folder written by ``builders.heldout``: ``benchmark.json`` (name, version, the sha256 of
+    each list), ``test.jsonl`` (scored), ``calibration.jsonl`` (the calibration split) and
+    ``images/``. Rows give ``image_id``, ``file``, ``sha256`` of the image, ``bbox_xyxy``
+    (integer pixel edges) and ``R`` (camera-from-object, OpenCV axes); the lists are checked
+    against their recorded sha256 and every image against its own when it is loaded."""
+
+    version = 1
+
+    def __init__(self, name: str, description: str) -> None:
+        self.name, self.description = name, description
+
+    def _meta(self, root: Path) -> Dict:
+        path = root / "benchmark.json"
+        try:
+            meta = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ValueError(f"{path}: not found; write the benchmark with python -m builders.heldout --out {root}") from None
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: cannot read it ({exc})") from None
+        if not isinstance(meta, dict) or meta.get("benchmark") != self.name:
+            raise ValueError(f"{path}: is not a {self.name} benchmark (benchmark = {meta.get('benchmark') if isinstance(meta, dict) else None!r})")
+        if meta.get("version") != self.version:
+            raise ValueError(f"{path}: version {meta.get('version')!r}; this library reads version {self.version}")
+        return meta
+
+    def _items(self, data: str, split: str) -> List[Item]:
+        root = Path(data)
+        meta = self._meta(root)
+        name = f"{split}.jsonl"
+        path = root / name
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read it ({exc.strerror})") from None
+        expected = meta.get("files", {}).get(name)
+        if hashlib.sha256(raw).hexdigest() != expected:
+            raise ValueError(f"{path}: its sha256 differs from the one in benchmark.json (the ground truth was changed)")
+        items = []
+        for n, line in enumerate(raw.decode("utf-8").splitlines(), 1):
+            try:
+                row = json.loads(line)
+                R = np.asarray(row["R"], dtype=np.float64).reshape(3, 3)
+                bbox = tuple(float(v) for v in row["bbox_xyxy"])
+                image, sha, image_id, az = root / row["file"], str(row["sha256"]), str(row["image_id"]), float(row["azimuth"])
+            except (ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"{path}: line {n}: not a benchmark row ({type(exc).__name__}: {exc})") from None
+            if len(bbox) != 4 or not bool(so3.is_rotation(R, atol=1e-6)):
+                raise ValueError(f"{path}: line {n}: bbox_xyxy needs 4 numbers and R must be a rotation")
+            if root.resolve() not in image.resolve().parents:
+                raise ValueError(f"{path}: line {n}: file {row['file']!r} lies outside {root}")
+            items.append(Item(image_id, R, az, None, _checked_crop_loader(image, sha, bbox)))
+        return items
+
+    def items(self, data: str, split: str = "test") -> List[Item]:
+        return self._items(data, "test")
+
+    def train_ids(self, data: str) -> List[str]:
+        return [it.image_id for it in self._items(data, "calibration")]
+
+    def calibration_items(self, data: str, n: int, seed: int) -> List[Item]:
+        """``n`` calibration items drawn with ``seed`` (all 100 with the default ``train:100``)."""
+        cal = self._items(data, "calibration")
+        if n > len(cal):
+            raise ValueError(f"{self.name}: asked for {n} calibration items, {data} has {len(cal)}")
+        pick = np.sort(np.random.default_rng(seed).choice(len(cal), size=n, replace=False))
+        return [cal[i] for i in pick]
+
+
+def _checked_crop_loader(path: Path, sha256: str, bbox: tuple) -> Callable[[], Image.Image]:
+    def load() -> Image.Image:
+        data = path.read_bytes()
+        if hashlib.sha256(data).hexdigest() != sha256:
+            raise ValueError(f"{path}: its sha256 differs from the benchmark's record")
+        return _crop(io.BytesIO(data), bbox)
+    return load
+
+
 BENCHMARKS: Dict[str, Benchmark] = {
     b.name: b
     for b in (
         Pascal3DCar("pascal", "pascal3d-car-voc", "PASCAL3D+ 1.1 VOC val cars, non-occluded, non-truncated, with keypoints"),
         Pascal3DCar("imagenet", "pascal3d-car-imagenet", "PASCAL3D+ 1.1 ImageNet val cars, non-occluded, non-truncated, with keypoints"),
         TurntableHeldout(),
+        SyntheticHeldout("synthetic-cars-heldout", "single rendered images of procedural cars unseen in training "
+                         "(builders.heldout); 100 calibration images of other unseen cars"),
     )
 }
 
