@@ -341,7 +341,9 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def _old_name(out: Path) -> Path:
-    return out.with_name(out.name + ".old")
+    """Where the fallback replacement parks the old release for a moment (a name no user picks,
+    so that :func:`recover_release` never touches a user's own ``<name>.old`` backup)."""
+    return out.with_name(f".{out.name}.replaced-by-acciturn")
 
 
 def recover_release(out: "str | os.PathLike") -> None:
@@ -359,7 +361,7 @@ def recover_release(out: "str | os.PathLike") -> None:
 def replace_release(tmp: Path, out: Path) -> Path:
     """Move the finished release ``tmp`` to ``out``, replacing a release there. Atomic where
     the OS can exchange two directories (Linux): ``out`` is always a whole release, old or new.
-    Elsewhere the old release is renamed to ``<out>.old`` first (put back by
+    Elsewhere the old release is renamed to ``.<name>.replaced-by-acciturn`` first (put back by
     :func:`recover_release` if killed in between)."""
     (tmp / PARTIAL_MARKER).unlink(missing_ok=True)
     if not out.exists():

@@ -187,7 +187,7 @@ def _work_problem(work: Path) -> Optional[str]:
 
 
 _WORK_NAMES = {STATE_FILE, "sources", "report", "stage1", "release-uncalibrated", "release-uncalibrated.partial",
-               "release-uncalibrated.old"}
+               ".release-uncalibrated.replaced-by-acciturn"}
 
 
 def _reset_work(work: Path, state: Dict[str, Any]) -> None:

@@ -22,7 +22,7 @@ from acciturn_data.writer import OWNERS, OutputError, check_output, read_json_di
 
 from .build import STATE_FILE, BuildLocked, _reset_work, _work_problem, build, work_lock
 
-DEMO_ENTRIES = ("release", "release.partial", "release.old", "work")
+DEMO_ENTRIES = ("release", "release.partial", ".release.replaced-by-acciturn", "work")
 
 
 def _demo_problem(out: Path) -> Optional[str]:

@@ -163,7 +163,7 @@ def test_killed_replacement_leaves_the_old_or_the_new_release(tmp_path, no_excha
     out = tmp_path / "r"
     seen = set()
     for kill_at in range(1, 200):
-        if not out.exists() and not (tmp_path / "r.old").exists():
+        if not out.exists() and not (tmp_path / ".r.replaced-by-acciturn").exists():
             make_release(out, videos=2, frames=3, version="0.0.1")
         res = subprocess.run([sys.executable, str(script), str(kill_at), str(out), "1" if no_exchange else "0"],
                              capture_output=True, text=True, cwd=ROOT)
@@ -184,3 +184,15 @@ def test_killed_replacement_leaves_the_old_or_the_new_release(tmp_path, no_excha
     assert seen == {"0.0.1", "0.0.2"} and kill_at > 10
     assert sorted(p.name for p in tmp_path.iterdir()) == ["child.py", "r"]
     assert json.loads((out / "manifest.json").read_text())["version"] == "0.0.2"
+
+
+@pytest.mark.parametrize("no_exchange", [False, True], ids=["exchange", "two-renames"])
+def test_a_users_own_old_backup_is_never_touched(tmp_path, monkeypatch, no_exchange):
+    import acciturn_data.writer as writer
+
+    if no_exchange:
+        monkeypatch.setattr(writer, "_exchange", lambda a, b: False)
+    backup = make_release(tmp_path / "r.old", videos=2, frames=3)
+    out = make_release(tmp_path / "r", videos=2, frames=3)
+    make_release_into(out, overwrite=True)
+    assert acciturn_data.open_release(backup).version == "0.0.1" and verify_release(backup) == []
