@@ -13,7 +13,10 @@ shards unless it alone exceeds the shard size target.
 
 from __future__ import annotations
 
+import os
 import re
+from pathlib import Path
+from typing import Optional
 
 MANIFEST = "manifest.json"
 INDEX = "index.parquet"
@@ -42,3 +45,59 @@ def sample_key(video_id: str, frame_index: int) -> str:
 def shard_name(split: str, number: int) -> str:
     """Relative path of shard ``number`` of ``split``."""
     return f"{SHARD_DIR}/{split}-{number:06d}.tar"
+
+
+# -- paths named by a release or a mirror ----------------------------------------------------
+# Every path a manifest or an index names is relative to the release root, in POSIX form, and
+# made of parts that start with a letter, digit or '_' followed by letters, digits, '_', '-'
+# or '.': no absolute paths, no '.'/'..' parts, no empty parts, no backslashes, no drive
+# letters or other ':' forms, no hidden names. The manifest schema carries the same pattern.
+REL_PATH_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9._-]{0,254}(/[A-Za-z0-9_][A-Za-z0-9._-]{0,254}){0,15}$"
+_REL_PATH = re.compile(REL_PATH_PATTERN)
+
+
+class UnsafePathError(ValueError):
+    """A path from a release or a mirror that could leave the release folder."""
+
+
+def check_rel_path(rel: object, where: str) -> str:
+    """Return ``rel`` if it is a safe release-relative path (see :data:`REL_PATH_PATTERN`);
+    otherwise raise :class:`UnsafePathError` naming ``where`` and the path."""
+    if not isinstance(rel, str) or not _REL_PATH.fullmatch(rel):  # fullmatch: no final newline either
+        why = "not a string" if not isinstance(rel, str) else (
+            "absolute" if rel.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", rel) else
+            "has a '..' or '.' part" if any(p in (".", "..") for p in re.split(r"[/\\]", rel)) else
+            "has a backslash" if "\\" in rel else
+            "not a plain relative path (parts are letters, digits, '_', '-', '.', not starting with '.' or '-')")
+        raise UnsafePathError(f"{where}: unsafe path {rel!r} ({why}); release paths stay inside the release folder")
+    return rel
+
+
+def _inside(path: Path, root: Path) -> bool:
+    return path == root or root in path.parents
+
+
+def join_inside(root: "str | os.PathLike", rel: str, where: str, *, target_name: Optional[str] = None) -> Path:
+    """``root / rel`` after checking that it cannot reach outside ``root``.
+
+    ``rel`` must pass :func:`check_rel_path`, and no directory between ``root`` and the file may
+    be a symbolic link leading out of ``root`` (the existing part of the path is resolved). The
+    file itself may be a symbolic link only into ``root`` or, when ``target_name`` is given, to
+    a file of that name (the content-addressed blobs a download links to are named by their
+    sha256). The path need not exist. Raises :class:`UnsafePathError` naming ``where``.
+    """
+    check_rel_path(rel, where)
+    base = Path(root)
+    real_root = base.resolve()
+    path = base.joinpath(*rel.split("/"))
+    parent = path.parent
+    while not parent.exists() and parent != base:  # the deepest existing folder on the way
+        parent = parent.parent
+    if not _inside(parent.resolve(), real_root):
+        raise UnsafePathError(f"{where}: path {rel!r} leads out of {base} through a symbolic link "
+                              f"({parent} -> {parent.resolve()})")
+    if path.is_symlink():
+        real = path.resolve()
+        if not (_inside(real, real_root) or (target_name is not None and real.name == target_name)):
+            raise UnsafePathError(f"{where}: {path} is a symbolic link to {real}, outside {base}")
+    return path

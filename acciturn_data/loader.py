@@ -25,7 +25,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image, UnidentifiedImageError
 
-from .format import INDEX, MANIFEST, SPLITS, VIDEOS
+from .format import INDEX, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path, join_inside
 from .schema import SchemaError, check_schema_version, fast_schema_errors, validate
 
 
@@ -61,10 +61,15 @@ class LocalFiles:
         return path.read_bytes()
 
     def fetch(self, rel: str, sha256: Optional[str] = None, size: Optional[int] = None) -> Path:
-        path = self.root / rel
+        try:
+            path = join_inside(self.root, rel, f"{self.root / MANIFEST}", target_name=sha256)
+        except UnsafePathError as exc:
+            raise ReleaseError(str(exc)) from None
         if not path.is_file():
             raise ReleaseError(f"{path}: listed in the manifest but missing")
-        return path
+        # a link into the blob cache (a downloaded release) is followed now, so that readers keep
+        # the file they opened when an update swaps in a new folder
+        return path.resolve() if path.is_symlink() else path
 
 
 @dataclass
@@ -99,6 +104,16 @@ class Release:
         """Local path of release file ``rel`` (downloaded and checked first for remote sources)."""
         entry = self.file_entry(rel)
         return self.files.fetch(rel, entry["sha256"], entry["size"])
+
+    def repair(self, rel: str) -> bool:
+        """After a checksum failure in ``rel``: hash the cached copy of a remote file and, when it
+        is corrupt, fetch it again (True); False when there is nothing to repair (local releases,
+        or the cached copy is intact and the release itself is corrupt)."""
+        repair = getattr(self.files, "repair", None)
+        if repair is None:
+            return False
+        entry = self.file_entry(rel)
+        return bool(repair(rel, entry["sha256"], entry["size"]))
 
     def select(
         self,
@@ -151,22 +166,158 @@ def _resolve_files(source: Source, version: Optional[str] = None) -> Any:
     return LocalFiles(Path(os.fspath(source)).expanduser())
 
 
-def open_release(source: Source = None, version: Optional[str] = None) -> Release:
+def max_table_bytes() -> int:
+    """Largest ``index.parquet`` / ``videos.parquet`` a release may have, in bytes
+    (``$ACCITURN_MAX_INDEX_BYTES``, default 1 GiB); checked against the manifest before reading."""
+    return int(os.environ.get("ACCITURN_MAX_INDEX_BYTES", 1 << 30))
+
+
+def read_parquet_bytes(data: bytes, where: str) -> pa.Table:
+    """Parse a Parquet file held in memory, single-threaded.
+
+    Parsing Python-owned bytes with Arrow's thread pool (``pq.read_table(pa.BufferReader(b))``
+    with threads) lets a pool thread drop the last reference to the bytes after the call has
+    returned; that needs the GIL, and a thread asking for the GIL while the interpreter is
+    exiting is ended with ``pthread_exit``, whose unwinding through Arrow's ``noexcept`` frames
+    calls ``std::terminate`` (exit 134, "terminate called without an active exception"). Read
+    without threads, nothing outlives the call.
+    """
+    try:
+        return pq.ParquetFile(pa.BufferReader(data)).read(use_threads=False)
+    except (pa.ArrowException, OSError) as exc:
+        raise ReleaseError(f"{where}: not a readable Parquet file ({exc})") from None
+
+
+def manifest_path_problems(manifest: Dict[str, Any], where: str) -> List[str]:
+    """Unsafe, duplicated or reserved paths in the manifest's ``files`` list (empty when all
+    are fine); each problem names ``where`` and the path."""
+    files = manifest.get("files")
+    if not isinstance(files, list):
+        return []
+    problems: List[str] = []
+    seen: Dict[str, int] = {}
+    for i, entry in enumerate(files):
+        rel = entry.get("path") if isinstance(entry, dict) else None
+        try:
+            check_rel_path(rel, f"{where}: files[{i}]")
+        except UnsafePathError as exc:
+            problems.append(str(exc))
+            continue
+        if rel == MANIFEST:
+            problems.append(f"{where}: files[{i}] lists {MANIFEST} itself")
+        if rel in seen:
+            problems.append(f"{where}: files[{i}] repeats the path {rel!r} of files[{seen[rel]}]")
+        seen.setdefault(rel, i)
+    return problems
+
+
+# index columns the loader reads, and the ones that may never be null
+_INDEX_COLUMNS = ("key", "video_id", "frame_index", "split", "category", "shard", "sample_offset", "sample_size",
+                  "sample_sha256", "jpg_offset", "jpg_size", "json_offset", "json_size", "mask_offset", "mask_size",
+                  "R_sfm", "R_cali", "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
+_INDEX_NOT_NULL = ("key", "video_id", "frame_index", "split", "shard", "sample_offset", "sample_size", "sample_sha256",
+                   "jpg_offset", "jpg_size", "json_offset", "json_size")
+
+
+def _keys(index: pa.Table, bad: np.ndarray, limit: int = 5) -> str:
+    keys = [index["key"][int(i)].as_py() for i in np.flatnonzero(bad)[:limit]]
+    more = int(bad.sum()) - len(keys)
+    return ", ".join(map(str, keys)) + (f" and {more} more" if more > 0 else "")
+
+
+def index_problems(index: pa.Table, manifest: Dict[str, Any], where: str = INDEX) -> List[str]:
+    """Rows of ``index`` a reader would trip on, one problem per kind naming up to five keys.
+
+    Checked: the columns exist; no required cell is null; every key has one row; each row's
+    shard is listed in the manifest as a shard; byte ranges are non-negative and inside the
+    shard's size from the manifest; every member lies inside its sample's span.
+    """
+    return index_faults(index, manifest, where)[0]
+
+
+def index_faults(index: pa.Table, manifest: Dict[str, Any], where: str = INDEX) -> Tuple[List[str], np.ndarray]:
+    """:func:`index_problems`, and a boolean array marking the rows whose byte ranges must not be
+    read (all rows when the table itself is unusable)."""
+    missing = [c for c in _INDEX_COLUMNS if c not in index.column_names]
+    if missing:
+        return [f"{where}: missing column(s) {', '.join(missing)}"], np.ones(index.num_rows, bool)
+    problems = []
+    nulls = [c for c in _INDEX_NOT_NULL if index[c].null_count]
+    if nulls:
+        return [f"{where}: null values in column(s) {', '.join(nulls)}"], np.ones(index.num_rows, bool)
+    counts = pc.value_counts(index["key"]).to_pylist()
+    dups = sorted(c["values"] for c in counts if c["counts"] > 1)
+    if dups:
+        problems.append(f"{where}: {len(dups)} key(s) have more than one row (e.g. {', '.join(dups[:5])}); "
+                        "a sample must appear once")
+    shard_sizes = {e["path"]: e["size"] for e in manifest["files"] if e.get("role") == "shard"}
+    shards = index["shard"].to_pylist()
+    unlisted = sorted(set(shards) - set(shard_sizes))
+    if unlisted:
+        problems.append(f"{where}: rows name shard(s) the manifest does not list as shards: "
+                        + ", ".join(repr(s) for s in unlisted[:5]) + (f" and {len(unlisted) - 5} more" if len(unlisted) > 5 else ""))
+    size = np.array([shard_sizes.get(s, -1) for s in shards], dtype=np.int64)
+    col = {c: index[c].to_numpy(zero_copy_only=False) for c in ("sample_offset", "sample_size", "jpg_offset", "jpg_size",
+                                                                 "json_offset", "json_size")}
+    lo, n = col["sample_offset"].astype(np.int64), col["sample_size"].astype(np.int64)
+    listed = size >= 0
+    bad = listed & ((lo < 0) | (n <= 0) | (lo > size) | (n > size - np.maximum(lo, 0)))
+    if bad.any():
+        problems.append(f"{where}: {int(bad.sum())} row(s) have a sample byte range that is negative or beyond "
+                        f"the shard's size in the manifest: {_keys(index, bad)}")
+    ok = listed & ~bad
+    hi = lo + n
+    has_mask = pc.is_valid(index["mask_offset"]).to_numpy(zero_copy_only=False)
+    half = has_mask != pc.is_valid(index["mask_size"]).to_numpy(zero_copy_only=False)
+    if half.any():
+        problems.append(f"{where}: {int(half.sum())} row(s) have only one of mask_offset and mask_size: {_keys(index, half)}")
+    members = [("jpg", col["jpg_offset"], col["jpg_size"], ok), ("json", col["json_offset"], col["json_size"], ok),
+               ("mask", pc.fill_null(index["mask_offset"], 0).to_numpy(zero_copy_only=False),
+                pc.fill_null(index["mask_size"], 0).to_numpy(zero_copy_only=False), ok & has_mask & ~half)]
+    unreadable = ~ok | half
+    for name, off, length, checked in members:
+        off, length = off.astype(np.int64), length.astype(np.int64)
+        outside = checked & ((off < lo) | (off > hi) | (length < 0) | (length > hi - off))  # no int64 overflow
+        if outside.any():
+            problems.append(f"{where}: {int(outside.sum())} row(s) place their {name} member outside the sample's "
+                            f"byte range: {_keys(index, outside)}")
+        unreadable |= outside
+    return problems, unreadable
+
+
+def open_release(source: Source = None, version: Optional[str] = None, *, check_index: bool = True) -> Release:
     """Open a release from a directory or a remote source and check its manifest.
 
-    The manifest must follow the manifest schema at the library's major version, and the
-    index and video tables must match their sha256 in it. ``version`` selects a version on a
-    remote source (see :mod:`acciturn_data.remote`) and must match the manifest's.
+    The manifest must follow the manifest schema at the library's major version (every path in
+    it relative and inside the release), and the index and video tables must match their size
+    and sha256 in it. With ``check_index`` (the default) a release whose index has duplicated
+    keys, byte ranges outside their shard or members outside their sample is refused (see
+    :func:`index_problems`). ``version`` selects a version on a remote source (see
+    :mod:`acciturn_data.remote`) and must match the manifest's. A local folder replaced while
+    it is opened (``acciturn download`` swaps in an update) is opened again.
     """
     files = _resolve_files(source, version)
+    for attempt in range(3):
+        raw = files.manifest_bytes()
+        try:
+            return _open(files, raw, version, check_index)
+        except ReleaseError:
+            if attempt == 2 or not isinstance(files, LocalFiles) or files.manifest_bytes() == raw:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _open(files: Any, raw: bytes, version: Optional[str], check_index: bool) -> Release:
     where = f"{files.describe()}/{MANIFEST}"
-    raw = files.manifest_bytes()
     try:
         manifest = json.loads(raw)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ReleaseError(f"{where}: not valid JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != "acciturn-data":
         raise ReleaseError(f"{where}: not an acciturn-data manifest")
+    problems = manifest_path_problems(manifest, where)
+    if problems:
+        raise ReleaseError("; ".join(problems))
     try:
         check_schema_version(manifest.get("schema_version", "?"), where)
         validate("manifest", manifest, where)
@@ -177,15 +328,25 @@ def open_release(source: Source = None, version: Optional[str] = None) -> Releas
     release = Release(files, manifest, pa.table({}), pa.table({}), raw)
     tables = []
     for rel in (INDEX, VIDEOS):
-        path = release.fetch(rel)
         entry = release.file_entry(rel)
+        if entry["size"] > max_table_bytes():
+            raise ReleaseError(f"{where}: {rel} is {entry['size']} bytes, more than the limit of {max_table_bytes()} "
+                               "(ACCITURN_MAX_INDEX_BYTES)")
+        path = release.fetch(rel)
+        actual_size = path.stat().st_size
+        if actual_size != entry["size"]:
+            raise ReleaseError(f"{path}: {actual_size} bytes, the manifest says {entry['size']}")
         data = path.read_bytes()
         if _sha256(data) != entry["sha256"]:
             raise ReleaseError(
                 f"{files.describe()}/{rel}: sha256 {_sha256(data)} does not match the manifest's {entry['sha256']}"
             )
-        tables.append(pq.read_table(pa.BufferReader(data)))
+        tables.append(read_parquet_bytes(data, f"{files.describe()}/{rel}"))
     release.index, release.videos = tables
+    if check_index:
+        problems = index_problems(release.index, manifest, f"{files.describe()}/{INDEX}")
+        if problems:
+            raise ReleaseError("; ".join(problems))
     return release
 
 
@@ -271,6 +432,7 @@ class AcciTurnDataset:
         self._checked = bytearray(len(self.keys))  # records already validated in this process
         self._paths: Dict[str, Path] = {}
         self._handles: Dict[Tuple[int, str], int] = {}
+        self._repaired: set = set()
 
     # -- basics ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -308,6 +470,13 @@ class AcciTurnDataset:
             fd = self._handles[key] = os.open(self._path(shard), os.O_RDONLY)
         return fd
 
+    def _forget(self, shard: str) -> None:
+        """Drop the cached path and open descriptor of ``shard`` (after it was fetched again)."""
+        self._paths.pop(shard, None)
+        fd = self._handles.pop((os.getpid(), shard), None)
+        if fd is not None:
+            os.close(fd)
+
     def _read(self, shard: str, offset: int, size: int) -> bytes:
         data = os.pread(self._fd(shard), size, offset)
         if len(data) != size:
@@ -325,6 +494,12 @@ class AcciTurnDataset:
         if len(data) != size:
             raise ReleaseError(f"{self._path(shard)}: truncated in sample {self.keys[i]}")
         if _sha256(data) != self._span[2][i]:
+            if buf is not None:  # part of a longer read: read the sample again on its own
+                return self._sample_bytes(i)
+            if shard not in self._repaired and self.release.repair(shard):
+                self._repaired.add(shard)  # the cached blob was corrupt and has been fetched again
+                self._forget(shard)
+                return self._sample_bytes(i)
             raise ReleaseError(
                 f"{self._path(shard)}: sample {self.keys[i]} (bytes {lo}-{lo + size}: "
                 f"{', '.join(self._member_names(i))}) does not match its sha256 in {INDEX} (corrupt shard)"

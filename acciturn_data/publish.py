@@ -19,7 +19,9 @@ import shutil
 from pathlib import Path
 from typing import Any, Dict, Optional
 
-from .loader import Release, open_release
+from .format import MANIFEST, UnsafePathError, join_inside
+from .loader import Release, ReleaseError, open_release
+from .writer import check_output, remove_ours
 
 PAPER = {
     "title": "Accidental Turntables: Learning 3D Pose by Watching Objects Turn",
@@ -162,20 +164,33 @@ def dataset_citation(release: Release, repo: str) -> str:
     )
 
 
-def stage(release_dir: "str | os.PathLike", repo: str, out: "str | os.PathLike") -> Path:
-    """Write the release files (hard links where possible) and the generated metadata to ``out``."""
-    release = open_release(release_dir)
+def stage(release_dir: "str | os.PathLike", repo: str, out: "str | os.PathLike", *, overwrite: bool = False) -> Path:
+    """Write the release files (hard links where possible) and the generated metadata to ``out``.
+
+    ``out`` may be missing or empty; a staging folder written here before is replaced only with
+    ``overwrite``; anything else (or ``out`` inside or above the release) is refused. Every path
+    from the manifest is joined inside the release and inside ``out``."""
     src, dst = Path(release_dir), Path(out)
+    check_output(dst, "staging", overwrite=overwrite, inputs=[src])
+    release = open_release(release_dir)
+    if dst.exists() and any(dst.iterdir()):
+        remove_ours(dst)  # our earlier staging, replaced as asked
     dst.mkdir(parents=True, exist_ok=True)
-    for rel in [e["path"] for e in release.manifest["files"]] + ["manifest.json"]:
-        target = dst / rel
+    where = f"{src / MANIFEST}"
+    for entry in release.manifest["files"] + [{"path": MANIFEST, "sha256": None}]:
+        rel = entry["path"]
+        try:  # both ends stay inside their folders, whatever the manifest says
+            source = join_inside(src, rel, where, target_name=entry["sha256"])
+            target = join_inside(dst, rel, where)
+        except UnsafePathError as exc:
+            raise ReleaseError(str(exc)) from None
         target.parent.mkdir(parents=True, exist_ok=True)
-        if target.exists():
+        if target.is_symlink() or target.exists():
             target.unlink()
         try:
-            os.link(src / rel, target)
+            os.link(source, target)
         except OSError:
-            shutil.copy2(src / rel, target)
+            shutil.copy2(source, target)
     base_url = f"https://huggingface.co/datasets/{repo}/resolve/v{release.version}"
     (dst / "README.md").write_text(dataset_card(release, repo), encoding="utf-8")
     (dst / "croissant.json").write_text(json.dumps(croissant(release, base_url), indent=2) + "\n", encoding="utf-8")
@@ -191,11 +206,14 @@ def publish(
     out: Optional["str | os.PathLike"] = None,
     token: Optional[str] = None,
     private: bool = False,
+    overwrite: bool = False,
 ) -> Path:
-    """Stage the release with its metadata and, unless ``dry_run``, upload it to the dataset
-    repo ``repo`` and tag the commit ``v<version>``. Returns the staging folder."""
+    """Stage the release with its metadata (see :func:`stage`; default folder
+    ``<release>.publish``) and, unless ``dry_run``, upload it to the dataset repo ``repo`` and
+    tag the commit ``v<version>``. Returns the staging folder."""
     release = open_release(release_dir)
-    staged = stage(release_dir, repo, out or Path(release_dir).with_name(Path(release_dir).name + ".publish"))
+    staged = stage(release_dir, repo, out or Path(release_dir).with_name(Path(release_dir).name + ".publish"),
+                   overwrite=overwrite)
     if dry_run:
         return staged
     from huggingface_hub import HfApi

@@ -1,11 +1,14 @@
 """A real HTTP server on 127.0.0.1 for download tests and benchmarks: serves a directory with Range support,
-counts bytes served per path, and can cut, corrupt or refuse transfers on request. With
+counts bytes served per path, and can cut, corrupt, refuse, trickle (a slow server) or never end
+(an endless body) transfers on request, or serve bytes of its choosing at any path (a hostile
+mirror). With
 ``hf_repo`` set it also answers the Hugging Face Hub's ``/datasets/<repo>/resolve/<rev>/<path>``
 routes with the headers ``huggingface_hub`` reads (X-Repo-Commit, ETag, Content-Length)."""
 
 import hashlib
 import re
 import threading
+import time
 from collections import defaultdict
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -22,6 +25,12 @@ class FileServer:
         self.status = {}          # path -> forced status code (e.g. 503)
         self.range_requests = []
         self.ignore_range = False  # answer Range requests with the whole body (200), like some servers
+        self.extra = {}           # path as requested -> bytes served there (paths outside the root included)
+        self.trickle = {}         # path -> bytes per second (the body is sent that slowly)
+        self.trickle_max_s = 10.0  # a trickled transfer is cut after this many seconds
+        self.endless = set()      # paths answered with a body that never ends (no Content-Length)
+        self.endless_max = 64 << 20  # ... up to this many bytes, then the connection is closed
+        self.stopping = threading.Event()
         self.lock = threading.Lock()
         server = self
 
@@ -38,21 +47,28 @@ class FileServer:
                     if not m or m.group(1) not in server.revisions:
                         return None, None
                     return m.group(2), server.root / m.group(2)
-                rel = path.lstrip("/")
-                return rel, server.root / rel
+                rel = path[1:] if path.startswith("/") else path
+                target = (server.root / rel).resolve()
+                inside = target == server.root.resolve() or server.root.resolve() in target.parents
+                return rel, target if inside else None  # files outside the root only through ``extra``
 
             def _head_or_get(self, body):
                 rel, path = self._resolve()
                 with server.lock:
                     server.requests[rel] += 1
                 forced = server.status.get(rel)
-                if forced or path is None or not path.is_file():
+                if rel in server.endless and body and not forced:
+                    return self._endless(rel)
+                if rel in server.extra and not forced:
+                    data = server.extra[rel]
+                elif forced or path is None or not path.is_file():
                     code = forced or 404
                     self.send_response(code)
                     self.send_header("Content-Length", "0")
                     self.end_headers()
                     return
-                data = path.read_bytes()
+                else:
+                    data = path.read_bytes()
                 if rel in server.corrupt:
                     data = data[:-1] + bytes([data[-1] ^ 0xFF])
                 start = 0
@@ -80,6 +96,8 @@ class FileServer:
                 self.end_headers()
                 if not body:
                     return
+                if rel in server.trickle:
+                    return self._trickle(rel, part, server.trickle[rel])
                 cut = server.cut_after.pop(rel, None)
                 if cut is not None:
                     self.wfile.write(part[:cut])
@@ -91,6 +109,39 @@ class FileServer:
                 self.wfile.write(part)
                 with server.lock:
                     server.bytes_served[rel] += len(part)
+
+            def _trickle(self, rel, part, rate):
+                """Send ``part`` at ``rate`` bytes/s in small pieces; cut after ``trickle_max_s``."""
+                piece = max(1, int(rate) // 10)
+                start = time.monotonic()
+                try:
+                    for i in range(0, len(part), piece):
+                        if server.stopping.is_set() or time.monotonic() - start > server.trickle_max_s:
+                            break
+                        self.wfile.write(part[i:i + piece])
+                        self.wfile.flush()
+                        with server.lock:
+                            server.bytes_served[rel] += len(part[i:i + piece])
+                        time.sleep(piece / rate)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass
+                self.close_connection = True
+
+            def _endless(self, rel):
+                """A 200 answer without Content-Length whose body goes on (up to ``endless_max``)."""
+                self.send_response(200)
+                self.end_headers()
+                block = b"{" + b" " * 65535
+                sent = 0
+                try:
+                    while sent < server.endless_max and not server.stopping.is_set():
+                        self.wfile.write(block)
+                        sent += len(block)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass
+                with server.lock:
+                    server.bytes_served[rel] += sent
+                self.close_connection = True
 
             def do_GET(self):
                 self._head_or_get(True)
@@ -108,6 +159,7 @@ class FileServer:
         return self
 
     def __exit__(self, *exc):
+        self.stopping.set()
         self.httpd.shutdown()
         self.httpd.server_close()
 

@@ -1,8 +1,13 @@
 """Full integrity check of a release: every checksum, every member, every record.
 
 :func:`verify_release` returns a list of problems, each naming the file (and member) at
-fault; an empty list means the release is intact. Shard members are only hashed and, for
-``.json``, parsed as JSON: nothing in a shard is ever unpickled or executed.
+fault; an empty list means the release is intact. It goes on past a problem, so one run lists
+all of them: every missing or altered file, files in the folder the manifest does not list,
+index rows that are duplicated or point outside their shard, tar members that are not regular
+files or whose names repeat (plain WebDataset readers would serve a different copy), members
+the index does not know, and records that break the schema or disagree with the index. Shard
+members are only hashed and, for ``.json``, parsed as JSON: nothing in a shard is ever
+unpickled or executed, and no byte range from the index is read before it is checked.
 """
 
 from __future__ import annotations
@@ -13,119 +18,176 @@ import os
 import tarfile
 from collections import Counter
 from pathlib import Path
-from typing import Dict, List, Tuple, Union
+from typing import Dict, List, Optional, Tuple, Union
 
-from .format import MANIFEST
-from .loader import _MEMBER_SUFFIX, ReleaseError, open_release
+from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, check_rel_path
+from .loader import _MEMBER_SUFFIX, LocalFiles, Release, ReleaseError, index_faults, open_release
 from .schema import schema_errors
-from .writer import sha256_file
+from .writer import STAGING_FILES, sha256_file
 
 _INDEX_FIELDS = ("key", "video_id", "frame_index", "split", "category", "R_sfm", "R_cali",
                  "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
 
 
 def _check_file(path: str, size: int, sha256: str) -> List[str]:
-    if not os.path.isfile(path):
-        return [f"{path}: missing (listed in {MANIFEST})"]
     actual_size = os.path.getsize(path)
-    actual = sha256_file(Path(path))
-    problems = []
     if actual_size != size:
-        problems.append(f"{path}: size {actual_size} bytes, manifest says {size}")
+        return [f"{path}: size {actual_size} bytes, manifest says {size}"]
+    actual = sha256_file(Path(path))
     if actual != sha256:
-        problems.append(f"{path}: sha256 {actual} does not match the manifest's {sha256}")
-    return problems
+        return [f"{path}: sha256 {actual} does not match the manifest's {sha256}"]
+    return []
 
 
-def _shard_members(path: str) -> Tuple[Dict[str, Tuple[int, int]], List[str]]:
-    """Members of a tar as name -> (data offset, size), and problems met while parsing."""
-    members: Dict[str, Tuple[int, int]] = {}
+_KIND = {tarfile.SYMTYPE: "a symbolic link", tarfile.LNKTYPE: "a hard link", tarfile.CHRTYPE: "a character device",
+         tarfile.BLKTYPE: "a block device", tarfile.FIFOTYPE: "a FIFO", tarfile.DIRTYPE: "a directory"}
+
+
+def _shard_members(path: str) -> Tuple[Dict[str, List[Tuple[int, int]]], List[str]]:
+    """Regular members of a tar as name -> [(data offset, size), ...] (several when a name
+    repeats), and problems met while parsing: repeated names, members that are not regular files
+    or whose names could leave a folder when extracted, truncation."""
+    members: Dict[str, List[Tuple[int, int]]] = {}
+    names: Counter = Counter()
+    problems: List[str] = []
     try:
         with tarfile.open(path, "r:") as tar:
             for info in tar:
-                if info.isfile():
-                    members[info.name] = (info.offset_data, info.size)
+                names[info.name] += 1
+                if info.isreg():
+                    members.setdefault(info.name, []).append((info.offset_data, info.size))
+                    continue
+                kind = _KIND.get(info.type, f"of tar type {info.type!r}")
+                link = f" to {info.linkname}" if info.issym() or info.islnk() else ""
+                problems.append(f"{path}: member {info.name} is {kind}{link}, not a regular file")
     except (tarfile.TarError, OSError, EOFError) as exc:
-        return members, [f"{path}: unreadable tar ({exc})"]
-    problems = []
-    end = max((o + s for o, s in members.values()), default=0)
+        return members, problems + [f"{path}: unreadable tar ({exc})"]
+    for name, n in sorted(names.items()):
+        if n > 1:
+            problems.append(f"{path}: member name {name} appears {n} times (a WebDataset reader would serve one of "
+                            "them under that key)")
+        try:
+            check_rel_path(name, path)
+        except UnsafePathError:
+            problems.append(f"{path}: member name {name!r} is not a plain relative name (it could leave the folder "
+                            "it is extracted to)")
+    end = max((o + s for spans in members.values() for o, s in spans), default=0)
     if end > os.path.getsize(path):
         problems.append(f"{path}: truncated (members end at byte {end}, file has {os.path.getsize(path)})")
     return members, problems
 
 
+def _unlisted_files(release: Release) -> List[str]:
+    """Files in a local release folder that its manifest does not list (the metadata that
+    ``acciturn publish`` stages next to a release is allowed at the top level)."""
+    if not isinstance(release.files, LocalFiles):
+        return []
+    root = release.files.root
+    listed = {e["path"] for e in release.manifest["files"]} | {MANIFEST, *STAGING_FILES}
+    problems = []
+    for folder, dirs, files in os.walk(root, followlinks=False):
+        rel_dir = Path(folder).relative_to(root)
+        entries = files + [d for d in dirs if (Path(folder) / d).is_symlink()]
+        for name in sorted(entries):
+            rel = (rel_dir / name).as_posix()
+            if rel not in listed:
+                problems.append(f"{root / rel}: in the release folder but not listed in {MANIFEST}")
+    return sorted(problems)
+
+
+def _check_rows(path: str, rows: List[dict], members: Dict[str, List[Tuple[int, int]]], tar_broken: bool) -> List[str]:
+    """Every sample of one shard: its members exist where the index says, its span matches its
+    sha256, its record is JSON, follows the sample schema and agrees with the index."""
+    problems = []
+    with open(path, "rb") as f:
+        for row in rows:
+            names = {m: f"{row['key']}.{suffix}" for m, suffix in _MEMBER_SUFFIX.items() if row[f"{m}_offset"] is not None}
+            missing = [n for n in names.values() if n not in members]
+            if missing and not tar_broken:
+                problems.append(f"{path}: member {', '.join(missing)} is missing")
+            for m, name in names.items():
+                spans = members.get(name, [])
+                if spans and (row[f"{m}_offset"], row[f"{m}_size"]) not in spans:
+                    o, s = spans[0]
+                    problems.append(f"{path}: {INDEX} places member {name} at bytes {row[f'{m}_offset']}+{row[f'{m}_size']}, "
+                                    f"the tar holds it at {o}+{s}")
+            f.seek(row["sample_offset"])
+            span = f.read(row["sample_size"])
+            if hashlib.sha256(span).hexdigest() != row["sample_sha256"]:
+                if not missing:
+                    problems.append(f"{path}: sample {row['key']} ({', '.join(names.values())}) "
+                                    f"does not match its sha256 in {INDEX}")
+                continue
+            start = row["json_offset"] - row["sample_offset"]
+            name = names["json"]
+            try:
+                record = json.loads(span[start: start + row["json_size"]])
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                problems.append(f"{path}: member {name} is not JSON ({exc})")
+                continue
+            errors = schema_errors("sample", record)
+            if errors:
+                problems.append(f"{path}: member {name} violates the sample schema: " + "; ".join(errors))
+                continue
+            diff = [k for k in _INDEX_FIELDS if record[k] != row[k]]
+            if diff:
+                problems.append(f"{path}: member {name} disagrees with {INDEX} on {diff}")
+    return problems
+
+
 def verify_release(source: Union[str, os.PathLike]) -> List[str]:
     """All problems found in the release at ``source`` (empty when it is intact)."""
     try:
-        release = open_release(source)
+        release = open_release(source, check_index=False)
     except ReleaseError as exc:
         return [str(exc)]
     problems: List[str] = []
+    paths: Dict[str, Optional[str]] = {}
     for entry in release.manifest["files"]:
         try:
             path = str(release.fetch(entry["path"]))
         except ReleaseError as exc:
             problems.append(str(exc))
+            paths[entry["path"]] = None
             continue
+        paths[entry["path"]] = path
         problems += _check_file(path, entry["size"], entry["sha256"])
+    problems += _unlisted_files(release)
 
-    rows = release.index.to_pylist()
+    where = f"{release.files.describe()}/{INDEX}"
+    index_problems, unreadable = index_faults(release.index, release.manifest, where)
+    problems += index_problems
+    rows = release.index.to_pylist() if not unreadable.all() else []
     by_shard: Dict[str, List[dict]] = {}
-    for row in rows:
-        by_shard.setdefault(row["shard"], []).append(row)
+    for row, bad in zip(rows, unreadable.tolist()):
+        if not bad:
+            by_shard.setdefault(row["shard"], []).append(row)
     shard_files = [e["path"] for e in release.manifest["files"] if e["role"] == "shard"]
-    for shard in sorted(set(shard_files) | set(by_shard)):
-        if shard not in shard_files:
-            problems.append(f"index.parquet: rows point at {shard}, which the manifest does not list")
-            continue
-        path = str(release.fetch(shard))
+    for shard in shard_files:
+        path = paths.get(shard)
+        if path is None:
+            continue  # already reported as missing
         members, tar_problems = _shard_members(path)
         problems += tar_problems
-        expected = set()
-        with open(path, "rb") as f:
-            for row in by_shard.get(shard, []):
-                names = {m: f"{row['key']}.{suffix}" for m, suffix in _MEMBER_SUFFIX.items() if row[f"{m}_offset"] is not None}
-                expected.update(names.values())
-                missing = [n for n in names.values() if n not in members]
-                if missing and not tar_problems:
-                    problems.append(f"{path}: member {', '.join(missing)} is missing")
-                f.seek(row["sample_offset"])
-                span = f.read(row["sample_size"])
-                if hashlib.sha256(span).hexdigest() != row["sample_sha256"]:
-                    if not missing:
-                        problems.append(f"{path}: sample {row['key']} ({', '.join(names.values())}) "
-                                        "does not match its sha256 in index.parquet")
-                    continue
-                start = row["json_offset"] - row["sample_offset"]
-                data = span[start: start + row["json_size"]]
-                name = names["json"]
-                try:
-                    record = json.loads(data)
-                except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                    problems.append(f"{path}: member {name} is not JSON ({exc})")
-                    continue
-                errors = schema_errors("sample", record)
-                if errors:
-                    problems.append(f"{path}: member {name} violates the sample schema: " + "; ".join(errors))
-                    continue
-                diff = [k for k in _INDEX_FIELDS if record[k] != row[k]]
-                if diff:
-                    problems.append(f"{path}: member {name} disagrees with index.parquet on {diff}")
+        shard_rows = by_shard.get(shard, [])
+        problems += _check_rows(path, shard_rows, members, any("unreadable tar" in p for p in tar_problems))
+        expected = {f"{row['key']}.{suffix}" for row in shard_rows for m, suffix in _MEMBER_SUFFIX.items()
+                    if row[f"{m}_offset"] is not None}
         for name in sorted(set(members) - expected):
-            problems.append(f"{path}: unexpected member {name} (not in index.parquet; never decoded)")
+            problems.append(f"{path}: unexpected member {name} (not in {INDEX}; never decoded)")
 
     counts = Counter(row["video_id"] for row in rows)
     for video in release.videos.to_pylist():
         errors = schema_errors("video", video)
         if errors:
-            problems.append(f"videos.parquet: clip {video['video_id']} violates the video schema: " + "; ".join(errors))
+            problems.append(f"{VIDEOS}: clip {video['video_id']} violates the video schema: " + "; ".join(errors))
         if counts.get(video["video_id"], 0) != video["num_samples"]:
             problems.append(
-                f"videos.parquet: clip {video['video_id']} says {video['num_samples']} samples, "
-                f"index.parquet has {counts.get(video['video_id'], 0)}"
+                f"{VIDEOS}: clip {video['video_id']} says {video['num_samples']} samples, "
+                f"{INDEX} has {counts.get(video['video_id'], 0)}"
             )
     split_counts = Counter(row["split"] for row in rows)
     for split, info in release.manifest["splits"].items():
         if split_counts.get(split, 0) != info["samples"]:
-            problems.append(f"{MANIFEST}: split {split} says {info['samples']} samples, index.parquet has {split_counts.get(split, 0)}")
+            problems.append(f"{MANIFEST}: split {split} says {info['samples']} samples, {INDEX} has {split_counts.get(split, 0)}")
     return problems

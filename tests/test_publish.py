@@ -63,3 +63,20 @@ def test_citations_validate(staged):
     for path in (ROOT / "CITATION.cff", staged / "CITATION.cff"):
         res = subprocess.run([exe, "--validate", "-i", str(path)], capture_output=True, text=True)
         assert res.returncode == 0, f"{path}: {res.stdout}{res.stderr}"
+
+
+def test_staging_never_replaces_a_users_folder(release, tmp_path):
+    from acciturn_data.publish import stage
+    from acciturn_data.writer import OutputError
+
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "index.parquet").write_bytes(b"my own file")
+    with pytest.raises(OutputError, match="mine"):
+        stage(release, "acciturn/cars-fixture", out)
+    assert (out / "index.parquet").read_bytes() == b"my own file" and len(list(out.iterdir())) == 1
+    staged = stage(release, "acciturn/cars-fixture", tmp_path / "ours")
+    with pytest.raises(OutputError, match="--overwrite"):
+        stage(release, "acciturn/cars-fixture", staged)
+    assert stage(release, "acciturn/cars-fixture", staged, overwrite=True) == staged
+    assert (staged / "croissant.json").is_file()
