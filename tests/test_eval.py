@@ -241,8 +241,11 @@ def test_radians_given_as_degrees_are_flagged_whatever_the_count(tmp_path, rows)
                             for k in range(rows)))
     with pytest.raises(PredictionFormatError, match=rf"all {rows} Euler row\(s\) in degrees lie within"):
         read_rotations(path)
-    path.write_text(path.read_text().replace('"inplane": 0.0', '"inplane": 0.0, "unit": "rad"'))
+    text = path.read_text()
+    path.write_text(text.replace('"inplane": 0.0', '"inplane": 0.0, "unit": "rad"'))
     assert len(read_rotations(path).ids) == rows  # the same numbers, declared radians, are fine
+    path.write_text(text.replace('"inplane": 0.0', '"inplane": 0.0, "unit": "deg"'))
+    assert len(read_rotations(path).ids) == rows  # or declared degrees row by row: taken at their word
 
 
 def test_degree_rows_beyond_pi_are_accepted(tmp_path):

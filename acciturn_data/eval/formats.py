@@ -158,7 +158,7 @@ def read_rotations(
     mats: List[np.ndarray] = []
     scores: List[Optional[float]] = []
     first_line: Dict[str, int] = {}
-    euler_abs_max, euler_rows_deg = 0.0, 0
+    euler_abs_max, euler_rows_deg, euler_rows_implicit = 0.0, 0, 0
     for n, row, error in (_rows_csv(text) if is_csv else _rows_jsonl(text)):
         if error:
             problems.append(error)
@@ -207,6 +207,7 @@ def read_rotations(
                 continue
             if unit == "deg":
                 euler_rows_deg += 1
+                euler_rows_implicit += "unit" not in row  # a row stating "unit": "deg" is taken at its word
                 euler_abs_max = max(euler_abs_max, abs(a), abs(e), abs(t))
             R = so3.euler_to_matrix(a, e, t, degrees=unit == "deg")
             convention = "acciturn"  # Euler angles mean the PASCAL3D+ viewpoint in both conventions
@@ -215,9 +216,9 @@ def read_rotations(
         ids.append(image_id)
         mats.append(R)
         scores.append(row.get("score"))
-    if euler_rows_deg and euler_abs_max <= math.pi + 1e-9:
+    if euler_rows_implicit and euler_abs_max <= math.pi + 1e-9:
         problems.append(f"all {euler_rows_deg} Euler row(s) in degrees lie within ±{math.pi:.4f}: radians given with unit deg? "
-                        "(give unit rad)")
+                        '(give unit rad; rows that really are small angles in degrees may say "unit": "deg")')
     if expected_ids is not None:
         for k in ids:
             if k not in expected_ids:
