@@ -10,7 +10,11 @@ Sources:
   ``v<version>`` is used (``acciturn publish`` creates one per release version).
 
 Retries: ``$ACCITURN_RETRIES`` (default 4) per mirror, back-off from ``$ACCITURN_BACKOFF``
-seconds (default 0.5), doubling.
+seconds (default 0.5), doubling. Limits: every transfer has a total deadline of
+``$ACCITURN_DEADLINE`` seconds (default 60) plus its size over ``$ACCITURN_MIN_RATE`` bytes/s
+(default 50000); a mirror that misses it, or sends more bytes than the manifest lists, is left for
+the next one. ``manifest.json`` may be at most ``$ACCITURN_MAX_MANIFEST_BYTES`` (default 16 MiB),
+``index.parquet``/``videos.parquet`` at most ``$ACCITURN_MAX_INDEX_BYTES`` (default 1 GiB).
 
 Cache (``$ACCITURN_CACHE``, default the user cache directory)::
 
@@ -19,8 +23,11 @@ Cache (``$ACCITURN_CACHE``, default the user cache directory)::
     partial/, locks/                 in-flight downloads and their file locks
 
 Each file is hashed while it downloads and moved into ``blobs/`` (atomic rename) only when
-its sha256 matches the manifest; a mismatch deletes the partial file and raises
-:class:`ChecksumError` naming the file and both hashes. Interrupted transfers resume with HTTP
+its sha256 matches the manifest; a mismatch deletes the partial file and tries the next mirror,
+and when no mirror sends the right bytes :class:`ChecksumError` names the file and every hash
+received. A cached blob of the wrong size is fetched again; a blob whose bytes fail a checksum
+when read (or when ``download`` re-hashes it) is deleted and fetched again. A read-only cache
+that holds everything needed works, online or offline. Interrupted transfers resume with HTTP
 ``Range`` from the partial file; transient errors are retried with exponential back-off
 before the next mirror is tried; a file lock keeps two processes from fetching the same blob.
 ``ACCITURN_OFFLINE=1`` or ``HF_HUB_OFFLINE=1``: nothing is fetched, the cache must hold
@@ -31,24 +38,30 @@ from __future__ import annotations
 
 import hashlib
 import http.client
-import io
 import os
+import secrets
 import shutil
 import time
 import urllib.error
 import urllib.request
+from contextlib import contextmanager
 from pathlib import Path
-from typing import List, Optional, Sequence, Union
+from typing import Callable, Dict, Iterator, List, Optional, Sequence, Union
 
 from filelock import FileLock
 from tqdm import tqdm
 
-from .format import INDEX, MANIFEST, VIDEOS
+from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, check_rel_path, join_inside
 from .loader import ReleaseError, open_release
-from .writer import file_hash, write_atomic
+from .writer import (PARTIAL_MARKER, check_output, file_hash, read_json_dict, recover_release,
+                     release_problem, remove_ours, replace_release, write_atomic)
 
 CHUNK = 1 << 20
 _TRUE = {"1", "true", "yes", "on"}
+
+
+def _env_number(name: str, default: float) -> float:
+    return float(os.environ.get(name, default))
 
 
 def _retries() -> int:
@@ -58,7 +71,18 @@ def _retries() -> int:
 
 def _backoff_s() -> float:
     """First back-off delay in seconds, doubled per retry (``$ACCITURN_BACKOFF``, default 0.5)."""
-    return float(os.environ.get("ACCITURN_BACKOFF", 0.5))
+    return _env_number("ACCITURN_BACKOFF", 0.5)
+
+
+def transfer_deadline_s(size: Optional[int]) -> float:
+    """Total seconds one transfer of ``size`` bytes may take: ``$ACCITURN_DEADLINE`` (default
+    60) plus ``size / $ACCITURN_MIN_RATE`` (bytes/s, default 50000)."""
+    return _env_number("ACCITURN_DEADLINE", 60.0) + (size or 0) / _env_number("ACCITURN_MIN_RATE", 50_000.0)
+
+
+def max_manifest_bytes() -> int:
+    """Largest ``manifest.json`` accepted from a mirror (``$ACCITURN_MAX_MANIFEST_BYTES``, default 16 MiB)."""
+    return int(os.environ.get("ACCITURN_MAX_MANIFEST_BYTES", 16 << 20))
 
 
 class DownloadError(ReleaseError):
@@ -67,6 +91,18 @@ class DownloadError(ReleaseError):
 
 class ChecksumError(DownloadError):
     """A fetched file does not match the sha256 in the manifest."""
+
+
+class TransferLimitError(DownloadError):
+    """A transfer ran past its deadline or sent more bytes than allowed (the mirror is left)."""
+
+
+class DeadlineError(TransferLimitError):
+    """A transfer ran past its total deadline (the partial file is kept, to be resumed)."""
+
+
+class TooLargeError(TransferLimitError):
+    """A server announced or sent more bytes than the file may have (the partial file is deleted)."""
 
 
 def cache_dir() -> Path:
@@ -85,54 +121,118 @@ def is_offline() -> bool:
 
 
 def blob_path(sha256: str) -> Path:
+    """Where the cache keeps the file whose content hash is ``sha256``."""
     return cache_dir() / "blobs" / sha256[:2] / sha256
 
 
+def _blob_ok(path: Path, size: Optional[int]) -> bool:
+    """The cached blob exists and has the size the manifest lists (a cheap check; the bytes
+    themselves are checked when read)."""
+    try:
+        return path.is_file() and (size is None or path.stat().st_size == size)
+    except OSError:
+        return False
+
+
 def _transient(exc: BaseException) -> bool:
+    if isinstance(exc, TransferLimitError):
+        return False
     if isinstance(exc, urllib.error.HTTPError):
         return exc.code >= 500 or exc.code in (408, 429)
     return isinstance(exc, (urllib.error.URLError, http.client.HTTPException, ConnectionError, TimeoutError, OSError))
 
 
-def _write_all(f: "io.RawIOBase", data: memoryview) -> None:
-    while data:
-        data = data[f.write(data) or 0:]
+def _transfer(url: str, have: int, sink: Callable[[bytes], None], *, limit: Optional[int], deadline: float,
+              timeout: float, on_restart: Callable[[], None]) -> bool:
+    """GET ``url`` (from byte ``have`` with a Range request) and feed the body to ``sink``.
 
-
-def _http_get(url: str, partial: Path, bar: Optional[tqdm], timeout: float) -> "hashlib._Hash":
-    """Fetch ``url`` into ``partial``, resuming from its current length with a Range request;
-    returns the sha256 of the whole file. Raises on a cut transfer (the partial file stays)."""
-    have = partial.stat().st_size if partial.exists() else 0
-    h = file_hash(partial) if have else hashlib.sha256()
+    Returns False when the server answered 416 to a resume (nothing left to send). Raises
+    :class:`TransferLimitError` when the whole file would exceed ``limit`` bytes or the clock
+    passes ``deadline`` (``time.monotonic()``); ``on_restart`` is called when the server ignores
+    Range and sends the whole body. A cut transfer raises ``IncompleteRead``."""
+    total_s = deadline - time.monotonic()
+    left = total_s
+    if left <= 0:
+        raise DeadlineError(f"{url}: transfer deadline passed before the transfer started")
     request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
     try:
-        response = urllib.request.urlopen(request, timeout=timeout)
+        response = urllib.request.urlopen(request, timeout=min(timeout, left))
     except urllib.error.HTTPError as exc:
-        if exc.code == 416 and have:  # nothing left to send: the partial file is complete
-            return h
+        if exc.code == 416 and have:
+            return False
         raise
     with response:
         if have and response.status != 206:  # the server ignored Range: start over
-            partial.unlink()
-            h = hashlib.sha256()
-            if bar is not None:
-                bar.reset()
-        expected = response.headers.get("Content-Length")
+            on_restart()
+            have = 0
+        length = response.headers.get("Content-Length")
+        if limit is not None and length is not None and length.isdigit() and have + int(length) > limit:
+            raise TooLargeError(f"{url}: the server announces {have + int(length)} bytes, more than the "
+                                f"{limit} allowed")
+        sock = getattr(getattr(getattr(response, "fp", None), "raw", None), "_sock", None)
         got = 0
-        view = memoryview(bytearray(CHUNK))  # one reused buffer: no allocation per chunk
-        with open(partial, "ab", buffering=0) as f:
-            while True:
-                n = response.readinto(view)
-                if not n:
-                    break
-                _write_all(f, view[:n])
-                h.update(view[:n])
-                got += n
-                if bar is not None:
-                    bar.update(n)
-        if expected is not None and got < int(expected):
-            raise http.client.IncompleteRead(b"", int(expected) - got)
-    return h
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DeadlineError(f"{url}: transfer deadline of {total_s:.0f} s passed after {have + got} bytes "
+                                    "(ACCITURN_DEADLINE, ACCITURN_MIN_RATE)")
+            if sock is not None:  # no single read may outlast the deadline
+                sock.settimeout(max(0.05, min(timeout, left)))
+            try:
+                data = response.read1(CHUNK)  # at most one socket read, so the deadline is checked often
+            except TimeoutError:
+                if time.monotonic() >= deadline - 0.1:
+                    raise DeadlineError(f"{url}: transfer deadline of {total_s:.0f} s passed after {have + got} bytes "
+                                        "(ACCITURN_DEADLINE, ACCITURN_MIN_RATE)") from None
+                raise
+            if not data:
+                break
+            got += len(data)
+            if limit is not None and have + got > limit:
+                raise TooLargeError(f"{url}: the server sent more than the {limit} bytes allowed")
+            sink(data)
+        if length is not None and length.isdigit() and got < int(length):
+            raise http.client.IncompleteRead(b"", int(length) - got)
+    return True
+
+
+def _http_get(url: str, partial: Path, bar: Optional[tqdm], timeout: float, size: Optional[int] = None,
+              deadline: Optional[float] = None) -> "hashlib._Hash":
+    """Fetch ``url`` into ``partial``, resuming from its current length with a Range request;
+    returns the sha256 of the whole file. Raises on a cut transfer (the partial file stays), and
+    :class:`TransferLimitError` past ``deadline`` (the partial file stays, to be resumed) or
+    when more than ``size`` bytes come (the partial file is deleted)."""
+    have = partial.stat().st_size if partial.exists() else 0
+    if size is not None and have > size:
+        partial.unlink()
+        have = 0
+    state = {"h": file_hash(partial) if have else hashlib.sha256()}
+    f = open(partial, "ab", buffering=0)
+
+    def restart() -> None:
+        f.truncate(0)
+        state["h"] = hashlib.sha256()
+        if bar is not None:
+            bar.reset()
+
+    def sink(data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[f.write(view) or 0:]
+        state["h"].update(data)
+        if bar is not None:
+            bar.update(len(data))
+
+    try:
+        _transfer(url, have, sink, limit=size, deadline=deadline or time.monotonic() + transfer_deadline_s(size),
+                  timeout=timeout, on_restart=restart)
+    except TooLargeError:
+        f.close()
+        partial.unlink(missing_ok=True)
+        raise
+    finally:
+        f.close()
+    return state["h"]
 
 
 def fetch_urls(
@@ -146,51 +246,65 @@ def fetch_urls(
     timeout_s: float = 60.0,
     progress: Optional[bool] = None,
 ) -> Path:
-    """The cached blob for ``sha256``, downloading it from the first mirror that works.
+    """The cached blob for ``sha256``, downloading it from the first mirror that sends it intact.
 
-    ``urls`` are alternative locations of the same file, tried in order; each gets
-    ``retries`` retries on transient errors (back-off ``backoff_s · 2^k``). ``progress=None``
-    shows a bar only on a terminal.
+    ``urls`` are alternative locations of the same file, tried in order; each gets ``retries``
+    retries on transient errors (back-off ``backoff_s · 2^k``). A mirror whose bytes fail the
+    checksum, that runs past the transfer deadline (:func:`transfer_deadline_s`) or that sends
+    more than ``size`` bytes is left for the next. ``timeout_s`` bounds each socket operation.
+    ``progress=None`` shows a bar only on a terminal.
     """
     retries = _retries() if retries is None else retries
     backoff_s = _backoff_s() if backoff_s is None else backoff_s
     final = blob_path(sha256)
-    if final.exists():
+    if _blob_ok(final, size):
         return final
     if is_offline():
         raise DownloadError(f"offline: {name or sha256} (sha256 {sha256}) is not in the cache {cache_dir()}")
     root = cache_dir()
-    for sub in ("partial", "locks"):
-        (root / sub).mkdir(parents=True, exist_ok=True)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        for sub in ("partial", "locks"):
+            (root / sub).mkdir(parents=True, exist_ok=True)
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DownloadError(f"{name or sha256}: cannot write to the cache {root} ({exc})") from None
     with FileLock(str(root / "locks" / f"{sha256}.lock")):
-        if final.exists():  # another process finished it while we waited
+        if _blob_ok(final, size):  # another process finished it while we waited
             return final
+        final.unlink(missing_ok=True)  # a cached copy of the wrong size (ours): fetch it again
         partial = root / "partial" / f"{sha256}.partial"
         errors: List[str] = []
+        mismatches = 0
         for url in urls:
-            for attempt in range(retries + 1):
+            attempt, fresh_retry = 0, False
+            while True:
                 have = partial.stat().st_size if partial.exists() else 0
                 bar = tqdm(total=size, initial=have, unit="B", unit_scale=True, desc=name or sha256[:12],
                            disable=None if progress is None else not progress, leave=False)
                 try:
-                    h = _http_get(url, partial, bar, timeout_s)
+                    h = _http_get(url, partial, bar, timeout_s, size)
                 except Exception as exc:  # noqa: BLE001 - classified below
                     errors.append(f"{url}: {type(exc).__name__}: {exc}")
-                    if not _transient(exc) or attempt == retries:
+                    if not _transient(exc) or attempt >= retries:
                         break
                     time.sleep(backoff_s * 2**attempt)
+                    attempt += 1
                     continue
                 finally:
                     bar.close()
                 actual = h.hexdigest()
-                if actual != sha256:
-                    partial.unlink(missing_ok=True)
-                    raise ChecksumError(f"{name or url}: sha256 mismatch: expected {sha256}, got {actual} (from {url}); "
-                                        "the partial download was deleted")
-                os.replace(partial, final)
-                return final
-        raise DownloadError(f"{name or sha256}: could not be fetched from any mirror:\n  " + "\n  ".join(errors))
+                if actual == sha256:
+                    os.replace(partial, final)
+                    return final
+                partial.unlink(missing_ok=True)
+                mismatches += 1
+                errors.append(f"{url}: sha256 mismatch: expected {sha256}, got {actual} (the partial download was deleted)")
+                if have and not fresh_retry:  # the resumed part may be what was wrong: once more from scratch
+                    fresh_retry = True
+                    continue
+                break
+        cls = ChecksumError if mismatches else DownloadError
+        raise cls(f"{name or sha256}: could not be fetched intact from any mirror:\n  " + "\n  ".join(errors))
 
 
 def _store_verified(path: Path, sha256: str, name: str) -> Path:
@@ -243,20 +357,32 @@ class RemoteFiles:
             if not cached.is_file():
                 raise DownloadError(f"offline: no cached {MANIFEST} for {self.describe()} in {cache_dir()}")
             return cached.read_bytes()
-        data = self._fetch_unhashed(MANIFEST)
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(cached, data)
+        data = self._fetch_unhashed(MANIFEST, max_manifest_bytes())
+        try:  # kept for offline use; a read-only cache simply keeps its older copy
+            if not (cached.is_file() and cached.read_bytes() == data):
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                write_atomic(cached, data)
+        except OSError:
+            pass
         return data
 
-    def _fetch_unhashed(self, rel: str) -> bytes:
+    def _fetch_unhashed(self, rel: str, limit: int) -> bytes:
+        """``rel`` from the first mirror that sends it whole: at most ``limit`` bytes, within
+        ``$ACCITURN_DEADLINE`` seconds."""
         if self.kind == "hf":
-            return Path(self._hf_download(rel)).read_bytes()
+            path = Path(self._hf_download(rel))
+            if path.stat().st_size > limit:
+                raise TransferLimitError(f"{self.describe()}/{rel}: {path.stat().st_size} bytes, more than the {limit} allowed")
+            return path.read_bytes()
         errors = []
         for base in self.bases:
             for attempt in range(_retries() + 1):
+                chunks: List[bytes] = []
                 try:
-                    with urllib.request.urlopen(f"{base}/{rel}", timeout=60) as r:
-                        return r.read()
+                    _transfer(f"{base}/{rel}", 0, chunks.append, limit=limit,
+                              deadline=time.monotonic() + transfer_deadline_s(None), timeout=60.0,
+                              on_restart=chunks.clear)
+                    return b"".join(chunks)
                 except Exception as exc:  # noqa: BLE001
                     errors.append(f"{base}/{rel}: {type(exc).__name__}: {exc}")
                     if not _transient(exc) or attempt == _retries():
@@ -275,10 +401,15 @@ class RemoteFiles:
             raise DownloadError(f"{self.describe()}: cannot fetch {rel}: {type(exc).__name__}: {exc}") from exc
 
     def fetch(self, rel: str, sha256: Optional[str] = None, size: Optional[int] = None) -> Path:
+        """The cached blob of release file ``rel`` (fetched first when missing or of the wrong size)."""
+        try:
+            check_rel_path(rel, f"{self.describe()}/{MANIFEST}")
+        except UnsafePathError as exc:
+            raise DownloadError(str(exc)) from None
         if sha256 is None:
             raise DownloadError(f"{self.describe()}: {rel} has no checksum in the manifest")
         final = blob_path(sha256)
-        if final.exists():
+        if _blob_ok(final, size):
             return final
         if self.kind == "http":
             return fetch_urls([f"{b}/{rel}" for b in self.bases], sha256, size, name=f"{self.describe()}/{rel}")
@@ -286,13 +417,84 @@ class RemoteFiles:
             raise DownloadError(f"offline: {self.describe()}/{rel} (sha256 {sha256}) is not in the cache {cache_dir()}")
         (cache_dir() / "locks").mkdir(parents=True, exist_ok=True)
         with FileLock(str(cache_dir() / "locks" / f"{sha256}.lock")):
-            if final.exists():
+            if _blob_ok(final, size):
                 return final
+            final.unlink(missing_ok=True)
             tmp = cache_dir() / "partial" / "hf" / sha256
             path = Path(self._hf_download(rel, tmp))
             final = _store_verified(path, sha256, f"{self.describe()}/{rel}")
             shutil.rmtree(tmp, ignore_errors=True)
             return final
+
+    def repair(self, rel: str, sha256: str, size: Optional[int] = None) -> bool:
+        """Hash the cached blob of ``rel``; when its bytes are not ``sha256``, delete it and fetch
+        it again (True). False when the cached copy is intact."""
+        final = blob_path(sha256)
+        if final.is_file() and file_hash(final).hexdigest() == sha256:
+            return False
+        where = f"{self.describe()}/{rel}"
+        if is_offline():
+            raise DownloadError(f"{final}: the cached copy of {where} is corrupt and the cache is offline")
+        try:
+            final.unlink(missing_ok=True)
+        except OSError as exc:
+            raise DownloadError(f"{final}: the cached copy of {where} is corrupt and cannot be replaced ({exc})") from None
+        self.fetch(rel, sha256, size)
+        return True
+
+
+# -- download: a local release folder that links into the cache ------------------------------
+
+def _view_problem(folder: Path) -> Optional[str]:
+    """None when ``folder`` is a release folder written by :func:`download` (our manifest and
+    only symbolic links to the files it lists); otherwise why not."""
+    problem = release_problem(folder)
+    if problem:
+        return problem
+    manifest = read_json_dict(folder / MANIFEST) or {}
+    own = [e["path"] for e in manifest.get("files", []) if isinstance(e, dict) and isinstance(e.get("path"), str)
+           and os.path.lexists(folder / e["path"]) and not (folder / e["path"]).is_symlink()]
+    if own:
+        return f"holds a release with files of its own (e.g. {own[0]}), not a folder written by acciturn download"
+    return None
+
+
+@contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """Exclusive lock on ``folder`` (an existing directory) between processes, taken on the
+    directory itself so nothing is written for it (``flock``; a lock file in the cache where
+    ``flock`` is unavailable)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        key = hashlib.sha256(str(folder.resolve()).encode()).hexdigest()[:32]
+        (cache_dir() / "locks").mkdir(parents=True, exist_ok=True)
+        with FileLock(str(cache_dir() / "locks" / f"folder-{key}.lock")):
+            yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _link_target(link: Path) -> Optional[Path]:
+    try:
+        return Path(os.readlink(link)) if link.is_symlink() else None
+    except OSError:
+        return None
+
+
+def _up_to_date(out: Path, raw: bytes, blobs: Dict[str, Path]) -> bool:
+    """``out`` is our view of this exact manifest and links every file in ``blobs`` to its blob."""
+    try:
+        if (out / MANIFEST).read_bytes() != raw or _view_problem(out):
+            return False
+    except OSError:
+        return False
+    return all(_link_target(out / rel) == Path(os.path.abspath(blob)) for rel, blob in blobs.items())
 
 
 def download(
@@ -308,21 +510,73 @@ def download(
     """Fetch the manifest and index of a release, then only the shards the filter needs.
 
     Returns a local release directory (default ``<cache>/releases/<name>/<version>``) whose
-    files link into the blob cache; ``load(source=<that directory>, ...)`` with the same or a
-    narrower filter then reads it without the network.
+    files are symbolic links into the blob cache; ``load(source=<that directory>, ...)`` with the
+    same or a narrower filter then reads it without the network. Cached blobs are re-hashed and
+    fetched again when corrupt.
+
+    ``dest`` may be missing, an empty folder, or a folder an earlier ``download`` wrote; anything
+    else is refused (nothing in it is touched). An earlier download is updated atomically: the new
+    folder (with the shards of the earlier one that this release still lists) is assembled next
+    to it and swapped in, so readers see either the old or the new release, never a mix, and
+    concurrent downloads into the same folder are serialised.
     """
     release = open_release(source, version=version)
     rows = release.select(split=split, max_cali_err=max_cali_err, categories=categories, video_ids=video_ids)
     shards = sorted(set(rows.column("shard").to_pylist()))
     out = Path(dest) if dest is not None else cache_dir() / "releases" / release.name / release.version
-    out.mkdir(parents=True, exist_ok=True)
-    for rel in tqdm([INDEX, VIDEOS] + shards, desc=f"{release.name} {release.version}", unit="file", disable=None):
-        target = out / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        blob = release.fetch(rel)
-        if target.is_symlink() or target.exists():
-            target.unlink()
-        os.symlink(os.path.abspath(blob), target)
-    write_atomic(out / MANIFEST, release.manifest_raw)
-    return out
+    local_source = None if source is None or isinstance(source, (list, tuple)) or "://" in os.fspath(source) else source
+    inputs = [p for p in (local_source, cache_dir() / "blobs") if p is not None]
+    check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)
 
+    blobs: Dict[str, Path] = {}
+    for rel in tqdm([INDEX, VIDEOS] + shards, desc=f"{release.name} {release.version}", unit="file", disable=None):
+        cached = isinstance(release.files, RemoteFiles) and blob_path(release.file_entry(rel)["sha256"]).is_file()
+        blob = release.fetch(rel)
+        if cached and release.repair(rel):  # a blob cached earlier is re-hashed; corrupt ones are fetched again
+            blob = release.fetch(rel)
+        blobs[rel] = blob
+    if _up_to_date(out, release.manifest_raw, blobs):
+        return out  # nothing to write (works on a read-only folder)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with _folder_lock(out.parent):
+            return _commit(out, release, blobs, inputs)
+    except PermissionError as exc:
+        raise DownloadError(f"{out}: cannot write the release folder ({exc})") from None
+
+
+def _commit(out: Path, release, blobs: Dict[str, Path], inputs: List) -> Path:
+    """Assemble the view next to ``out`` and swap it in (caller holds the folder lock)."""
+    recover_release(out)
+    for stale in out.parent.glob(f".{out.name}.download-*"):  # left by a killed download (we hold the lock)
+        if (stale / PARTIAL_MARKER).is_file():
+            remove_ours(stale)
+    check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)  # again, under the lock
+    tmp = out.parent / f".{out.name}.download-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp.mkdir()
+    (tmp / PARTIAL_MARKER).touch()
+    try:
+        links = {rel: Path(os.path.abspath(blob)) for rel, blob in blobs.items()}
+        old = read_json_dict(out / MANIFEST) if out.is_dir() else None
+        if old is not None:  # keep the earlier download's shards that this release lists unchanged
+            old_sha = {e.get("path"): e.get("sha256") for e in old.get("files", []) if isinstance(e, dict)}
+            for entry in release.manifest["files"]:
+                rel = entry["path"]
+                if rel in links or old_sha.get(rel) != entry["sha256"]:
+                    continue
+                try:
+                    target = _link_target(join_inside(out, rel, f"{out / MANIFEST}", target_name=entry["sha256"]))
+                except UnsafePathError:
+                    continue
+                if target is not None and target.name == entry["sha256"] and _blob_ok(target, entry["size"]):
+                    links[rel] = target
+        where = f"{release.files.describe()}/{MANIFEST}"
+        for rel, target in links.items():
+            link = join_inside(tmp, rel, where)
+            link.parent.mkdir(parents=True, exist_ok=True)
+            os.symlink(target, link)
+        write_atomic(tmp / MANIFEST, release.manifest_raw)
+        return replace_release(tmp, out)
+    except BaseException:
+        remove_ours(tmp)
+        raise
