@@ -90,15 +90,8 @@ def _cmd_download(args: argparse.Namespace) -> int:
 def _cmd_publish(args: argparse.Namespace) -> int:
     from .publish import publish
 
-    from pathlib import Path
-
-    from .writer import check_output, remove_ours
-
-    staging = Path(args.out) if args.out else Path(args.release).with_name(Path(args.release).name + ".publish")
-    check_output(staging, "staging", overwrite=args.overwrite, inputs=[args.release])
-    if staging.exists():
-        remove_ours(staging)  # an earlier staging of ours, replaced as asked
-    staged = publish(args.release, args.repo, dry_run=args.dry_run, out=staging, private=args.private)
+    staged = publish(args.release, args.repo, dry_run=args.dry_run, out=args.out, private=args.private,
+                     overwrite=args.overwrite)
     verb = "staged (dry run, nothing uploaded)" if args.dry_run else f"uploaded to hf://datasets/{args.repo}"
     print(f"{verb}: {staged}")
     return 0
