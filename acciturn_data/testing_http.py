@@ -100,15 +100,15 @@ class FileServer:
                     return self._trickle(rel, part, server.trickle[rel])
                 cut = server.cut_after.pop(rel, None)
                 if cut is not None:
-                    self.wfile.write(part[:cut])
                     with server.lock:
                         server.bytes_served[rel] += min(cut, len(part))
+                    self.wfile.write(part[:cut])
                     self.wfile.flush()
                     self.close_connection = True
                     return
-                self.wfile.write(part)
-                with server.lock:
+                with server.lock:  # counted first: a client may finish reading before this thread goes on
                     server.bytes_served[rel] += len(part)
+                self.wfile.write(part)
 
             def _trickle(self, rel, part, rate):
                 """Send ``part`` at ``rate`` bytes/s in small pieces; cut after ``trickle_max_s``."""
@@ -118,10 +118,10 @@ class FileServer:
                     for i in range(0, len(part), piece):
                         if server.stopping.is_set() or time.monotonic() - start > server.trickle_max_s:
                             break
-                        self.wfile.write(part[i:i + piece])
-                        self.wfile.flush()
                         with server.lock:
                             server.bytes_served[rel] += len(part[i:i + piece])
+                        self.wfile.write(part[i:i + piece])
+                        self.wfile.flush()
                         time.sleep(piece / rate)
                 except (BrokenPipeError, ConnectionResetError):
                     pass
