@@ -6,7 +6,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -303,8 +302,8 @@ def test_a_full_read_only_cache_works_online(env, rel):
             assert download(srv.url, split=None) == default  # already complete: nothing written
             other = download(srv.url, split="train", dest=env / "elsewhere")
             assert len(list(acciturn_data.load("train", source=other))) > 0
-        assert sum(srv.bytes_served.values()) - served == 3 * (env / "cache").joinpath(
-            "manifests").rglob("manifest.json").__next__().stat().st_size  # only the manifest, three times
+        # online, but nothing came from the server except the manifest, once per call
+        assert sum(srv.bytes_served.values()) - served == 3 * (rel / "manifest.json").stat().st_size
 
 
 def _corrupt(path):
