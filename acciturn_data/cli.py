@@ -120,12 +120,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from .baseline.calibrate import calibrate_release, predict_release
-    from .writer import sha256_file
-
-    from .writer import check_output
+    from .writer import check_output, sha256_file
 
     check_output(args.out, "release", overwrite=args.overwrite, inputs=[args.release, args.checkpoint])
+    from .baseline.calibrate import calibrate_release, predict_release
+
     preds = predict_release(args.checkpoint, args.release, split=None, require_stage="stage1")
     out = calibrate_release(args.release, args.out, preds, version=args.version,
                             checkpoint_sha256=sha256_file(args.checkpoint), refine=args.refine, overwrite=args.overwrite)
@@ -136,18 +135,18 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_predict(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from PIL import Image
-
-    from .baseline.calibrate import predict_release
-    from .baseline.train import load_checkpoint, predict_images
-    from .eval.formats import write_rotations
-
     from .writer import check_output
 
     if bool(args.images) == bool(args.release):
         raise ValueError("give either --images DIR or --release SOURCE")
     check_output(args.out, "predictions", overwrite=args.overwrite,
                  inputs=[p for p in (args.checkpoint, args.images, args.release) if p and Path(p).exists()])
+    from PIL import Image
+
+    from .baseline.calibrate import predict_release
+    from .baseline.train import load_checkpoint, predict_images
+    from .eval.formats import write_rotations
+
     if args.release:
         preds = predict_release(args.checkpoint, args.release, split=args.split)
         ids, R = list(preds), np.stack(list(preds.values()))
