@@ -5,9 +5,11 @@ An instance is a list of :class:`Part` (box, cylinder or sphere) in the **object
 (see docs/conventions.md, "Object frames of the procedural categories"): x forward (towards the
 front of a car, the nose of an aeroplane), y left, z up, right-handed, origin at the centre of
 the instance's axis-aligned bounding box, lengths in scene units (a car is 1.55-1.85 long).
-Parts carry a colour (RGB in [0, 1]) and optionally the name of one of the instance's
-textures (``uint8`` images of shape ``(TEX, TEX, 3)``: photo patches from scikit-image's
-bundled data blended into the paint colour).
+Parts carry a colour (RGB in [0, 1]) or the name of one of the instance's textures (``uint8``
+RGB images: photo patches from scikit-image's bundled data blended into the part's colour; white
+``rgb`` then). Every textured face group has its own patch (``paint_left`` and ``paint_right``,
+each window, each tyre, each wing), so no two sides of an instance look alike to a feature
+matcher; ``paint_*`` are the paint textures.
 
 The front differs from the rear on purpose, so that one canonical frame exists: a car's cabin
 sits behind the middle with a sloped windscreen in front and a steeper (or longer) rear window
@@ -96,6 +98,10 @@ def _photo_array(name: str) -> np.ndarray:
     return np.ascontiguousarray(arr[..., :3])
 
 
+# photos without repetitive patterns (no text, brick, gravel, cells): distinct features for matching
+PAINT_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "cat", "stereo_motorcycle", "camera", "retina")
+
+
 def photo_patch(rng: np.random.Generator, size: int, photos: Tuple[str, ...] = COLOUR_PHOTOS + GREY_PHOTOS,
                 min_share: float = 0.35) -> np.ndarray:
     """A random square patch (side ``min_share``-100% of the photo's short side) of a random
@@ -113,12 +119,14 @@ def photo_patch(rng: np.random.Generator, size: int, photos: Tuple[str, ...] = C
 
 
 def _paint_texture(rng: np.random.Generator, rgb: Tuple[float, float, float],
-                   alpha_range: Tuple[float, float] = (0.35, 0.65)) -> np.ndarray:
-    """Paint colour with a photo patch blended in (share drawn from ``alpha_range``), so SIFT
-    finds texture on it."""
-    alpha = rng.uniform(*alpha_range)
-    photo = photo_patch(rng, TEX).astype(np.float64)
-    out = (1 - alpha) * 255 * np.asarray(rgb) + alpha * photo
+                   contrast: Tuple[float, float] = (35.0, 60.0), size: int = TEX) -> np.ndarray:
+    """The paint colour plus the zero-mean detail of a photo patch, scaled to a standard
+    deviation drawn from ``contrast`` (grey levels): every panel keeps its colour on average and
+    carries texture for feature matching, whatever the photo's own contrast."""
+    photo = photo_patch(rng, size, PAINT_PHOTOS).astype(np.float64)
+    detail = photo - photo.mean(axis=(0, 1))
+    detail *= rng.uniform(*contrast) / max(float(detail.std()), 1.0)
+    out = 255 * np.asarray(rgb) + detail
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
@@ -211,13 +219,16 @@ def car(seed: int, with_textures: bool = True) -> Instance:
         front_slope, rear_slope = np.radians(rng.uniform(35, 45)), np.radians(rng.uniform(78, 84))
     cw = W / 2 * rng.uniform(0.86, 0.92)  # cabin half width
     paint = _jitter(rng, PAINTS[int(rng.integers(len(PAINTS)))])
-    trng = np.random.default_rng([int(seed), 1, 1])  # textures: their own stream (geometry without them is the same)
-    textures = {"body": _paint_texture(trng, paint), "cabin": _paint_texture(trng, paint),
-                "tyre": (30 + 0.3 * photo_patch(trng, 64, GREY_PHOTOS)).astype(np.uint8)} if with_textures else {}
     xf, xr = x_roof + roof_len / 2, x_roof - roof_len / 2
+    zb = (z0 + z1) / 2
     parts = [
-        Part("body", "box", (L / 2, W / 2, hb / 2), (0.0, 0.0, (z0 + z1) / 2), rgb=(1, 1, 1), texture="body"),
-        Part("roof", "box", (roof_len / 2, cw, hc / 2), (x_roof, 0.0, z1 + hc / 2), rgb=(1, 1, 1), texture="cabin"),
+        Part("body", "box", (L / 2, W / 2, hb / 2), (0.0, 0.0, zb), texture="paint_body"),
+        # one panel per side face, each with its own texture: opposite faces never look alike
+        Part("panel_left", "box", (L / 2 * 0.97, 0.004, hb / 2 * 0.9), (0.0, W / 2 + 0.004, zb), texture="paint_left"),
+        Part("panel_right", "box", (L / 2 * 0.97, 0.004, hb / 2 * 0.9), (0.0, -W / 2 - 0.004, zb), texture="paint_right"),
+        Part("panel_front", "box", (0.004, W / 2 * 0.95, hb / 2 * 0.9), (L / 2 + 0.004, 0.0, zb), texture="paint_front"),
+        Part("panel_rear", "box", (0.004, W / 2 * 0.95, hb / 2 * 0.9), (-L / 2 - 0.004, 0.0, zb), texture="paint_rear"),
+        Part("roof", "box", (roof_len / 2, cw, hc / 2), (x_roof, 0.0, z1 + hc / 2), texture="paint_roof"),
         _slope_filler("windscreen", xf, roof, z1, front_slope, True, cw * 0.999, GLASS),
         _slope_filler("rear_window", xr, roof, z1, rear_slope, False, cw * 0.999, _jitter(rng, GLASS, 0.03)),
     ]
@@ -229,6 +240,9 @@ def car(seed: int, with_textures: bool = True) -> Instance:
         for k, dx in enumerate((roof_len * 0.25, -roof_len * 0.25)):
             parts.append(Part(f"side_window_{side}_{k}", "box", (pane / 2, 0.006, win_h / 2),
                               (x_roof + dx, sy * (cw + 0.004), zw), rgb=GLASS))
+    for p in parts:
+        if p.name in ("windscreen", "rear_window") or p.name.startswith("side_window"):
+            p.texture = f"glass_{p.name}"
     # lights, grille, bumpers, plates
     lw, lh = W * rng.uniform(0.1, 0.15), hb * rng.uniform(0.15, 0.24)
     zl = z1 - hb * rng.uniform(0.22, 0.32)
@@ -260,9 +274,24 @@ def car(seed: int, with_textures: bool = True) -> Instance:
         for side, sy in (("left", 1.0), ("right", -1.0)):
             y = sy * (W / 2 - wheel_w / 2 + 0.01)
             parts.append(Part(f"wheel_{name}_{side}", "cylinder", (r, wheel_w), (x, y, r), (np.pi / 2, 0.0, 0.0),
-                              rgb=(1, 1, 1), texture="tyre"))
+                              texture=f"tyre_{name}_{side}"))
             parts.append(Part(f"hub_{name}_{side}", "cylinder", (r * 0.55, 0.01), (x, y + sy * (wheel_w / 2 + 0.004), r),
                               (np.pi / 2, 0.0, 0.0), rgb=hub))
+    textures = {}
+    if with_textures:  # their own random stream: the geometry does not depend on them
+        trng = np.random.default_rng([int(seed), 1, 1])
+        for p in parts:
+            if p.texture is None or p.texture in textures:
+                continue
+            if p.texture.startswith("paint_"):
+                textures[p.texture] = _paint_texture(trng, paint)
+            elif p.texture.startswith("glass_"):
+                textures[p.texture] = _paint_texture(trng, p.rgb, (15.0, 25.0), TEX // 2)
+            else:  # tyre
+                textures[p.texture] = (30 + 0.3 * photo_patch(trng, 64, GREY_PHOTOS)).astype(np.uint8)
+    for p in parts:
+        if p.texture is not None:
+            p.rgb = (1.0, 1.0, 1.0)  # the texture carries the colour
     return _finish("car", int(seed), style, parts, textures)
 
 
@@ -282,31 +311,28 @@ def airplane(seed: int, with_textures: bool = True) -> Instance:
     livery = _jitter(rng, PAINTS[int(rng.integers(len(PAINTS)))])
     white = _jitter(rng, (0.93, 0.93, 0.94), 0.05)
     grey = _jitter(rng, (0.75, 0.76, 0.78), 0.06)
-    trng = np.random.default_rng([int(seed), 2, 1])
-    # less photo in the paint than on cars: thin parts need contrast against photo backgrounds
-    textures = {key: _paint_texture(trng, rgb, (0.15, 0.3))
-                for key, rgb in (("fuselage", white), ("livery", livery), ("wing", grey))} if with_textures else {}
     body_len = Lf * 0.78
     tail_len = Lf - body_len
     parts = [
-        Part("fuselage", "cylinder", (rf, body_len), (0.0, 0.0, 0.0), (0.0, np.pi / 2, 0.0), texture="fuselage"),
-        Part("nose", "sphere", (rf * 0.99,), (body_len / 2, 0.0, 0.0), texture="fuselage"),
+        Part("fuselage", "cylinder", (rf, body_len), (0.0, 0.0, 0.0), (0.0, np.pi / 2, 0.0), white, "paint_fuselage"),
+        Part("nose", "sphere", (rf * 0.99,), (body_len / 2, 0.0, 0.0), white, "paint_nose"),
         Part("tail_cone", "cylinder", (rf * 0.6, tail_len), (-body_len / 2 - tail_len / 2 + rf * 0.2, 0.0, rf * 0.3),
-             (0.0, np.pi / 2 - np.radians(8), 0.0), texture="livery"),
+             (0.0, np.pi / 2 - np.radians(8), 0.0), livery, "livery_tail"),
         Part("cockpit", "box", (rf * 0.3, rf * 0.55, rf * 0.18), (body_len / 2 - rf * 0.15, 0.0, rf * 0.72),
              (0.0, np.radians(20), 0.0), rgb=GLASS),
     ]
     half = span / 2
     for side, sy in (("left", 1.0), ("right", -1.0)):
         centre = (x_wing - half / 2 * np.sin(sweep), sy * (half / 2 * np.cos(sweep) + rf * 0.3), wing_z)
-        parts.append(Part(f"wing_{side}", "box", (chord / 2, half / 2, 0.02), centre, (0.0, 0.0, sy * sweep), texture="wing"))
+        parts.append(Part(f"wing_{side}", "box", (chord / 2, half / 2, 0.02), centre, (0.0, 0.0, sy * sweep), grey,
+                          f"paint_wing_{side}"))
         stab = half * rng.uniform(0.3, 0.38)
         parts.append(Part(f"stabiliser_{side}", "box", (chord * 0.3, stab / 2, 0.014),
                           (-Lf / 2 + chord * 0.35, sy * (stab / 2 + rf * 0.2), rf * 0.35), (0.0, 0.0, sy * sweep),
-                          texture="livery"))
+                          livery, f"livery_stabiliser_{side}"))
     fin_h = Lf * rng.uniform(0.14, 0.2)
     parts.append(Part("fin", "box", (chord * 0.4, 0.016, fin_h / 2), (-Lf / 2 + chord * 0.45, 0.0, rf * 0.4 + fin_h / 2),
-                      (0.0, -np.radians(rng.uniform(15, 35)), 0.0), texture="livery"))
+                      (0.0, -np.radians(rng.uniform(15, 35)), 0.0), livery, "livery_fin"))
     engines = int(rng.choice([0, 2, 2, 4]))
     if engines:
         offsets = [half * 0.35] if engines == 2 else [half * 0.3, half * 0.62]
@@ -316,6 +342,13 @@ def airplane(seed: int, with_textures: bool = True) -> Instance:
                 parts.append(Part(f"engine_{side}_{k}", "cylinder", (rf * 0.42, chord * 0.9),
                                   (x, sy * (off * np.cos(sweep) + rf * 0.3), wing_z - rf * 0.45),
                                   (0.0, np.pi / 2, 0.0), rgb=_jitter(rng, (0.6, 0.6, 0.62), 0.1)))
+    textures = {}
+    if with_textures:
+        trng = np.random.default_rng([int(seed), 2, 1])
+        textures = {p.texture: _paint_texture(trng, p.rgb, (35.0, 55.0)) for p in parts if p.texture}
+    for p in parts:
+        if p.texture is not None:
+            p.rgb = (1.0, 1.0, 1.0)
     return _finish("airplane", int(seed), style, parts, textures)
 
 

@@ -14,7 +14,8 @@ frame = the mesh file's axes, centred on its bounding box), or a procedural inst
 docs/conventions.md). ``texture``: a photo from scikit-image's bundled data
 (``photo:<name>``), ``plain:<r>,<g>,<b>`` for the low-texture case, or, for procedural
 instances only, ``instance`` (the seed's own paint and photo textures); for procedural
-instances a photo or plain texture replaces the paint of the body panels only.
+instances a photo or plain texture replaces the paint textures (``paint_*``: body panels, roof,
+fuselage, wings) only.
 
 Motions: ``donut`` (spinning in place), ``roundabout`` (driving along a circle of ``radius``
 through the origin, the object's yaw turning with its position angle; ``heading`` 90 makes a
@@ -277,13 +278,13 @@ class _Scene:
         textures = dict(inst.textures)
         if texture != "instance":  # a photo / plain paint for the body panels
             panel = np.asarray(_texture_image(texture, procedural.TEX).convert("RGB"))
-            for key in ("body", "cabin", "fuselage"):
-                if key in textures:
+            for key in textures:
+                if key.startswith("paint_"):
                     textures[key] = panel
         tex_ids = {}
         for key, arr in textures.items():
             path = work / f"{key}.png"
-            Image.fromarray(arr).save(path)
+            Image.fromarray(arr).save(path, compress_level=0)  # a temporary file: speed over size
             tex_ids[key] = p.loadTexture(str(path), physicsClientId=cid)
         for k, part in enumerate(inst.parts):
             kw = {"textureUniqueId": tex_ids[part.texture]} if part.texture else {}

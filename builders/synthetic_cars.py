@@ -80,7 +80,7 @@ def clip_specs(n_instances: int = 150, frames: int = 60, seed: int = 0, *, categ
         elif motion == "pass":
             spec = replace(spec, start_azimuth=round(rng.uniform(-15, 15), 2), heading=90.0 * direction,
                            travel=round(direction * rng.uniform(0.8, 1.4), 3), deg_per_frame=0.0)
-        spec = replace(spec, distance=round(fit_distance(spec) * rng.uniform(1.0, 1.25), 4))
+        spec = replace(spec, distance=round(fit_distance(spec) * rng.uniform(1.0, 1.1), 4))
         specs.append(spec)
     return specs
 

@@ -110,7 +110,9 @@ def test_turntable_ground_truth_matches_the_frame_and_is_deterministic(tmp_path)
         mask = np.asarray(Image.open(out / "masks" / f"{i:06d}.png")) > 127
         u, v = _project(R[i], t[i], K, np.zeros(3))
         assert mask[int(v), int(u)]
-    assert "fuselage" not in inst.textures
+    textured = [p.texture for p in inst.parts if p.texture]
+    assert len(set(textured)) == len(textured) >= 14  # every panel, window and tyre its own texture
+    assert not np.array_equal(inst.textures["paint_left"], inst.textures["paint_right"])
 
 
 def test_spec_checks_mesh_category_and_texture():
@@ -212,3 +214,35 @@ def _box_iou(a, b):
     h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
     area = lambda r: (r[2] - r[0]) * (r[3] - r[1])  # noqa: E731
     return w * h / (area(a) + area(b) - w * h)
+
+
+def test_category_field_end_to_end(tmp_path):
+    """A car clip and an aeroplane clip through the real build (static-background masks, crops,
+    SIFT SfM, QA): the release and the loader carry each clip's category."""
+    import acciturn_data
+    from builders.build import build
+
+    specs = []
+    for cid, mesh in (("car_a", "car:12"), ("plane_b", "airplane:12")):
+        s = SyntheticClipSpec(cid, mesh=mesh, texture="instance", background="photo:coffee:1", frames=30, deg_per_frame=5.0,
+                              elevation=20.0, image_size=256, seed=1)
+        specs.append(dict(vars(replace(s, distance=fit_distance(s))), split="train"))
+    path = tmp_path / "two.json"
+    path.write_text(json.dumps({"name": "two-categories", "version": "0.1.0", "license": "CC0-1.0",
+                                "config": {"crop_size": 224, "sfm": {"num_threads": 1}}, "synthetic": specs}))
+    rel = build(str(path), tmp_path / "out", workers=2)
+    release = acciturn_data.open_release(rel)
+    videos = {v["video_id"]: v for v in release.videos.to_pylist()}
+    assert videos["car_a"]["category"] == "car" and videos["plane_b"]["category"] == "airplane"
+    assert videos["car_a"]["status"] == "ok", videos["car_a"]["failure_reason"]
+    ok = {v["category"] for v in videos.values() if v["status"] == "ok"}
+    assert release.manifest["categories"] == sorted(ok)
+    cars = acciturn_data.load("train", source=rel, categories=["car"])
+    assert len(cars) > 0 and {cars[i]["category"] for i in range(len(cars))} == {"car"}
+    planes = acciturn_data.load("train", source=rel, categories=["airplane"])
+    if videos["plane_b"]["status"] == "ok":
+        assert len(planes) > 0 and {planes[i]["category"] for i in range(len(planes))} == {"airplane"}
+    else:  # thin aeroplanes often fail SfM; the clip is still listed with its category and reason
+        assert len(planes) == 0 and videos["plane_b"]["failure_reason"]
+    res = json.loads((tmp_path / "out.work" / "car_a" / "result.json").read_text())
+    assert res["gt_error_deg"]["median"] < 3.0, res["gt_error_deg"]
