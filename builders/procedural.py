@@ -119,7 +119,7 @@ def photo_patch(rng: np.random.Generator, size: int, photos: Tuple[str, ...] = C
 
 
 def _paint_texture(rng: np.random.Generator, rgb: Tuple[float, float, float],
-                   contrast: Tuple[float, float] = (35.0, 60.0), size: int = TEX) -> np.ndarray:
+                   contrast: Tuple[float, float] = (55.0, 85.0), size: int = TEX) -> np.ndarray:
     """The paint colour plus the zero-mean detail of a photo patch, scaled to a standard
     deviation drawn from ``contrast`` (grey levels): every panel keeps its colour on average and
     carries texture for feature matching, whatever the photo's own contrast."""

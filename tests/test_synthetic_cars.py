@@ -188,7 +188,7 @@ def test_static_background_masks_and_crops_on_recipe_clips(tmp_path):
     static-background segmentation against the renderer's masks, then the crops. A car whose
     paint matches the photo behind it loses part of its mask (as with real footage), so the
     bounds are on the distribution over frames."""
-    ious, boxes, inside = [], [], []
+    ious, boxes, inside, fill = [], [], [], []
     for spec in clip_specs(6, frames=8, image_size=160, seed=1):
         out = render_clip(spec, tmp_path / spec.clip_id)
         frames = [Image.open(p).convert("RGB") for p in sorted((out / "frames").glob("*.jpg"))]
@@ -199,7 +199,7 @@ def test_static_background_masks_and_crops_on_recipe_clips(tmp_path):
             assert m is not None and drop_reason(m) is None, spec.clip_id
             ious.append((m & g).sum() / (m | g).sum())
             crop, ref = make_crop(frame, m, K, size=96), make_crop(frame, g, K, size=96)
-            assert 0.1 < (np.asarray(crop.mask) > 127).mean() < 0.9, spec.clip_id
+            fill.append((np.asarray(crop.mask) > 127).mean())  # the object's share of its crop
             boxes.append(_box_iou(crop.bbox_xyxy, ref.bbox_xyxy))  # the crop the ground-truth mask would give
             x0, y0, x1, y1 = (int(round(v)) for v in crop.bbox_xyxy)
             inside.append(g[max(y0, 0):y1, max(x0, 0):x1].sum() / g.sum())  # the object within the crop
@@ -207,6 +207,7 @@ def test_static_background_masks_and_crops_on_recipe_clips(tmp_path):
     assert np.median(ious) > 0.9 and (ious > 0.8).mean() >= 0.8, np.round(ious, 3)
     assert np.median(boxes) > 0.9 and (boxes > 0.8).mean() >= 0.8, np.round(boxes, 3)
     assert np.median(inside) > 0.99 and (inside > 0.95).mean() >= 0.8, np.round(inside, 3)
+    assert np.median(fill) > 0.2 and 0.03 < min(fill) and max(fill) < 0.9, np.round(fill, 3)
 
 
 def _box_iou(a, b):
