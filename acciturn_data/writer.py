@@ -78,6 +78,14 @@ VIDEO_SCHEMA = pa.schema(
         ("sfm_num_points3d", pa.int64()),
         ("sfm_mean_reproj_error_px", pa.float64()),
         ("intrinsics_estimated", pa.bool_()),
+        ("focal_source", pa.string()),
+        ("focal_prior_px", pa.float64()),
+        ("focal_refined_px", pa.float64()),
+        ("focal_ratio", pa.float64()),
+        ("qa_fov_deg", pa.float64()),
+        ("qa_step_half_ratio", pa.float64()),
+        ("qa_focal_perturb_turn_change", pa.float64()),
+        ("qa_given_focal_free_ratio", pa.float64()),
         ("cali_err_deg", pa.float64()),
         ("delta_R", MATRIX),
     ]
@@ -123,6 +131,13 @@ class VideoEntry:
     sfm_num_points3d: Optional[int] = None
     sfm_mean_reproj_error_px: Optional[float] = None
     intrinsics_estimated: bool = False
+    focal_source: Optional[str] = None
+    focal_prior_px: Optional[float] = None
+    focal_refined_px: Optional[float] = None
+    qa_fov_deg: Optional[float] = None
+    qa_step_half_ratio: Optional[float] = None
+    qa_focal_perturb_turn_change: Optional[float] = None
+    qa_given_focal_free_ratio: Optional[float] = None
     delta_R: Optional[np.ndarray] = None
     cali_err_deg: Optional[float] = None
 
@@ -487,6 +502,10 @@ def _sample_record(video: VideoEntry, frame: FrameSample) -> Dict[str, Any]:
     }
 
 
+def _finite_or_none(x: Optional[float]) -> Optional[float]:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
 def _video_record(video: VideoEntry) -> Dict[str, Any]:
     ok = video.status == "ok"
     return {
@@ -503,6 +522,15 @@ def _video_record(video: VideoEntry) -> Dict[str, Any]:
         "sfm_num_points3d": video.sfm_num_points3d,
         "sfm_mean_reproj_error_px": video.sfm_mean_reproj_error_px,
         "intrinsics_estimated": bool(video.intrinsics_estimated),
+        "focal_source": video.focal_source,
+        "focal_prior_px": _finite_or_none(video.focal_prior_px),
+        "focal_refined_px": _finite_or_none(video.focal_refined_px),
+        "focal_ratio": (_finite_or_none(video.focal_refined_px / video.focal_prior_px)
+                        if video.focal_refined_px and video.focal_prior_px else None),
+        "qa_fov_deg": _finite_or_none(video.qa_fov_deg),
+        "qa_step_half_ratio": _finite_or_none(video.qa_step_half_ratio),
+        "qa_focal_perturb_turn_change": _finite_or_none(video.qa_focal_perturb_turn_change),
+        "qa_given_focal_free_ratio": _finite_or_none(video.qa_given_focal_free_ratio),
         "cali_err_deg": None if video.cali_err_deg is None else float(video.cali_err_deg),
         "delta_R": _matrix(video.delta_R),
     }

@@ -1,12 +1,15 @@
 """SfM accuracy and speed against ground truth:
 
+* intrinsics given vs withheld (one self-calibrated camera per clip) on the renders of the
+  accuracy tests (box, duck, a procedural car, a long-lens duck; 100 frames, 256 px) and on
+  templeRing / templeSparseRing: error, refined focal and seconds per 100 frames side by side;
 * SIFT and ALIKED+LightGlue side by side on the same synthetic clips (relative-rotation error
   median / p90 in degrees, registered share, seconds), and on templeRing when
   ../shared/realdata is present;
 * stage timings per 100 frames (features, matching, mapping) for SIFT;
 * next-10 sequential matching against exhaustive matching on the same clip.
 
-    python benchmarks/bench_sfm.py --out benchmarks/results [--frames 40]
+    python benchmarks/bench_sfm.py --out benchmarks/results [--frames 40] [--only-intrinsics]
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 
 from acciturn_data import so3
 from builders.clips import Clip
+from builders.intrinsics import source_camera
 from builders.pipeline import BuildConfig, process_clip
 from builders.sfm import SfmOptions, run_sfm_isolated
 from builders.synthetic import SyntheticClipSpec, render_clip
@@ -36,14 +40,94 @@ def _score(res, names, R_gt):
     return {"registered_share": len(reg) / len(names), "median_deg": float(np.median(err)), "p90_deg": float(np.percentile(err, 90))}
 
 
+RENDERS = {"box": ("box", "photo:chelsea", 40.0), "duck": ("duck", "photo:astronaut", 40.0),
+           "car": ("car:7", "photo:astronaut", 40.0), "duck_tele": ("duck", "photo:astronaut", 18.0),
+           "globe": ("globe", "photo:astronaut", 40.0)}
+
+
+def _middlebury(name: str):
+    root = REALDATA / "middlebury" / name
+    names, Ks, Rs = [], {}, {}
+    for line in next(root.glob("*_par.txt")).read_text().splitlines()[1:]:
+        v = line.split()
+        if v:
+            nums = np.array(v[1:], dtype=float)
+            names.append(v[0])
+            Ks[v[0]], Rs[v[0]] = nums[:9].reshape(3, 3), nums[9:18].reshape(3, 3)
+    names.sort()
+    return root, names, Ks, Rs
+
+
+def intrinsics_rows(tmp: Path, threads: int) -> list:
+    """K given vs withheld on every clip of the accuracy tests."""
+    import math
+
+    rows = []
+    for cid, (mesh, texture, fov) in RENDERS.items():
+        distance = 3.2 * math.tan(math.radians(20.0)) / math.tan(math.radians(fov / 2))
+        spec = SyntheticClipSpec(cid, mesh=mesh, texture=texture, frames=100, image_size=256, deg_per_frame=3.0,
+                                 fov_deg=fov, distance=distance, seed=1)
+        src = render_clip(spec, tmp / "src-k" / cid)
+        K = json.loads((src / "meta.json").read_text())["K"]
+        for mode in ("given", "withheld"):
+            known = dict(fx=K[0][0], fy=K[1][1], cx=K[0][2], cy=K[1][2]) if mode == "given" else {}
+            t = time.perf_counter()
+            r = process_clip(Clip(f"{cid}-{mode}", str(src / "frames"), **known), tmp / "work-k",
+                             BuildConfig(sfm=SfmOptions(num_threads=threads)))
+            sfm_s = sum((r.get("sfm") or {}).get("timings_s", {}).values())
+            g = r.get("gt_error_deg") or {}
+            cam = r.get("camera") or {}
+            rows.append({"clip": cid, "frames": 100, "K": mode, "status": r["status"], "reason": r.get("reason"),
+                         "registered_share": g.get("registered_share"), "median_deg": g.get("median"), "p90_deg": g.get("p90"),
+                         "focal_error": (cam["focal_refined_px"] / K[0][0] - 1) if cam.get("focal_refined_px") else None,
+                         "sfm_s_per_100": sfm_s, "seconds": time.perf_counter() - t})
+            print(json.dumps(rows[-1]))
+    for name in ("templeRing", "templeSparseRing"):
+        if not (REALDATA / "middlebury" / name).is_dir():
+            continue
+        root, names, Ks, Rs = _middlebury(name)
+        K = Ks[names[0]]
+        for mode in ("given", "withheld"):
+            known = dict(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]) if mode == "given" else {}
+            t = time.perf_counter()
+            res = run_sfm_isolated(root, names, source_camera(640, 480, **known), tmp / f"{name}-{mode}",
+                                   SfmOptions(num_threads=threads))
+            wall = time.perf_counter() - t
+            f = res.camera.get("focal_refined_px")
+            rows.append({"clip": name, "frames": len(names), "K": mode, "status": "ok" if res.ok else "failed",
+                         "reason": res.reason, **_score(res, names, Rs),
+                         "focal_error": (f / K[0, 0] - 1) if f else None,
+                         "sfm_s_per_100": sum(res.timings_s.values()) * 100 / len(names), "seconds": wall})
+            print(json.dumps(rows[-1]))
+    return rows
+
+
+def intrinsics_table(rows: list) -> list:
+    f = lambda v, fmt="{:.2f}": "-" if v is None else fmt.format(v)  # noqa: E731
+    lines = ["| clip | frames | K | status | registered | median ° | p90 ° | focal error | SfM s / 100 frames |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['clip']} | {r['frames']} | {r['K']} | {r['status']} | {f(r['registered_share'], '{:.0%}')} | "
+                     f"{f(r['median_deg'])} | {f(r['p90_deg'])} | {f(r['focal_error'], '{:+.1%}')} | {f(r['sfm_s_per_100'], '{:.1f}')} |")
+    return lines
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--only-intrinsics", action="store_true", help="only the K given vs withheld comparison")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        krows = intrinsics_rows(Path(tmp), args.threads)
+    (out / "sfm_intrinsics.json").write_text(json.dumps(krows, indent=2))
+    (out / "sfm_intrinsics.md").write_text("\n".join(intrinsics_table(krows)) + "\n")
+    print("\n".join(intrinsics_table(krows)))
+    if args.only_intrinsics:
+        return 0
     rows, timing = [], []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -58,14 +142,19 @@ def main() -> int:
                 continue
             work = tmp / "work" / mesh
             names = [f["name"] for f in r["frames"]]
-            Ks = {f["name"]: np.asarray(f["K"]) for f in r["frames"]}
+            camera = source_camera(256, 256, fx=K[0][0], fy=K[1][1], cx=K[0][2], cy=K[1][2])
+            to_source = {}
+            for f in r["frames"]:
+                x0, y0, x1, _ = f["bbox_xyxy"]
+                to_source[f["name"]] = (256 / (x1 - x0), x0, y0)  # BuildConfig's default crop size
             R_gt = {f["name"]: np.asarray(f["R_gt"]) for f in r["frames"]}
             for features, matching in (("sift", "sequential"), ("sift", "exhaustive"), ("aliked+lightglue", "sequential")):
                 # one pass, no fallback; "exhaustive" = every frame with every later frame
                 opts = SfmOptions(features=features, num_threads=args.threads, exhaustive_max_frames=0,
                                   overlap=len(names) if matching == "exhaustive" else 10)
                 t = time.perf_counter()
-                res = run_sfm_isolated(work / "sfm_images", names, Ks, tmp / f"sfm-{mesh}-{features}-{matching}", opts, work / "sfm_masks")
+                res = run_sfm_isolated(work / "sfm_images", names, camera, tmp / f"sfm-{mesh}-{features}-{matching}", opts,
+                                       work / "sfm_masks", to_source)
                 wall = time.perf_counter() - t
                 row = {"clip": mesh, "frames": len(names), "features": features, "matching": matching, "seconds": wall,
                        **_score(res, names, R_gt), "timings_s": res.timings_s}
@@ -76,18 +165,13 @@ def main() -> int:
                     timing.append({"clip": mesh, **per100})
         temple = REALDATA / "middlebury" / "templeRing"
         if temple.is_dir():
-            names, Ks, Rs = [], {}, {}
-            for line in (temple / "templeR_par.txt").read_text().splitlines()[1:]:
-                v = line.split()
-                if v:
-                    nums = np.array(v[1:], dtype=float)
-                    names.append(v[0])
-                    Ks[v[0]], Rs[v[0]] = nums[:9].reshape(3, 3), nums[9:18].reshape(3, 3)
-            names.sort()
+            temple, names, Ks, Rs = _middlebury("templeRing")
+            K = Ks[names[0]]
+            camera = source_camera(640, 480, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
             for features, fallback in (("sift", 0.0), ("sift", 0.9), ("aliked+lightglue", 0.9)):
                 opts = SfmOptions(features=features, num_threads=args.threads, fallback_share=fallback)
                 t = time.perf_counter()
-                res = run_sfm_isolated(temple, names, Ks, tmp / f"temple-{features}-{fallback}", opts)
+                res = run_sfm_isolated(temple, names, camera, tmp / f"temple-{features}-{fallback}", opts)
                 row = {"clip": "templeRing", "frames": len(names), "features": features,
                        "matching": res.matching if res.ok else ("sequential" if fallback == 0 else "auto"),
                        "seconds": time.perf_counter() - t, **_score(res, names, Rs), "timings_s": res.timings_s}

@@ -50,6 +50,7 @@ from acciturn_data.writer import (FrameSample, OutputError, VideoEntry, read_jso
 
 from .clips import Clip, read_clip_list
 from .pipeline import BuildConfig, process_clip
+from .process import die_with_parent
 
 RECIPES_DIR = Path(__file__).resolve().parent / "recipes"
 STATE_FILE = "state.json"
@@ -62,15 +63,16 @@ def _recipe_clips(recipe: Dict[str, Any], work: Path, clips_file: Optional[str])
         from .synthetic import SyntheticClipSpec, render_clip
 
         clips = []
+        withheld = recipe.get("intrinsics", "given") == "withheld"  # build as for a web video: K unknown
         for spec_d in tqdm(recipe["synthetic"], desc="rendering", unit="clip", disable=None):
             spec = SyntheticClipSpec(**{k: v for k, v in spec_d.items() if k != "split"})
             folder = work / "sources" / spec.clip_id
             if not (folder / "meta.json").exists():
                 render_clip(spec, folder)
             K = json.loads((folder / "meta.json").read_text())["K"]
+            known = {} if withheld else dict(fx=K[0][0], fy=K[1][1], cx=K[0][2], cy=K[1][2])
             clips.append(Clip(spec.clip_id, str(folder / "frames"), category=spec.category, split=spec_d.get("split", "train"),
-                              source_url=f"synthetic://{spec.clip_id}", license="CC0-1.0",
-                              fx=K[0][0], fy=K[1][1], cx=K[0][2], cy=K[1][2]))
+                              source_url=f"synthetic://{spec.clip_id}", license="CC0-1.0", **known))
         return clips
     if not clips_file:
         raise ValueError(f"recipe {recipe['name']} needs a clip list with the clip boundaries (--clips FILE); "
@@ -113,7 +115,7 @@ def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor
             record(process_clip(c, work, cfg))
             bar.update(1)
     else:
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent) as pool:
             futures = [pool.submit(process_clip, c, work, cfg) for c in pending]
             for f in cf.as_completed(futures):
                 record(f.result())
@@ -126,8 +128,14 @@ def _entries(clips: List[Clip], work: Path) -> List[VideoEntry]:
     for c in clips:
         r = json.loads((work / c.clip_id / "result.json").read_text())
         sfm = r.get("sfm", {})
+        camera, qa = r.get("camera") or {}, r.get("qa") or {}
         common = dict(video_id=c.clip_id, split=c.split, category=c.category, source_url=c.source_url, license=c.license,
-                      num_source_frames=r.get("num_source_frames", 0), intrinsics_estimated=r.get("intrinsics_estimated", False))
+                      num_source_frames=r.get("num_source_frames", 0), intrinsics_estimated=r.get("intrinsics_estimated", False),
+                      focal_source=camera.get("focal_source"), focal_prior_px=camera.get("focal_prior_px"),
+                      focal_refined_px=camera.get("focal_refined_px"), qa_fov_deg=qa.get("fov_deg"),
+                      qa_step_half_ratio=qa.get("step_half_ratio"),
+                      qa_focal_perturb_turn_change=qa.get("focal_perturb_turn_change"),
+                      qa_given_focal_free_ratio=qa.get("given_focal_free_ratio"))
         if r["status"] != "ok":
             entries.append(VideoEntry(**common, status=r["status"], failure_reason=r["reason"],
                                       sfm_registered=sfm.get("registered"), sfm_num_points3d=sfm.get("num_points3d"),

@@ -3,7 +3,9 @@
 The crop box is a square of side ``max(w, h) · (1 + 2·margin)`` centred on the mask's bounding
 box, in source-frame pixels (origin at the top-left corner of the top-left pixel); parts
 outside the frame are zero-filled. Resizing the box to ``size`` pixels maps a source point x to
-``(x - x0) · size / side``, so ``K_crop = diag(s, s, 1) @ [[1, 0, -x0], [0, 1, -y0], [0, 0, 1]] @ K``.
+``(x - x0) · size / side``: the crop is a scale and a shift of its frame, no rotation, so
+``K_crop = T @ K`` with ``T = diag(s, s, 1) @ [[1, 0, -x0], [0, 1, -y0], [0, 0, 1]]`` and the
+crop's camera rotation is its frame's (SfM works in source-frame pixels, see :mod:`builders.sfm`).
 A frame is dropped as ``cut by border`` when the mask touches the frame's edge, ``too small``
 when its box is shorter than ``min_side`` pixels, and ``lost`` when there is no mask.
 """
@@ -11,7 +13,7 @@ when its box is shorter than ``min_side`` pixels, and ``lost`` when there is no 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 from PIL import Image
@@ -22,8 +24,9 @@ class Crop:
     image: Image.Image  # unmasked crop (training)
     masked: Image.Image  # background zeroed (SfM)
     mask: Image.Image  # 8-bit, 255 = object
-    K: np.ndarray
+    K: Optional[np.ndarray]  # crop intrinsics when the source K is known, else None
     bbox_xyxy: Tuple[float, float, float, float]
+    T: np.ndarray  # 3×3 source-frame pixels → crop pixels
 
 
 def drop_reason(mask: Optional[np.ndarray], min_side: int = 24, border: int = 1) -> Optional[str]:
@@ -39,7 +42,15 @@ def drop_reason(mask: Optional[np.ndarray], min_side: int = 24, border: int = 1)
     return None
 
 
-def make_crop(frame: Image.Image, mask: np.ndarray, K: np.ndarray, size: int = 256, margin: float = 0.1) -> Crop:
+def crop_transform(bbox_xyxy: Sequence[float], size: int) -> np.ndarray:
+    """3×3 map from source-frame pixels to the pixels of a ``size``-pixel crop of the square box."""
+    x0, y0, x1, _ = bbox_xyxy
+    s = size / (x1 - x0)
+    return np.array([[s, 0, -s * x0], [0, s, -s * y0], [0, 0, 1.0]])
+
+
+def make_crop(frame: Image.Image, mask: np.ndarray, K: Optional[np.ndarray] = None, size: int = 256,
+              margin: float = 0.1) -> Crop:
     ys, xs = np.nonzero(mask)
     x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
     side = max(x1 - x0, y1 - y0) * (1 + 2 * margin)
@@ -51,11 +62,5 @@ def make_crop(frame: Image.Image, mask: np.ndarray, K: np.ndarray, size: int = 2
     img = frame.transform((size, size), Image.AFFINE, coeffs, resample=Image.BILINEAR, fillcolor=(0, 0, 0))
     m = Image.fromarray(mask.astype(np.uint8) * 255).transform((size, size), Image.AFFINE, coeffs, resample=Image.NEAREST)
     masked = Image.fromarray(np.where(np.asarray(m)[..., None] > 127, np.asarray(img), 0).astype(np.uint8))
-    T = np.array([[s, 0, -s * box[0]], [0, s, -s * box[1]], [0, 0, 1.0]])
-    return Crop(img, masked, m, T @ K, tuple(float(v) for v in box))
-
-
-def estimate_intrinsics(width: int, height: int, fov_deg: float = 55.0) -> np.ndarray:
-    """A pinhole guess for unknown cameras: principal point at the centre, horizontal FOV ``fov_deg``."""
-    f = width / 2 / np.tan(np.radians(fov_deg) / 2)
-    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+    T = crop_transform(box, size)
+    return Crop(img, masked, m, None if K is None else T @ K, tuple(float(v) for v in box), T)

@@ -3,8 +3,10 @@
 ``process_clip`` writes ``<work>/<clip_id>/`` with ``crops/`` (training JPEGs), ``sfm_images/``
 and ``sfm_masks/`` (masked crops for COLMAP), ``sfm/`` (database, model) and, last,
 ``result.json``: the clip's status (ok / failed / rejected) with its reason, per-frame records
-(frame_index, crop file, K, bbox, R_sfm, and R_gt for synthetic clips), drop reasons, SfM and
-QA statistics and, where ground truth exists, the pairwise relative-rotation error.
+(frame_index, crop file, K, bbox, R_sfm, and R_gt for synthetic clips), drop reasons, the clip's
+camera (given or refined, see :mod:`builders.intrinsics`), SfM and QA statistics and, where ground
+truth exists, the pairwise relative-rotation error. A crop's K is ``T @ K_source`` with the source
+camera SfM used (refined when it was not given).
 A clip with a ``result.json`` is finished and is not redone when a build resumes.
 """
 
@@ -27,7 +29,8 @@ from acciturn_data.writer import write_atomic
 
 from . import segment
 from .clips import Clip, iter_frames
-from .crops import drop_reason, estimate_intrinsics, make_crop
+from .crops import crop_transform, drop_reason, make_crop
+from .intrinsics import SourceCamera, source_camera, video_focal_35mm
 from .qa import QAOptions, check
 from .sfm import SfmOptions, run_sfm_isolated
 
@@ -39,6 +42,9 @@ class BuildConfig:
     crop_margin: float = 0.1
     min_side: int = 24
     min_frames: int = 8
+    focal_prior_fov_deg: Optional[float] = None  # the recipe's prior for clips without intrinsics
+    camera_distortion: bool = False  # refine one radial distortion term for unknown cameras
+    sfm_mask_erode_px: int = 4  # keep SfM features this far inside the silhouette (crop pixels)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     qa: QAOptions = field(default_factory=QAOptions)
     jpeg_quality: int = 95
@@ -61,7 +67,7 @@ def _segment(clip: Clip, frames, names, cfg: BuildConfig):
         return segment.static_background(frames, Image.open(plate).convert("RGB") if plate else None)
     if kind == "given":
         mask_dir = Path(clip.extra.get("mask_dir") or (src.parent / "masks"))
-        return segment.given_masks([mask_dir / (Path(n).stem + ".png") for n in names])
+        return segment.given_masks([mask_dir / (Path(n).stem + ".png") for n in names], sizes=[f.size for f in frames])
     if kind == "none":
         return segment.no_segmentation(frames)
     if kind == "maskrcnn":
@@ -77,6 +83,34 @@ def _ground_truth(clip: Clip) -> Optional[Dict[str, np.ndarray]]:
             m = json.loads(meta.read_text())
             return {name: np.asarray(R) for name, R in zip(m["frames"], m["R_gt"])}
     return None
+
+
+def _clip_camera(clip: Clip, frame_size: tuple, cfg: BuildConfig) -> SourceCamera:
+    """The clip's source camera: given intrinsics, or a prior (clip list, recipe, video metadata, default)."""
+    def number(key: str) -> Optional[float]:
+        value = clip.extra.get(key)
+        if value in (None, ""):
+            return None
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"clip {clip.clip_id}: {key} must be a number, got {value!r}") from None
+
+    src = Path(clip.path)
+    meta_focal = video_focal_35mm(str(src)) if src.is_file() and clip.K() is None else None
+    return source_camera(*frame_size, fx=clip.fx, fy=clip.fy, cx=clip.cx, cy=clip.cy, fov_deg=number("fov_deg"),
+                         focal_px=number("focal_px"), recipe_fov_deg=cfg.focal_prior_fov_deg, focal_35mm=meta_focal,
+                         distortion=cfg.camera_distortion)
+
+
+def sfm_mask(mask: Image.Image, erode_px: int) -> Image.Image:
+    """The crop's mask shrunk by ``erode_px``: features on the silhouette are not fixed points of
+    the object (the contour slides over the surface as it turns) and bias the focal length."""
+    if erode_px <= 0:
+        return mask
+    from PIL import ImageFilter
+
+    return mask.filter(ImageFilter.MinFilter(2 * erode_px + 1))
 
 
 def _write_result(folder: Path, result: Dict[str, Any]) -> Dict[str, Any]:
@@ -102,10 +136,11 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         if len(loaded) < cfg.min_frames:
             return _write_result(folder, dict(base, status="failed", reason=f"too few frames ({len(loaded)} < {cfg.min_frames})"))
         indices, frames, names = zip(*loaded)
-        K = clip.K()
-        base["intrinsics_estimated"] = K is None
-        if K is None:
-            K = estimate_intrinsics(*frames[0].size)
+        sizes = {f.size for f in frames}
+        if len(sizes) > 1:
+            return _write_result(folder, dict(base, status="failed", reason=f"frames of different sizes {sorted(sizes)}"))
+        camera = _clip_camera(clip, frames[0].size, cfg)
+        base["intrinsics_estimated"] = not camera.given
         masks = _segment(clip, frames, names, cfg)
         base["timings_s"]["load_segment"] = time.perf_counter() - t0
         gt = _ground_truth(clip)
@@ -118,13 +153,13 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
             if reason:
                 dropped[reason] += 1
                 continue
-            crop = make_crop(frame, mask, K, cfg.crop_size, cfg.crop_margin)
+            crop = make_crop(frame, mask, None, cfg.crop_size, cfg.crop_margin)
             stem = f"{idx:06d}"
             crop.image.save(folder / "crops" / f"{stem}.jpg", quality=cfg.jpeg_quality)
             crop.mask.save(folder / "crops" / f"{stem}.mask.png")
             crop.masked.save(folder / "sfm_images" / f"{stem}.png")
-            crop.mask.save(folder / "sfm_masks" / f"{stem}.png.png")
-            rec = {"frame_index": int(idx), "name": f"{stem}.png", "K": crop.K.tolist(), "bbox_xyxy": list(crop.bbox_xyxy),
+            sfm_mask(crop.mask, cfg.sfm_mask_erode_px).save(folder / "sfm_masks" / f"{stem}.png.png")
+            rec = {"frame_index": int(idx), "name": f"{stem}.png", "bbox_xyxy": list(crop.bbox_xyxy),
                    "R_gt": gt[name].tolist() if gt is not None and name in gt else None}
             kept.append(rec)
         base["dropped"] = dict(dropped)
@@ -132,17 +167,24 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         if len(kept) < cfg.min_frames:
             return _write_result(folder, dict(base, status="failed",
                                               reason=f"too few usable frames ({len(kept)}; dropped {dict(dropped)})"))
-        sfm = run_sfm_isolated(folder / "sfm_images", [r["name"] for r in kept],
-                               {r["name"]: np.asarray(r["K"]) for r in kept}, folder / "sfm", cfg.sfm, folder / "sfm_masks")
-        base["sfm"] = {k: v for k, v in asdict(sfm).items() if k != "R"}
+        to_source = {}
+        for r in kept:
+            T = crop_transform(r["bbox_xyxy"], cfg.crop_size)
+            to_source[r["name"]] = (float(T[0, 0]), r["bbox_xyxy"][0], r["bbox_xyxy"][1])
+        sfm = run_sfm_isolated(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
+                               folder / "sfm_masks", to_source)
+        base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera")}
+        base["camera"] = sfm.camera or camera.to_dict()
         base["timings_s"]["sfm"] = sum(sfm.timings_s.values())
         if not sfm.ok:
             return _write_result(folder, dict(base, status="failed", reason=sfm.reason))
+        K_source = np.asarray(sfm.camera["K"])
         registered = [r for r in kept if r["name"] in sfm.R]
         for r in registered:
+            r["K"] = (crop_transform(r["bbox_xyxy"], cfg.crop_size) @ K_source).tolist()
             r["R_sfm"] = sfm.R[r["name"]]
         R = np.asarray([r["R_sfm"] for r in registered])
-        reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa)
+        reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa, sfm.camera)
         base["qa"] = stats
         if registered and all(r["R_gt"] is not None for r in registered):
             err = so3.pairwise_relative_errors_deg(R, np.asarray([r["R_gt"] for r in registered]))

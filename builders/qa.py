@@ -9,18 +9,35 @@ wrong poses).
 * no step between consecutive frames exceeds ``max(max_jump_deg, max_jump_ratio · median)``
   (a jump is the signature of a front/rear flip);
 * for turning clips (median step ≥ 0.5°), the rotation axes of consecutive steps agree: the mean
-  resultant length of the sign-aligned unit axes ≥ ``min_axis_consistency``.
+  resultant length of the sign-aligned unit axes ≥ ``min_axis_consistency``;
+* for turning clips, the median steps of the first and the second half of the clip agree within a
+  factor ``max_step_half_ratio`` (a camera whose focal drifts while the model grows stretches one
+  half against the other).
+
+Camera checks (statistics from :func:`builders.sfm.camera_checks`; a wrong focal length gives a
+smooth, consistent turn of the wrong size that the checks above accept):
+
+* the refined focal's horizontal field of view lies in [``min_fov_deg``, ``max_fov_deg``] and is
+  not pinned at COLMAP's focal bounds;
+* unknown camera: re-running bundle adjustment from the focal perturbed by ±20% changes the
+  per-frame turn by at most ``max_focal_perturb_turn_change`` (relative); more means the images
+  do not determine the rotation;
+* given camera: with its focal set free, bundle adjustment keeps it within
+  ``max_given_focal_disagreement`` (relative) of the given value; more means the given
+  intrinsics disagree with the images.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from acciturn_data import so3
+
+from .intrinsics import PLAUSIBLE_FOV_DEG
 
 
 @dataclass
@@ -33,6 +50,11 @@ class QAOptions:
     min_axis_consistency: float = 0.8
     max_jump_deg: float = 30.0
     max_jump_ratio: float = 8.0
+    max_step_half_ratio: float = 2.0
+    min_fov_deg: float = PLAUSIBLE_FOV_DEG[0]
+    max_fov_deg: float = PLAUSIBLE_FOV_DEG[1]
+    max_focal_perturb_turn_change: float = 0.05
+    max_given_focal_disagreement: float = 0.25
 
 
 def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, float]:
@@ -56,17 +78,54 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, fl
         ref = u[np.argmax(norms[ok])]
         u = u * np.sign(u @ ref)[:, None]
         consistency = float(np.linalg.norm(u.mean(0)))
+    half_ratio = 1.0
+    if len(steps) >= 6:
+        m1, m2 = float(np.median(steps[: len(steps) // 2])), float(np.median(steps[len(steps) // 2:]))
+        half_ratio = max(m1, m2) / max(min(m1, m2), 1e-9)
     return {"median_step_deg": med, "max_step_deg": float(steps.max()) if len(steps) else 0.0,
-            "step_outlier_share": outliers, "axis_consistency": consistency}
+            "step_outlier_share": outliers, "axis_consistency": consistency, "step_half_ratio": half_ratio}
+
+
+def camera_reason(camera: Dict[str, Any], opts: QAOptions = QAOptions()) -> Optional[str]:
+    """Why the clip's camera makes its rotations untrustworthy, or None (see the module docstring)."""
+    checks = camera.get("checks") or {}
+    fov = checks.get("fov_deg")
+    if fov is not None and not camera.get("given"):
+        if checks.get("focal_at_bound"):
+            return f"QA: refined focal {camera['focal_refined_px']:.0f} px is pinned at a bound of bundle adjustment"
+        if not opts.min_fov_deg <= fov <= opts.max_fov_deg:
+            return (f"QA: refined focal {camera['focal_refined_px']:.0f} px gives an implausible field of view "
+                    f"{fov:.1f}° (outside {opts.min_fov_deg:g}-{opts.max_fov_deg:g}°)")
+    change = checks.get("focal_perturb_turn_change")
+    if change is not None and change > opts.max_focal_perturb_turn_change:
+        return (f"QA: the images do not determine the focal length: restarting bundle adjustment from it ±20% "
+                f"changes the turn per frame by {change:.0%} (> {opts.max_focal_perturb_turn_change:.0%})")
+    ratio = checks.get("given_focal_free_ratio")
+    if ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement:
+        return (f"QA: the given intrinsics disagree with the images: set free, bundle adjustment moves the focal "
+                f"from {camera['focal_refined_px']:.0f} px to {ratio * camera['focal_refined_px']:.0f} px "
+                f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%})")
+    return None
+
+
+def camera_stats(camera: Optional[Dict[str, Any]]) -> Dict[str, float]:
+    """The camera statistics QA records beside the geometric ones (floats; NaN when not measured)."""
+    checks = (camera or {}).get("checks") or {}
+    keys = ("fov_deg", "focal_perturb_turn_change", "focal_perturb_focal_change", "given_focal_free_ratio")
+    return {k: float(checks[k]) if checks.get(k) is not None else float("nan") for k in keys}
 
 
 def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray,
-          opts: QAOptions = QAOptions()) -> Tuple[Optional[str], Dict[str, float]]:
-    """``(reason or None, stats)``: the first failed check's reason, with every statistic."""
+          opts: QAOptions = QAOptions(), camera: Optional[Dict[str, Any]] = None) -> Tuple[Optional[str], Dict[str, float]]:
+    """``(reason or None, stats)``: the first failed check's reason, with every statistic.
+
+    ``camera`` is :attr:`builders.sfm.SfmResult.camera` (omit it to skip the camera checks)."""
     share = registered / max(total, 1)
     stats = {"registered_share": share, "mean_reproj_error_px": reproj_px if reproj_px is not None else float("nan")}
     if len(R) >= 3:
         stats.update(geometry_stats(R, opts))
+    if camera is not None:
+        stats.update(camera_stats(camera))
     if share < opts.min_registered_share:
         return f"QA: only {registered} of {total} frames registered ({share:.0%} < {opts.min_registered_share:.0%})", stats
     if reproj_px is not None and reproj_px > opts.max_reproj_error_px:
@@ -78,6 +137,14 @@ def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray
     if stats.get("step_outlier_share", 0.0) > opts.max_step_outlier_share:
         return (f"QA: {stats['step_outlier_share']:.0%} of rotation steps disagree with their neighbours "
                 f"(> {opts.max_step_outlier_share:.0%})"), stats
-    if stats.get("median_step_deg", 0.0) >= 0.5 and stats.get("axis_consistency", 1.0) < opts.min_axis_consistency:
+    turning = stats.get("median_step_deg", 0.0) >= 0.5
+    if turning and stats.get("axis_consistency", 1.0) < opts.min_axis_consistency:
         return f"QA: rotation axes inconsistent (consistency {stats['axis_consistency']:.2f} < {opts.min_axis_consistency})", stats
+    if turning and stats.get("step_half_ratio", 1.0) > opts.max_step_half_ratio:
+        return (f"QA: the turn per frame differs between the clip's halves by x{stats['step_half_ratio']:.2f} "
+                f"(> x{opts.max_step_half_ratio:g})"), stats
+    if camera is not None:
+        reason = camera_reason(camera, opts)
+        if reason:
+            return reason, stats
     return None, stats

@@ -247,7 +247,11 @@ def test_temple_ring_real_photographs(tmp_path):
         names.append(v[0])
         Ks[v[0]], Rs[v[0]] = nums[:9].reshape(3, 3), nums[9:18].reshape(3, 3)
     names.sort()
-    res = run_sfm_isolated(root, names, Ks, tmp_path / "sfm", SfmOptions(num_threads=2))
+    from builders.intrinsics import source_camera
+
+    K = Ks[names[0]]  # one camera for the ring
+    camera = source_camera(640, 480, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
+    res = run_sfm_isolated(root, names, camera, tmp_path / "sfm", SfmOptions(num_threads=2))
     assert res.ok and res.registered >= 45, (res.reason, res.registered)
     reg = [n for n in names if n in res.R]
     err = so3.pairwise_relative_errors_deg(res.rotations(reg), np.stack([Rs[n] for n in reg]))

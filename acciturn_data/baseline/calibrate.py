@@ -55,9 +55,11 @@ def calibrate_release(
     R_sfm_all = ds.R_sfm()
     entries = []
     for video in release.videos.to_pylist():
-        base = {k: video[k] for k in ("video_id", "split", "category", "status", "failure_reason", "source_url", "license",
+        base = {k: video.get(k) for k in ("video_id", "split", "category", "status", "failure_reason", "source_url", "license",
                                       "num_source_frames", "sfm_registered", "sfm_num_points3d", "sfm_mean_reproj_error_px",
-                                      "intrinsics_estimated")}
+                                      "intrinsics_estimated", "focal_source", "focal_prior_px", "focal_refined_px",
+                                      "qa_fov_deg", "qa_step_half_ratio", "qa_focal_perturb_turn_change",
+                                      "qa_given_focal_free_ratio")}
         if video["status"] != "ok":
             entries.append(VideoEntry(**base))
             continue
