@@ -81,11 +81,19 @@ def _recipe_clips(recipe: Dict[str, Any], work: Path, clips_file: Optional[str])
 
 
 def load_recipe(name_or_path: str) -> Optional[Dict[str, Any]]:
+    """A recipe by file or shipped name (None when neither); a ``generator`` recipe is expanded
+    into its clip list (see :mod:`builders.synthetic_cars`)."""
     path = Path(name_or_path)
-    if path.suffix == ".json" and path.is_file():
-        return json.loads(path.read_text())
-    candidate = RECIPES_DIR / f"{name_or_path}.json"
-    return json.loads(candidate.read_text()) if candidate.is_file() else None
+    if not (path.suffix == ".json" and path.is_file()):
+        path = RECIPES_DIR / f"{name_or_path}.json"
+        if not path.is_file():
+            return None
+    recipe = json.loads(path.read_text())
+    if "generator" in recipe:
+        from .synthetic_cars import expand_recipe
+
+        recipe = expand_recipe(recipe, str(path))
+    return recipe
 
 
 def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor: str) -> None:
