@@ -99,6 +99,24 @@ def intrinsics_rows(tmp: Path, threads: int) -> list:
                          "focal_error": (f / K[0, 0] - 1) if f else None,
                          "sfm_s_per_100": sum(res.timings_s.values()) * 100 / len(names), "seconds": wall})
             print(json.dumps(rows[-1]))
+        for mode in ("given", "withheld"):  # through the builder as a user runs it: no mask, crops of the frame
+            known = dict(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]) if mode == "given" else {}
+            t = time.perf_counter()
+            r = process_clip(Clip(f"{name}-{mode}", str(root), segmenter="none", **known), tmp / "work-k",
+                             BuildConfig(sfm=SfmOptions(num_threads=threads)))
+            files = sorted(p.name for p in root.iterdir() if p.suffix == ".png")
+            reg = {files[f["frame_index"]]: np.asarray(f["R_sfm"]) for f in r.get("frames", []) if r["status"] != "failed"}
+            score = {"registered_share": len(reg) / len(names), "median_deg": None, "p90_deg": None}
+            if len(reg) >= 2:
+                err = so3.pairwise_relative_errors_deg(np.stack(list(reg.values())), np.stack([Rs[n] for n in reg]))
+                score.update(median_deg=float(np.median(err)), p90_deg=float(np.percentile(err, 90)))
+            cam = r.get("camera") or {}
+            rows.append({"clip": f"{name} (builder, no mask)", "frames": len(names), "K": mode, "status": r["status"],
+                         "reason": r.get("reason"), **score,
+                         "focal_error": (cam["focal_refined_px"] / K[0, 0] - 1) if cam.get("focal_refined_px") else None,
+                         "sfm_s_per_100": sum((r.get("sfm") or {}).get("timings_s", {}).values()) * 100 / len(names),
+                         "seconds": time.perf_counter() - t})
+            print(json.dumps(rows[-1]))
     return rows
 
 

@@ -332,7 +332,8 @@ def _attempt(model, start_focal_px: float, start: str) -> Dict[str, Any]:
 
 
 def _restart(db_path: Path, image_dir: Path, out: Path, camera: SourceCamera, opts: SfmOptions, model):
-    """Map again from each restart prior; returns the best-supported model and the attempts made."""
+    """Map again from each restart prior (stopping once a restart reaches the same plausible focal
+    as the best model so far); returns the best-supported model and the attempts made."""
     best, attempts = model, []
     for fov in RESTART_FOVS_DEG:
         start = focal_from_fov(camera.width, fov)
@@ -341,8 +342,12 @@ def _restart(db_path: Path, image_dir: Path, out: Path, camera: SourceCamera, op
         _set_focal(db_path, camera, start)
         candidate = _map_once(db_path, image_dir, out / f"fov{fov:g}", opts, True, camera.distortion)
         attempts.append(_attempt(candidate, start, f"restart-fov-{fov:g}"))
+        agree = (candidate is not None and best is not None and candidate.num_reg_images() == best.num_reg_images()
+                 and abs(_focal(candidate) / _focal(best) - 1) < 0.02 and _plausible(_focal(best), camera))
         if _support(candidate, camera) > _support(best, camera):
             best = candidate
+        if agree:  # two starts far apart reach the same plausible focal: the data decide it
+            break
     _set_focal(db_path, camera, camera.focal_prior_px)
     return best, attempts
 
