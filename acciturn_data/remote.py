@@ -44,9 +44,10 @@ import shutil
 import time
 import urllib.error
 import urllib.request
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Union
 
 from filelock import FileLock
 from tqdm import tqdm
@@ -143,26 +144,31 @@ def _transient(exc: BaseException) -> bool:
 
 
 def _transfer(url: str, have: int, sink: Callable[[bytes], None], *, limit: Optional[int], deadline: float,
-              timeout: float, on_restart: Callable[[], None]) -> bool:
+              timeout: float, on_restart: Callable[[], None], end: Optional[int] = None) -> bool:
     """GET ``url`` (from byte ``have`` with a Range request) and feed the body to ``sink``.
 
     Returns False when the server answered 416 to a resume (nothing left to send). Raises
     :class:`TransferLimitError` when the whole file would exceed ``limit`` bytes or the clock
     passes ``deadline`` (``time.monotonic()``); ``on_restart`` is called when the server ignores
-    Range and sends the whole body. A cut transfer raises ``IncompleteRead``."""
+    Range and sends the whole body. A cut transfer raises ``IncompleteRead``. With ``end`` only
+    bytes ``[have, end)`` are asked for, and a server that does not answer with exactly that range
+    raises :class:`~acciturn_data.ranged.RangeNotSupported` before any body is read."""
     total_s = deadline - time.monotonic()
     left = total_s
     if left <= 0:
         raise DeadlineError(f"{url}: transfer deadline passed before the transfer started")
-    request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
+    rng = f"bytes={have}-{end - 1}" if end is not None else f"bytes={have}-" if have else None
+    request = urllib.request.Request(url, headers={"Range": rng} if rng else {})
     try:
         response = urllib.request.urlopen(request, timeout=min(timeout, left))
     except urllib.error.HTTPError as exc:
-        if exc.code == 416 and have:
+        if exc.code == 416 and have and end is None:
             return False
         raise
     with response:
-        if have and response.status != 206:  # the server ignored Range: start over
+        if end is not None:
+            _check_range(url, response.status, response.headers.get("Content-Range"), have, end)
+        elif have and response.status != 206:  # the server ignored Range: start over
             on_restart()
             have = 0
         length = response.headers.get("Content-Length")
@@ -194,6 +200,19 @@ def _transfer(url: str, have: int, sink: Callable[[bytes], None], *, limit: Opti
         if length is not None and length.isdigit() and got < int(length):
             raise http.client.IncompleteRead(b"", int(length) - got)
     return True
+
+
+def _check_range(url: str, status: int, content_range: Optional[str], start: int, end: int) -> None:
+    """Raise :class:`~acciturn_data.ranged.RangeNotSupported` unless the answer is a 206 for
+    bytes ``[start, end)`` (a partial answer ending early is allowed: it is resumed)."""
+    from .ranged import RangeNotSupported
+
+    if status != 206:
+        raise RangeNotSupported(f"{url}: asked for bytes {start}-{end - 1}, the server answered {status} "
+                                "(it does not serve byte ranges)")
+    got = (content_range or "").replace("bytes ", "").split("/")[0].split("-")
+    if len(got) != 2 or not got[0].isdigit() or int(got[0]) != start or not got[1].isdigit() or int(got[1]) >= end:
+        raise RangeNotSupported(f"{url}: asked for bytes {start}-{end - 1}, the server sent {content_range!r}")
 
 
 def _http_get(url: str, partial: Path, bar: Optional[tqdm], timeout: float, size: Optional[int] = None,
@@ -320,10 +339,78 @@ def _store_verified(path: Path, sha256: str, name: str) -> Path:
 
 
 class RemoteFiles:
-    """File access for a release behind mirrors or on the Hub (see the module docstring)."""
+    """File access for a release behind mirrors or on the Hub (see the module docstring).
+
+    After :meth:`select`, a shard is fetched as a partial shard holding only the selected
+    samples (see :mod:`acciturn_data.ranged`), unless the cache holds the whole shard or most of
+    it is selected."""
 
     def __init__(self, kind: str, bases: List[str], repo: Optional[str] = None, revision: Optional[str] = None) -> None:
         self.kind, self.bases, self.repo, self.revision = kind, bases, repo, revision
+        self._wanted: Dict[str, tuple] = {}  # shard -> spans of its selected samples
+        self._no_range: set = set()  # mirrors seen answering a Range request with the whole file
+
+    def select(self, rows: Any) -> None:
+        """Fetch only the samples in ``rows`` (rows of the index) from now on: each shard that
+        holds some becomes a partial shard with those samples' byte spans."""
+        from .ranged import spans_by_shard
+
+        self._wanted = spans_by_shard(rows)
+
+    def wanted(self, rel: str) -> Optional[tuple]:
+        """The spans :meth:`select` chose in shard ``rel`` (None: the whole file)."""
+        return self._wanted.get(rel)
+
+    def local_copy(self, rel: str, sha256: str, size: Optional[int]) -> Optional[Path]:
+        """The cached whole blob of ``rel``, or a partial shard holding its selected samples."""
+        if _blob_ok(blob_path(sha256), size):
+            return blob_path(sha256)
+        spans = self._wanted.get(rel)
+        if spans:
+            from .ranged import find_partial
+
+            return find_partial(sha256, size, spans)
+        return None
+
+    def _range_readers(self, rel: str) -> List[tuple]:
+        """(mirror, reader) pairs serving byte ranges of ``rel`` (see :data:`ranged.RangeReader`)."""
+        if self.kind == "hf":
+            return [(self.describe(), self._hf_range_reader(rel))]
+
+        def http_reader(url: str) -> Callable:
+            def read(start: int, end: int, sink: Callable[[bytes], None], deadline: float) -> None:
+                _transfer(url, start, sink, limit=end, deadline=deadline, timeout=60.0, on_restart=lambda: None, end=end)
+            return read
+
+        return [(base, http_reader(f"{base}/{rel}")) for base in self.bases if base not in self._no_range]
+
+    def _hf_range_reader(self, rel: str) -> Callable:
+        """Ranged GETs of the file's resolve URL through ``huggingface_hub``'s own HTTP client
+        (its session, auth headers and retries), checked like the mirrors' answers."""
+        from huggingface_hub import hf_hub_url
+        from huggingface_hub.utils import build_hf_headers, hf_raise_for_status, http_stream_backoff
+
+        url = hf_hub_url(self.repo, rel, repo_type="dataset", revision=self.revision,
+                         endpoint=os.environ.get("HF_ENDPOINT") or None)
+
+        def read(start: int, end: int, sink: Callable[[bytes], None], deadline: float) -> None:
+            headers = {**build_hf_headers(), "Range": f"bytes={start}-{end - 1}"}
+            left = deadline - time.monotonic()
+            with http_stream_backoff("GET", url, headers=headers, max_retries=_retries(), base_wait_time=_backoff_s(),
+                                     timeout=max(0.05, min(60.0, left))) as response:
+                hf_raise_for_status(response)
+                _check_range(url, response.status_code, response.headers.get("Content-Range"), start, end)
+                got = 0
+                for data in response.iter_bytes():
+                    got += len(data)
+                    if got > end - start:
+                        raise TooLargeError(f"{url}: the server sent more than the {end - start} bytes asked for")
+                    sink(data)
+                    if time.monotonic() > deadline:
+                        raise DeadlineError(f"{url}: transfer deadline passed after {got} bytes "
+                                            "(ACCITURN_DEADLINE, ACCITURN_MIN_RATE)")
+
+        return read
 
     @classmethod
     def for_source(cls, source: Union[str, Sequence[str]], version: Optional[str] = None) -> "RemoteFiles":
@@ -411,6 +498,26 @@ class RemoteFiles:
         final = blob_path(sha256)
         if _blob_ok(final, size):
             return final
+        spans = self._wanted.get(rel)
+        if spans and size is not None:
+            from . import ranged
+
+            if not ranged.wants_whole(spans, size):
+                local = ranged.find_partial(sha256, size, spans)
+                if local is not None:
+                    return local
+                readers = self._range_readers(rel)
+                path = ranged.fetch_partial(rel, sha256, size, spans, readers, name=f"{self.describe()}/{rel}") \
+                    if readers else None
+                if path is not None:
+                    return path
+                self._no_range.update(m for m, _ in readers)
+                warnings.warn(f"{self.describe()}: the server does not serve byte ranges; fetching whole shards "
+                              f"({rel})", ranged.RangeFallbackWarning, stacklevel=2)
+        return self._fetch_whole(rel, sha256, size)
+
+    def _fetch_whole(self, rel: str, sha256: str, size: Optional[int]) -> Path:
+        final = blob_path(sha256)
         if self.kind == "http":
             return fetch_urls([f"{b}/{rel}" for b in self.bases], sha256, size, name=f"{self.describe()}/{rel}")
         if is_offline():
@@ -428,8 +535,24 @@ class RemoteFiles:
 
     def repair(self, rel: str, sha256: str, size: Optional[int] = None) -> bool:
         """Hash the cached blob of ``rel``; when its bytes are not ``sha256``, delete it and fetch
-        it again (True). False when the cached copy is intact."""
+        it again (True). False when the cached copy is intact. For a partial shard the selected
+        samples' bytes are hashed, and a corrupt partial shard is deleted and fetched again."""
         final = blob_path(sha256)
+        spans = self._wanted.get(rel)
+        if spans and not _blob_ok(final, size):
+            from . import ranged
+
+            local = ranged.find_partial(sha256, size, spans)
+            if local is not None:
+                bad = ranged.bad_spans(local, spans)
+                if not bad:
+                    return False
+                if is_offline():
+                    raise DownloadError(f"{local}: the cached partial copy of {self.describe()}/{rel} is corrupt "
+                                        f"(sample {bad[0].key}) and the cache is offline")
+                ranged.remove_partial(local)
+            self.fetch(rel, sha256, size)
+            return True
         if final.is_file() and file_hash(final).hexdigest() == sha256:
             return False
         where = f"{self.describe()}/{rel}"
@@ -448,7 +571,9 @@ class RemoteFiles:
 def _view_problem(folder: Path) -> Optional[str]:
     """None when ``folder`` is a release folder written by :func:`download` (our manifest and
     only symbolic links to the files it lists); otherwise why not."""
-    problem = release_problem(folder)
+    from .ranged import DOWNLOAD_RECORD
+
+    problem = release_problem(folder, (DOWNLOAD_RECORD,))
     if problem:
         return problem
     manifest = read_json_dict(folder / MANIFEST) or {}
@@ -487,14 +612,32 @@ def _link_target(link: Path) -> Optional[Path]:
         return None
 
 
-def _up_to_date(out: Path, raw: bytes, blobs: Dict[str, Path]) -> bool:
-    """``out`` is our view of this exact manifest and links every file in ``blobs`` to its blob."""
+def _view_links(out: Path, manifest: Dict) -> Dict[str, Path]:
+    """The files of ``manifest`` that the view ``out`` links, and their targets."""
+    links = {}
+    for entry in manifest.get("files", []):
+        try:
+            target = _link_target(join_inside(out, entry["path"], f"{out / MANIFEST}", target_name=entry["sha256"]))
+        except (UnsafePathError, KeyError, TypeError):
+            continue
+        if target is not None:
+            links[entry["path"]] = target
+    return links
+
+
+def _up_to_date(out: Path, raw: bytes, manifest: Dict, blobs: Dict[str, Path]) -> bool:
+    """``out`` is our view of this exact manifest, links every file in ``blobs`` to its blob and
+    its download record says what it links."""
+    from .ranged import DOWNLOAD_RECORD, download_record
+
     try:
         if (out / MANIFEST).read_bytes() != raw or _view_problem(out):
             return False
+        if not all(_link_target(out / rel) == Path(os.path.abspath(blob)) for rel, blob in blobs.items()):
+            return False
+        return (out / DOWNLOAD_RECORD).read_bytes() == download_record(_view_links(out, manifest))
     except OSError:
         return False
-    return all(_link_target(out / rel) == Path(os.path.abspath(blob)) for rel, blob in blobs.items())
 
 
 def download(
@@ -506,13 +649,18 @@ def download(
     categories: Optional[Sequence[str]] = None,
     video_ids: Optional[Sequence[str]] = None,
     dest: Optional["str | os.PathLike"] = None,
+    whole_shards: bool = False,
 ) -> Path:
-    """Fetch the manifest and index of a release, then only the shards the filter needs.
+    """Fetch the manifest and index of a release, then only the samples the filter selects.
 
     Returns a local release directory (default ``<cache>/releases/<name>/<version>``) whose
-    files are symbolic links into the blob cache; ``load(source=<that directory>, ...)`` with the
-    same or a narrower filter then reads it without the network. Cached blobs are re-hashed and
-    fetched again when corrupt.
+    files are symbolic links into the cache; ``load(source=<that directory>, ...)`` with the
+    same or a narrower filter then reads it without the network. A shard of which the filter
+    selects a small part becomes a partial shard holding only the selected samples, fetched with
+    Range requests (see :mod:`acciturn_data.ranged`); ``whole_shards=True`` fetches every shard
+    that holds a selected sample whole. The folder's ``download.json`` records which shards it
+    holds whole and which in part; ``acciturn verify`` checks what it holds. Cached blobs and
+    partial shards are re-hashed and fetched again when corrupt.
 
     ``dest`` may be missing, an empty folder, or a folder an earlier ``download`` wrote; anything
     else is refused (nothing in it is touched). An earlier download is updated atomically: the new
@@ -527,15 +675,19 @@ def download(
     local_source = None if source is None or isinstance(source, (list, tuple)) or "://" in os.fspath(source) else source
     inputs = [p for p in (local_source, cache_dir() / "blobs") if p is not None]
     check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)
+    remote = isinstance(release.files, RemoteFiles)
+    if remote and not whole_shards:
+        release.files.select(_with_earlier(out, release, rows))
 
     blobs: Dict[str, Path] = {}
     for rel in tqdm([INDEX, VIDEOS] + shards, desc=f"{release.name} {release.version}", unit="file", disable=None):
-        cached = isinstance(release.files, RemoteFiles) and blob_path(release.file_entry(rel)["sha256"]).is_file()
+        entry = release.file_entry(rel)
+        cached = remote and release.files.local_copy(rel, entry["sha256"], entry["size"]) is not None
         blob = release.fetch(rel)
         if cached and release.repair(rel):  # a blob cached earlier is re-hashed; corrupt ones are fetched again
             blob = release.fetch(rel)
         blobs[rel] = blob
-    if _up_to_date(out, release.manifest_raw, blobs):
+    if _up_to_date(out, release.manifest_raw, release.manifest, blobs):
         return out  # nothing to write (works on a read-only folder)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -543,6 +695,30 @@ def download(
             return _commit(out, release, blobs, inputs)
     except PermissionError as exc:
         raise DownloadError(f"{out}: cannot write the release folder ({exc})") from None
+
+
+def _with_earlier(out: Path, release, rows: Any) -> Any:
+    """``rows`` and the rows of the samples that an earlier download into ``out`` holds in
+    partial shards that are still part of this release (so an update keeps them; their bytes
+    are copied from the cache, not fetched again)."""
+    from .ranged import held_spans
+
+    if not out.is_dir() or _view_problem(out):
+        return rows
+    shas = {e["path"]: e["sha256"] for e in release.manifest["files"]}
+    keys = set()
+    for rel, target in _view_links(out, read_json_dict(out / MANIFEST) or {}).items():
+        held = held_spans(target) if target.name == shas.get(rel) else None
+        if held:
+            keys.update(s.key for s in held)
+    if not keys:
+        return rows
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    index = release.index
+    keys.update(rows["key"].to_pylist())
+    return index.filter(pc.is_in(index["key"], pa.array(sorted(keys), pa.string())))
 
 
 def _commit(out: Path, release, blobs: Dict[str, Path], inputs: List) -> Path:
@@ -575,6 +751,9 @@ def _commit(out: Path, release, blobs: Dict[str, Path], inputs: List) -> Path:
             link = join_inside(tmp, rel, where)
             link.parent.mkdir(parents=True, exist_ok=True)
             os.symlink(target, link)
+        from .ranged import DOWNLOAD_RECORD, download_record
+
+        write_atomic(tmp / DOWNLOAD_RECORD, download_record(links))
         write_atomic(tmp / MANIFEST, release.manifest_raw)
         return replace_release(tmp, out)
     except BaseException:

@@ -1,6 +1,8 @@
-"""A real HTTP server on 127.0.0.1 for download tests and benchmarks: serves a directory with Range support,
-counts bytes served per path, and can cut, corrupt, refuse, trickle (a slow server) or never end
-(an endless body) transfers on request, or serve bytes of its choosing at any path (a hostile
+"""A real HTTP server on 127.0.0.1 for download tests and benchmarks: serves a directory with Range support
+(``bytes=START-`` and ``bytes=START-END``), counts bytes served per path, and can cut, corrupt,
+refuse, trickle (a slow server) or never end (an endless body) transfers on request, corrupt the
+next ranged answers for a path, behave like a server without Range support (``ignore_range``:
+whole bodies, no ``Accept-Ranges``), or serve bytes of its choosing at any path (a hostile
 mirror). With
 ``hf_repo`` set it also answers the Hugging Face Hub's ``/datasets/<repo>/resolve/<rev>/<path>``
 routes with the headers ``huggingface_hub`` reads (X-Repo-Commit, ETag, Content-Length)."""
@@ -23,8 +25,10 @@ class FileServer:
         self.cut_after = {}       # path -> bytes to send before dropping the connection (once)
         self.corrupt = set()      # paths whose body gets one flipped byte
         self.status = {}          # path -> forced status code (e.g. 503)
-        self.range_requests = []
-        self.ignore_range = False  # answer Range requests with the whole body (200), like some servers
+        self.range_requests = []  # (path, first byte) of every Range request answered
+        self.range_spans = []     # (path, first byte, end byte exclusive) of the same requests
+        self.corrupt_ranges = {}  # path -> how many of the next ranged (206) answers get their first byte flipped
+        self.ignore_range = False  # a server without Range support: whole bodies (200), no Accept-Ranges
         self.extra = {}           # path as requested -> bytes served there (paths outside the root included)
         self.trickle = {}         # path -> bytes per second (the body is sent that slowly)
         self.trickle_max_s = 10.0  # a trickled transfer is cut after this many seconds
@@ -71,25 +75,35 @@ class FileServer:
                     data = path.read_bytes()
                 if rel in server.corrupt:
                     data = data[:-1] + bytes([data[-1] ^ 0xFF])
-                start = 0
+                start, end = 0, len(data)
                 rng = None if server.ignore_range else self.headers.get("Range")
                 if rng:
-                    m = re.match(r"bytes=(\d+)-$", rng)
+                    m = re.match(r"bytes=(\d+)-(\d*)$", rng)
                     start = int(m.group(1))
+                    end = min(len(data), int(m.group(2)) + 1) if m.group(2) else len(data)
                     with server.lock:
                         server.range_requests.append((rel, start))
-                    if start >= len(data):
+                        server.range_spans.append((rel, start, end))
+                    if start >= len(data) or end <= start:
                         self.send_response(416)
                         self.send_header("Content-Length", "0")
                         self.end_headers()
                         return
                     self.send_response(206)
-                    self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
+                    self.send_header("Content-Range", f"bytes {start}-{end - 1}/{len(data)}")
                 else:
                     self.send_response(200)
-                part = data[start:]
+                part = data[start:end]
+                if rng:
+                    with server.lock:
+                        flip = server.corrupt_ranges.get(rel, 0) > 0
+                        if flip:
+                            server.corrupt_ranges[rel] -= 1
+                    if flip:  # the first byte: a ranged read starts at a sample's first byte
+                        part = bytes([part[0] ^ 0xFF]) + part[1:]
                 self.send_header("Content-Length", str(len(part)))
-                self.send_header("Accept-Ranges", "bytes")
+                if not server.ignore_range:
+                    self.send_header("Accept-Ranges", "bytes")
                 if server.hf_repo:
                     self.send_header("X-Repo-Commit", hashlib.sha1(b"commit").hexdigest())
                     self.send_header("ETag", f'"{hashlib.sha256(data).hexdigest()}"')

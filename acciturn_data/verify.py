@@ -22,6 +22,7 @@ from typing import Dict, List, Optional, Tuple, Union
 
 from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, check_rel_path
 from .loader import _MEMBER_SUFFIX, LocalFiles, Release, ReleaseError, index_faults, open_release
+from .ranged import view_holdings
 from .schema import schema_errors
 from .writer import STAGING_FILES, sha256_file
 
@@ -143,7 +144,11 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
         return [str(exc)]
     problems: List[str] = []
     paths: Dict[str, Optional[str]] = {}
+    held = view_holdings(release)  # a folder written by `acciturn download`: what it holds (None: everything)
+    problems += held.problems if held is not None else []
     for entry in release.manifest["files"]:
+        if held is not None and entry["path"] in held.absent:
+            continue  # not downloaded (held.notes says so)
         try:
             path = str(release.fetch(entry["path"]))
         except ReleaseError as exc:
@@ -151,8 +156,9 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
             paths[entry["path"]] = None
             continue
         paths[entry["path"]] = path
-        problems += _check_file(path, entry["size"], entry["sha256"])
-    problems += _unlisted_files(release)
+        if held is None or entry["path"] not in held.partial:  # a partial shard's samples are checked below
+            problems += _check_file(path, entry["size"], entry["sha256"])
+    problems += [p for p in _unlisted_files(release) if held is None or not held.owns(p)]
 
     where = f"{release.files.describe()}/{INDEX}"
     index_problems, unreadable = index_faults(release.index, release.manifest, where)
@@ -167,6 +173,10 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
         path = paths.get(shard)
         if path is None:
             continue  # already reported as missing
+        if held is not None and shard in held.partial:
+            rows_held = [r for r in by_shard.get(shard, []) if r["key"] in held.partial[shard]]
+            problems += _check_rows(path, rows_held, held.members(rows_held), False)  # members: the index's places
+            continue
         members, tar_problems = _shard_members(path)
         problems += tar_problems
         shard_rows = by_shard.get(shard, [])
