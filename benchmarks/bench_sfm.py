@@ -46,16 +46,9 @@ RENDERS = {"box": ("box", "photo:chelsea", 40.0), "duck": ("duck", "photo:astron
 
 
 def _middlebury(name: str):
-    root = REALDATA / "middlebury" / name
-    names, Ks, Rs = [], {}, {}
-    for line in next(root.glob("*_par.txt")).read_text().splitlines()[1:]:
-        v = line.split()
-        if v:
-            nums = np.array(v[1:], dtype=float)
-            names.append(v[0])
-            Ks[v[0]], Rs[v[0]] = nums[:9].reshape(3, 3), nums[9:18].reshape(3, 3)
-    names.sort()
-    return root, names, Ks, Rs
+    from builders.middlebury import read_par
+
+    return read_par(REALDATA / "middlebury" / name)
 
 
 def intrinsics_rows(tmp: Path, threads: int) -> list:

@@ -235,20 +235,11 @@ def test_low_texture_is_accurate_or_rejected(tmp_path):
 
 @pytest.mark.skipif(not (REALDATA / "middlebury" / "templeRing").is_dir(), reason="../shared/realdata not present")
 def test_temple_ring_real_photographs(tmp_path):
+    from builders.intrinsics import source_camera
+    from builders.middlebury import read_par
     from builders.sfm import SfmOptions, run_sfm_isolated
 
-    root = REALDATA / "middlebury" / "templeRing"
-    names, Ks, Rs = [], {}, {}
-    for line in (root / "templeR_par.txt").read_text().splitlines()[1:]:
-        v = line.split()
-        if not v:
-            continue
-        nums = np.array(v[1:], dtype=float)
-        names.append(v[0])
-        Ks[v[0]], Rs[v[0]] = nums[:9].reshape(3, 3), nums[9:18].reshape(3, 3)
-    names.sort()
-    from builders.intrinsics import source_camera
-
+    root, names, Ks, Rs = read_par(REALDATA / "middlebury" / "templeRing")
     K = Ks[names[0]]  # one camera for the ring
     camera = source_camera(640, 480, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
     res = run_sfm_isolated(root, names, camera, tmp_path / "sfm", SfmOptions(num_threads=2))

@@ -182,16 +182,9 @@ def test_no_wrong_clip_is_released_and_rows_record_the_camera(withheld_build):
 
 
 def _middlebury(name):
-    root = REALDATA / "middlebury" / name
-    par = next(root.glob("*_par.txt"))
-    names, Ks, Rs = [], {}, {}
-    for line in par.read_text().splitlines()[1:]:
-        v = line.split()
-        if v:
-            nums = np.array(v[1:], dtype=float)
-            names.append(v[0])
-            Ks[v[0]], Rs[v[0]] = nums[:9].reshape(3, 3), nums[9:18].reshape(3, 3)
-    names.sort()
+    from builders.middlebury import read_par
+
+    root, names, Ks, Rs = read_par(REALDATA / "middlebury" / name)
     return root, names, Ks[names[0]], Rs
 
 
