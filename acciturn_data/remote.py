@@ -375,7 +375,7 @@ class RemoteFiles:
     def _range_readers(self, rel: str) -> List[tuple]:
         """(mirror, reader) pairs serving byte ranges of ``rel`` (see :data:`ranged.RangeReader`)."""
         if self.kind == "hf":
-            return [(self.describe(), self._hf_range_reader(rel))]
+            return [] if self.describe() in self._no_range else [(self.describe(), self._hf_range_reader(rel))]
 
         def http_reader(url: str) -> Callable:
             def read(start: int, end: int, sink: Callable[[bytes], None], deadline: float) -> None:
@@ -511,9 +511,10 @@ class RemoteFiles:
                     if readers else None
                 if path is not None:
                     return path
-                self._no_range.update(m for m, _ in readers)
-                warnings.warn(f"{self.describe()}: the server does not serve byte ranges; fetching whole shards "
-                              f"({rel})", ranged.RangeFallbackWarning, stacklevel=2)
+                if readers:  # said once per source: later shards go straight to whole files
+                    self._no_range.update(m for m, _ in readers)
+                    warnings.warn(f"{self.describe()}: the server does not serve byte ranges; fetching whole shards "
+                                  f"(from {rel} on)", ranged.RangeFallbackWarning, stacklevel=2)
         return self._fetch_whole(rel, sha256, size)
 
     def _fetch_whole(self, rel: str, sha256: str, size: Optional[int]) -> Path:

@@ -8,6 +8,7 @@ mirror). With
 routes with the headers ``huggingface_hub`` reads (X-Repo-Commit, ETag, Content-Length)."""
 
 import hashlib
+import json
 import re
 import threading
 import time
@@ -34,6 +35,7 @@ class FileServer:
         self.trickle_max_s = 10.0  # a trickled transfer is cut after this many seconds
         self.endless = set()      # paths answered with a body that never ends (no Content-Length)
         self.endless_max = 64 << 20  # ... up to this many bytes, then the connection is closed
+        self.stats_route = None   # a path answered with the JSON of bytes_served (for a server in its own process)
         self.stopping = threading.Event()
         self.lock = threading.Lock()
         server = self
@@ -57,6 +59,14 @@ class FileServer:
                 return rel, target if inside else None  # files outside the root only through ``extra``
 
             def _head_or_get(self, body):
+                if server.stats_route and self.path == server.stats_route:
+                    with server.lock:
+                        data = json.dumps(dict(server.bytes_served)).encode()
+                    self.send_response(200)
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data if body else b"")
+                    return
                 rel, path = self._resolve()
                 with server.lock:
                     server.requests[rel] += 1
@@ -179,10 +189,12 @@ class FileServer:
 
 
 if __name__ == "__main__":  # serve a directory from its own process: python -m acciturn_data.testing_http DIR
-    import sys
+    import sys                # (GET /_stats answers with the bytes served per path, as JSON)
     import time
 
-    with FileServer(sys.argv[1]) as srv:
+    server = FileServer(sys.argv[1])
+    server.stats_route = "/_stats"
+    with server as srv:
         print(srv.url, flush=True)
         while True:
             time.sleep(3600)
