@@ -1,13 +1,25 @@
 """acciturn-data: the Accidental Turntables dataset release format, loaders and evaluator.
 
 Import cost is light (numpy, pyarrow, Pillow); torch is only needed by
-:mod:`acciturn_data.baseline`.
+:mod:`acciturn_data.baseline` and :mod:`acciturn_data.torch`. The remote client behind
+:func:`download` is imported on first use.
 """
+
+from typing import Any
 
 __version__ = "0.1.0"
 
-from .loader import AcciTurnDataset, Release, ReleaseError, load, open_release  # noqa: E402
-from .remote import download  # noqa: E402
+from .errors import AcciturnError, AcciturnWarning, ReleaseError  # noqa: E402
+from .loader import AcciTurnDataset, IndexSampler, Release, load, open_release  # noqa: E402
 
 
-__all__ = ["__version__", "load", "download", "open_release", "Release", "ReleaseError", "AcciTurnDataset"]
+def __getattr__(name: str) -> Any:
+    if name == "download":
+        from .remote import download
+
+        return download
+    raise AttributeError(f"module 'acciturn_data' has no attribute {name!r}")
+
+
+__all__ = ["__version__", "load", "download", "open_release", "Release", "ReleaseError", "AcciTurnDataset",
+           "IndexSampler", "AcciturnError", "AcciturnWarning"]

@@ -15,6 +15,7 @@ import io
 import json
 import os
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
@@ -25,12 +26,11 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image, UnidentifiedImageError
 
+from .errors import EmptySelectionWarning, NotCalibratedError, ReleaseError, SelectionError
 from .format import INDEX, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path, join_inside
 from .schema import SchemaError, check_schema_version, fast_schema_errors, validate
 
-
-class ReleaseError(RuntimeError):
-    """A release (or a file in it) is missing, corrupt, or cannot serve the request."""
+__all__ = ["AcciTurnDataset", "IndexSampler", "Release", "ReleaseError", "load", "open_release"]
 
 
 _MEMBER_SUFFIX = {"jpg": "jpg", "json": "json", "mask": "mask.png"}
@@ -115,6 +115,11 @@ class Release:
         entry = self.file_entry(rel)
         return bool(repair(rel, entry["sha256"], entry["size"]))
 
+    def __repr__(self) -> str:
+        videos = self.videos.num_rows
+        return (f"Release({self.name} {self.version}, {'calibrated' if self.calibrated else 'uncalibrated'}, "
+                f"{self.index.num_rows} samples, {videos} clips, source={self.files.describe()!r})")
+
     def select(
         self,
         split: Union[None, str, Sequence[str]] = "train",
@@ -125,30 +130,77 @@ class Release:
         """Rows of the index passing the filters, in release order (shard, byte offset).
 
         ``max_cali_err`` keeps clips with ``cali_err_deg <= max_cali_err`` (degrees) and needs
-        a calibrated release.
+        a calibrated release (:class:`~acciturn_data.errors.NotCalibratedError` otherwise).
+        A split, category or video id the release does not have raises
+        :class:`~acciturn_data.errors.SelectionError` naming the values that exist; filters of
+        existing values that together select no sample warn with
+        :class:`~acciturn_data.errors.EmptySelectionWarning`, saying which filter emptied it.
         """
         table = self.index
         mask = pc.is_valid(table["key"])
+        steps: List[Tuple[str, Any]] = []
         if split is not None:
             splits = [split] if isinstance(split, str) else list(split)
             bad = [s for s in splits if s not in SPLITS]
             if bad:
-                raise ValueError(f"unknown split(s) {bad}; splits are {list(SPLITS)}")
-            mask = pc.and_(mask, pc.is_in(table["split"], pa.array(splits)))
+                raise SelectionError(f"unknown split(s) {bad}; splits are {list(SPLITS)}")
+            mask = pc.and_(mask, pc.is_in(table["split"], pa.array(splits, pa.string())))
+            steps.append((f"split={split!r}", mask))
+        for name, values in (("categories", categories), ("video_ids", video_ids)):
+            if values is None:
+                continue
+            if isinstance(values, str):
+                values = [values]
+            column = "category" if name == "categories" else "video_id"
+            existing = sorted(set(self.videos[column].to_pylist()) | set(table[column].to_pylist()))
+            unknown = [v for v in values if v not in existing]
+            if unknown:
+                shown = ", ".join(map(str, existing[:20])) + (f" and {len(existing) - 20} more" if len(existing) > 20 else "")
+                raise SelectionError(f"{self.files.describe()}: {name}: {unknown} not in release {self.name} "
+                                     f"{self.version}; it has {shown or 'none'}")
+            mask = pc.and_(mask, pc.is_in(table[column], pa.array(list(values), pa.string())))
+            steps.append((f"{name}={list(values)!r}", mask))
         if max_cali_err is not None:
             if not self.calibrated:
-                raise ReleaseError(
+                err = NotCalibratedError(
                     f"{self.files.describe()}: release {self.name} {self.version} is not calibrated "
                     f"(manifest says calibrated: false), so max_cali_err={max_cali_err} cannot be "
                     "applied; calibrate it with the stage-1 model (`acciturn calibrate`) or pass "
                     "max_cali_err=None"
                 )
+                err.cli_message = (f"{self.files.describe()}: release {self.name} {self.version} is not calibrated, so "
+                                   f"a calibration-error filter ({max_cali_err}) cannot be applied; calibrate it with "
+                                   "`acciturn calibrate`, or drop the filter (leave out --max-cali-err; for acciturn "
+                                   "train: --set max_cali_err=null)")
+                raise err
             mask = pc.and_(mask, pc.less_equal(table["cali_err_deg"], float(max_cali_err)))
-        if categories is not None:
-            mask = pc.and_(mask, pc.is_in(table["category"], pa.array(list(categories))))
-        if video_ids is not None:
-            mask = pc.and_(mask, pc.is_in(table["video_id"], pa.array(list(video_ids))))
-        return table.filter(pc.fill_null(mask, False))
+            steps.append((f"max_cali_err={max_cali_err}", mask))
+        rows = table.filter(pc.fill_null(mask, False))
+        if rows.num_rows == 0 and table.num_rows and steps:
+            self._warn_empty(steps, max_cali_err, split)
+        return rows
+
+    def _warn_empty(self, steps: List[Tuple[str, Any]], max_cali_err: Optional[float], split: Any) -> None:
+        """Warn which filter of ``steps`` (applied in order) left no sample, and what exists."""
+        before, prev = self.index.num_rows, None
+        for what, mask in steps:
+            left = int(pc.sum(pc.fill_null(mask, False).cast(pa.int64())).as_py() or 0)
+            if left == 0:
+                detail = ""
+                if what.startswith("max_cali_err"):
+                    rows = self.index if prev is None else self.index.filter(pc.fill_null(prev, False))
+                    errs = [e for e in rows["cali_err_deg"].to_pylist() if e is not None]
+                    if errs:
+                        detail = f"; their calibration errors range from {min(errs):.1f} to {max(errs):.1f} deg"
+                elif what.startswith("split"):
+                    counts = {s: int(pc.sum(pc.equal(self.index["split"], s).cast(pa.int64())).as_py() or 0) for s in SPLITS}
+                    detail = "; samples per split: " + ", ".join(f"{s}={n}" for s, n in counts.items())
+                else:
+                    detail = f" (with {', '.join(w for w, _ in steps[:steps.index((what, mask))]) or 'no other filter'})"
+                warnings.warn(f"{self.files.describe()}: {what} selects none of the {before} remaining sample(s) of "
+                              f"{self.name} {self.version}{detail}", EmptySelectionWarning, stacklevel=4)
+                return
+            before, prev = left, mask
 
 
 Source = Union[str, os.PathLike, Sequence[str], None]
@@ -411,16 +463,23 @@ class AcciTurnDataset:
         rank: Optional[int] = None,
         world_size: Optional[int] = None,
         partition: str = "sample",
+        format: Optional[str] = None,
+        image_size: int = 224,
+        selection: Optional[Dict[str, Any]] = None,
     ) -> None:
         if partition not in ("sample", "video"):
             raise ValueError(f"partition must be 'sample' or 'video', not {partition!r}")
+        if format not in (None, "torch"):
+            raise ValueError(f"format must be None or 'torch', not {format!r}")
         self.partition = partition
+        self.format, self.image_size = format, int(image_size)
+        self.selection: Dict[str, Any] = dict(selection or {})
         self.release = release
         self.rows = rows
         self.shuffle, self.seed, self.shuffle_buffer = shuffle, seed, shuffle_buffer
         self.decode_mask, self.transform, self.validate_records = decode_mask, transform, validate_records
         self.rank, self.world_size = rank, world_size
-        self.epoch = 0
+        self._epoch = _SharedEpoch()
         cols = rows.to_pydict()
         self.keys: List[str] = cols["key"]
         self.video_ids: List[str] = cols["video_id"]
@@ -438,9 +497,57 @@ class AcciTurnDataset:
     def __len__(self) -> int:
         return len(self.keys)
 
+    @property
+    def epoch(self) -> int:
+        """The epoch that seeds streaming shuffles (see :meth:`set_epoch`)."""
+        return self._epoch.get()
+
     def set_epoch(self, epoch: int) -> None:
-        """Set the epoch that seeds streaming shuffles (call before each epoch)."""
-        self.epoch = int(epoch)
+        """Set the epoch that seeds streaming shuffles (call before each epoch).
+
+        The epoch is shared with every :meth:`stream` view of this dataset and with DataLoader
+        workers, persistent ones included, so the next pass over an existing view (or loader)
+        uses the new order."""
+        self._epoch.set(int(epoch))
+
+    def __repr__(self) -> str:
+        filters = {k: v for k, v in self.selection.items() if v is not None and k != "split"}
+        return (f"AcciTurnDataset(source={self.release.files.describe()!r}, release='{self.release.name} "
+                f"{self.release.version}', split={self.selection.get('split')!r}, filters={filters}, "
+                f"samples={len(self)}, clips={len(set(self.video_ids))}"
+                + (f", format={self.format!r}" if self.format else "") + ")")
+
+    @property
+    def features(self) -> Dict[str, str]:
+        """What each field of a sample holds: type, shape, units and frame."""
+        if self.format == "torch":
+            return dict(FEATURES, **TORCH_FEATURES, image=TORCH_FEATURES["image"].format(size=self.image_size))
+        return dict(FEATURES)
+
+    def to_pandas(self) -> Any:
+        """The selected rows of ``index.parquet`` as a ``pandas.DataFrame`` (needs pandas)."""
+        return self.rows.to_pandas()
+
+    def subset(self, positions: Sequence[int]) -> "AcciTurnDataset":
+        """A dataset over the samples at ``positions`` (in that order), with the same options."""
+        idx = np.asarray(positions, dtype=np.int64).reshape(-1)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"positions out of range for {len(self)} samples")
+        return AcciTurnDataset(self.release, self.rows.take(pa.array(idx)), shuffle=self.shuffle, seed=self.seed,
+                               shuffle_buffer=self.shuffle_buffer, decode_mask=self.decode_mask, transform=self.transform,
+                               validate_records=self.validate_records, rank=self.rank, world_size=self.world_size,
+                               partition=self.partition, format=self.format, image_size=self.image_size,
+                               selection=self.selection)
+
+    def position(self, key: str) -> int:
+        """Position of the sample whose key is ``key`` (``KeyError`` when it is not selected)."""
+        lookup = self.__dict__.get("_positions")
+        if lookup is None:
+            lookup = self._positions = {k: i for i, k in enumerate(self.keys)}
+        if key not in lookup:
+            raise KeyError(f"no sample {key!r} in this selection of {len(self)} samples"
+                           + (f" (keys look like {self.keys[0]!r})" if self.keys else ""))
+        return lookup[key]
 
     def __getstate__(self) -> Dict[str, Any]:
         state = dict(self.__dict__)
@@ -568,10 +675,23 @@ class AcciTurnDataset:
             "cali_err_deg": record["cali_err_deg"],
             "bbox_xyxy": record["bbox_xyxy"],
         }
-        return self.transform(sample) if self.transform is not None else sample
+        if self.transform is not None:
+            sample = self.transform(sample)
+        if self.format == "torch":
+            from .torch import to_torch
 
-    def __getitem__(self, i: int) -> Any:
+            sample = to_torch(sample, self.image_size)
+        return sample
+
+    def __getitem__(self, i: Union[int, slice, str]) -> Any:
+        """``ds[i]``: sample ``i``; ``ds[a:b]``: a dataset over those samples; ``ds["key"]``:
+        the sample with that key."""
+        if isinstance(i, slice):
+            return self.subset(range(len(self))[i])
+        if isinstance(i, str):
+            return self._decode(self.position(i))
         n = len(self)
+        i = int(i)
         if not -n <= i < n:
             raise IndexError(f"sample {i} out of range for {n} samples")
         return self._decode(i % n)  # one ranged read covers all members of the sample
@@ -659,6 +779,68 @@ class AcciTurnDataset:
 _TORCH_STREAM_CLASSES: Dict[int, type] = {}
 
 
+class _SharedEpoch:
+    """An epoch number in shared memory: a dataset, its stream views and the DataLoader workers
+    started from them (forked or spawned, persistent or not) all read the same value."""
+
+    def __init__(self, epoch: int = 0) -> None:
+        import multiprocessing
+
+        self._value = multiprocessing.RawValue("q", int(epoch))
+
+    def get(self) -> int:
+        return int(self._value.value)
+
+    def set(self, epoch: int) -> None:
+        self._value.value = int(epoch)
+
+    def __getstate__(self) -> Dict[str, Any]:
+        from multiprocessing import context
+
+        if context.get_spawning_popen() is not None:  # a worker being started: share the memory
+            return {"shared": self._value}
+        return {"epoch": self.get()}  # any other pickle (a copy, a file) carries the number
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        if "shared" in state:
+            self._value = state["shared"]
+        else:
+            self.__init__(state["epoch"])
+
+
+FEATURES: Dict[str, str] = {
+    "key": "str: <video_id>__<frame_index:06d>, unique in the release",
+    "video_id": "str: the clip",
+    "frame_index": "int: frame number in the source clip",
+    "category": "str: object category (e.g. car)",
+    "split": "str: train | val | test",
+    "image": "PIL.Image RGB: the object crop",
+    "mask": "PIL.Image L or None: object mask of the crop (255 = object), only with decode_mask=True",
+    "R_sfm": "float64 (3, 3): SfM rotation, camera-from-object, OpenCV axes, in the clip's own SfM frame",
+    "R_cali": "float64 (3, 3) or None: calibrated rotation R_sfm @ delta_R (calibrated releases)",
+    "R_gt": "float64 (3, 3) or None: ground-truth rotation (synthetic clips only)",
+    "K": "float64 (3, 3) or None: intrinsics of the crop, pixels",
+    "azimuth_deg": "float or None: azimuth of R_cali, degrees",
+    "elevation_deg": "float or None: elevation of R_cali, degrees",
+    "inplane_deg": "float or None: in-plane rotation of R_cali, degrees",
+    "cali_err_deg": "float or None: the clip's calibration error, degrees",
+    "bbox_xyxy": "4 floats: the crop's box in the source frame, pixels (x1, y1, x2, y2)",
+}
+TORCH_FEATURES: Dict[str, str] = {
+    "image": "torch.float32 (3, {size}, {size}): the crop letterboxed (longer side to {size}, zero-padded), values in [0, 1]",
+    "mask": "torch.bool (image_size, image_size), letterboxed like the image; absent without decode_mask=True",
+    "R_sfm": "torch.float64 (3, 3)",
+    "R_cali": "torch.float64 (3, 3); NaN when absent",
+    "R_gt": "torch.float64 (3, 3); NaN when absent",
+    "K": "torch.float64 (3, 3); NaN when absent (not adjusted to the letterbox)",
+    "azimuth_deg": "float; NaN when absent",
+    "elevation_deg": "float; NaN when absent",
+    "inplane_deg": "float; NaN when absent",
+    "cali_err_deg": "float; NaN when absent",
+    "bbox_xyxy": "torch.float64 (4,)",
+}
+
+
 def _reduce_stream(view: AcciTurnDataset) -> Tuple[Callable[..., Any], Tuple[Dict[str, Any]]]:
     return _rebuild_stream, (view.__getstate__(),)
 
@@ -674,9 +856,10 @@ class IndexSampler:
 
     Unlike ``torch.utils.data.DistributedSampler`` nothing is padded or dropped, so every
     sample is seen exactly once per epoch across ranks (shares differ in size by at most one).
+    ``shuffle`` defaults to False, as in :func:`load` (pass ``shuffle=True`` for training).
     """
 
-    def __init__(self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = True, seed: int = 0) -> None:
+    def __init__(self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False, seed: int = 0) -> None:
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} not in [0, {world_size})")
         self.n, self.rank, self.world_size, self.shuffle, self.seed = n, rank, world_size, shuffle, seed
@@ -696,11 +879,45 @@ class IndexSampler:
         return len(self.indices())
 
 
+_UNSET: Any = object()
+
+
+def _is_split(value: Any) -> bool:
+    if value is None or (isinstance(value, str) and value in SPLITS):
+        return True
+    return isinstance(value, (list, tuple)) and all(isinstance(v, str) and v in SPLITS for v in value)
+
+
+def _positional(args: Tuple[Any, ...], split: Any, max_cali_err: Any, source: Source) -> Tuple[Any, Any, Source]:
+    """Sort ``load``'s positional arguments: ``(source[, split[, max_cali_err]])`` or, when the
+    first one is a split name (or ``None``) or ``source=`` is given, the older order
+    ``(split[, max_cali_err[, source]])``."""
+    if len(args) > 3:
+        raise TypeError(f"load() takes at most 3 positional arguments ({len(args)} given)")
+    if not args:
+        return ("train" if split is _UNSET else split), max_cali_err, source
+    first = args[0]
+    legacy = _is_split(first) or source is not None  # with source=..., the first one is the split
+    names = ("split", "max_cali_err", "source") if legacy else ("source", "split", "max_cali_err")
+    given = {"split": split, "max_cali_err": max_cali_err, "source": source}
+    defaults = {"split": _UNSET, "max_cali_err": None, "source": None}
+    for name, value in zip(names, args):
+        if given[name] is not defaults[name]:
+            raise TypeError(f"load() got multiple values for {name!r}")
+        given[name] = value
+    if not legacy and isinstance(first, str) and "://" not in first and not Path(first).expanduser().exists() \
+            and "/" not in first and os.sep not in first:
+        raise SelectionError(f"unknown split {first!r}; splits are {list(SPLITS)} (and no release folder {first!r} "
+                             "exists either: give the release as load(PATH) or source=PATH)")
+    split = "train" if given["split"] is _UNSET else given["split"]
+    return split, given["max_cali_err"], given["source"]
+
+
 def load(
-    split: Union[None, str, Sequence[str]] = "train",
+    *args: Any,
+    split: Union[None, str, Sequence[str]] = _UNSET,
     max_cali_err: Optional[float] = None,
     source: Source = None,
-    *,
     version: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
     video_ids: Optional[Sequence[str]] = None,
@@ -713,16 +930,32 @@ def load(
     rank: Optional[int] = None,
     world_size: Optional[int] = None,
     partition: str = "sample",
+    format: Optional[str] = None,
+    image_size: int = 224,
 ) -> AcciTurnDataset:
-    """Select samples of a release and return a dataset over them.
+    """Select samples of a release and return a dataset over them:
+    ``load(source, split="train", max_cali_err=None, *, ...)``.
 
     ``source`` is a release directory, an ``http(s)://`` mirror base URL (or a list of
     mirrors) or ``hf://datasets/OWNER/NAME[@REVISION]``; ``None`` reads ``ACCITURN_SOURCE``.
-    Remote files are cached by content hash (see :mod:`acciturn_data.remote`).
+    Positional arguments are ``(source, split, max_cali_err)``; when the first one is a split
+    name (or ``None``) they are read in the older order ``(split, max_cali_err, source)``, so
+    ``load("path/to/release", split="test")`` and ``load("test", source=PATH)`` both work.
+    Remote files are cached by
+    content hash (see :mod:`acciturn_data.remote`).
     ``split`` is ``"train"``, ``"val"``, ``"test"``, a list of them, or ``None`` for all.
     ``max_cali_err`` (degrees) keeps clips with ``cali_err_deg <= max_cali_err`` and needs a
-    calibrated release. Only shards holding selected samples are ever opened or fetched.
+    calibrated release. Unknown filter values raise :class:`~acciturn_data.errors.SelectionError`;
+    an empty selection warns (:class:`~acciturn_data.errors.EmptySelectionWarning`). Only shards
+    holding selected samples are ever opened or fetched.
+    ``shuffle`` (default False, as for :class:`IndexSampler`) shuffles the streaming order.
+    ``format="torch"`` returns samples that ``torch.utils.data.default_collate`` can batch (see
+    :func:`acciturn_data.torch.to_torch`; the image letterboxed to ``image_size``), applied after
+    ``transform``.
     """
+    split, max_cali_err, source = _positional(args, split, max_cali_err, source)
+    if max_cali_err is not None and not isinstance(max_cali_err, (int, float)):
+        raise SelectionError(f"max_cali_err must be a number of degrees or None, not {max_cali_err!r}")
     release = open_release(source, version=version)
     rows = release.select(split=split, max_cali_err=max_cali_err, categories=categories, video_ids=video_ids)
     return AcciTurnDataset(
@@ -737,4 +970,7 @@ def load(
         rank=rank,
         world_size=world_size,
         partition=partition,
+        format=format,
+        image_size=image_size,
+        selection={"split": split, "max_cali_err": max_cali_err, "categories": categories, "video_ids": video_ids},
     )
