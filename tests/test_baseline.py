@@ -19,6 +19,7 @@ from acciturn_data.baseline.data import augment, letterbox  # noqa: E402
 from acciturn_data.baseline.losses import bin_loss, decode_angles, geodesic, rotation_from_6d  # noqa: E402
 from acciturn_data.baseline.models import build_model, make_backbone  # noqa: E402
 from acciturn_data.baseline.train import TrainConfig, load_checkpoint, train  # noqa: E402
+from acciturn_data.errors import CheckpointError  # noqa: E402
 
 TINY = {"backbone": "resnet18", "init": "random", "image_size": 32, "batch_size": 4, "num_workers": 0,
         "epochs": 2, "steps_per_epoch": 4, "checkpoint_every": 2, "lr": 1e-3}
@@ -137,7 +138,7 @@ def test_stage1_and_stage2_train_end_to_end(calibrated, tmp_path):
     cfg2 = TrainConfig(**dict(TINY, max_cali_err=20.0))
     ck2 = train("stage2", str(calibrated), tmp_path / "s2", cfg2)
     assert load_checkpoint(ck2)[1]["stage"] == "stage2"
-    assert (tmp_path / "s2" / "epoch_002.pt").exists()
+    assert sorted(p.name for p in (tmp_path / "s2").glob("*.pt")) == ["model.pt"]  # no resume state once complete
 
 
 def _state(path):
@@ -161,11 +162,14 @@ def test_killed_run_resumes_to_identical_weights(calibrated, tmp_path):
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    assert not (run / "model.pt").exists(), "the run finished before it was killed"
     state = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
-    assert (state["epoch"], state["step"]) != (2, 0), "the run finished before it was killed"
-    resumed = subprocess.run(cmd + ["--out", str(run)], capture_output=True, text=True)
+    assert (state["epoch"], state["step"]) != (2, 0)
+    again = subprocess.run(cmd + ["--out", str(run)], capture_output=True, text=True)
+    assert again.returncode == 2 and "--resume" in again.stderr and len(again.stderr.strip().splitlines()) == 1
+    resumed = subprocess.run(cmd + ["--out", str(run), "--resume"], capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
-    a, b = _state(tmp_path / "ref" / "last.pt"), _state(run / "last.pt")
+    a, b = _state(tmp_path / "ref" / "model.pt"), _state(run / "model.pt")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -189,7 +193,7 @@ def test_ddp_two_ranks_with_gloo(calibrated, tmp_path):
                           "-m", "acciturn_data.cli", "train", "stage1", "--release", str(calibrated), "--config",
                           str(cfg_file), "--out", str(tmp_path / "ddp")], capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert load_checkpoint(tmp_path / "ddp" / "last.pt")[1]["epoch"] == 1
+    assert load_checkpoint(tmp_path / "ddp" / "model.pt")[1]["epoch"] == 1
 
 
 def test_predict_cli_writes_evaluator_format(calibrated, tmp_path):
@@ -248,7 +252,7 @@ def test_train_never_writes_into_a_users_folder(calibrated, tmp_path):
     rc, err = _cli("train", "stage1", "--release", calibrated, "--out", out, "--config", "cpu_smoke_stage1")
     assert rc == 2 and len(err.splitlines()) == 1 and str(out) in err and "not an acciturn training run" in err, err
     assert sorted(p.name for p in out.iterdir()) == ["config.json"] and (out / "config.json").read_text() == '{"mine": true}'
-    with pytest.raises(FileExistsError, match="is inside the input"):
+    with pytest.raises(FileExistsError, match="is inside the input"):  # OutputError
         train("stage1", str(calibrated), Path(calibrated) / "run", TrainConfig(**TINY))
     assert not (Path(calibrated) / "run").exists()
 
@@ -275,7 +279,7 @@ def test_checkpoint_errors_name_the_file(tmp_path):
     torch.save({"model": {}, "config": {}}, tmp_path / "nostage.pt")
     with pytest.raises(ValueError, match=r"nostage.pt: not a checkpoint written by acciturn train \(no stage\)"):
         load_checkpoint(tmp_path / "nostage.pt")
-    with pytest.raises(FileNotFoundError, match="missing.pt: checkpoint not found"):
+    with pytest.raises(CheckpointError, match="missing.pt: checkpoint not found"):
         load_checkpoint(tmp_path / "missing.pt")
     (tmp_path / "images").mkdir()
     rc, err = _cli("predict", "--checkpoint", junk, "--images", tmp_path / "images", "--out", tmp_path / "p.jsonl")

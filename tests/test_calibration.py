@@ -102,3 +102,21 @@ def test_calibrate_release_replaces_its_own_output_only_when_asked(tmp_path):
     assert acciturn_data.open_release(out).version == "0.1.0"
     calibrate_release(src, out, preds, version="0.2.0", overwrite=True)
     assert acciturn_data.open_release(out).version == "0.2.0"
+
+
+def test_a_calibrated_release_never_reuses_its_parents_version(tmp_path):
+    from acciturn_data.baseline.calibrate import calibrated_version
+    from acciturn_data.errors import ConfigError
+
+    src = make_release(tmp_path / "src", videos=2, frames=4, seed=1, calibrated=False, version="0.1.0")
+    preds = _identity_predictions(src)
+    with pytest.raises(ConfigError, match=r"version 0\.1\.0 is the uncalibrated parent's version.*default 0\.2\.0"):
+        calibrate_release(src, tmp_path / "same", preds, version="0.1.0")
+    assert not (tmp_path / "same").exists()
+    out = calibrate_release(src, tmp_path / "cal", preds)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["version"] == calibrated_version("0.1.0") == "0.2.0"
+    parent_sha = __import__("hashlib").sha256((src / "manifest.json").read_bytes()).hexdigest()
+    assert manifest["parent"] == {"name": "acciturn-fixture", "version": "0.1.0", "manifest_sha256": parent_sha}
+    with pytest.raises(ValueError, match=r"predictions for .*: 8 problem\(s\)"):
+        calibrate_release(src, tmp_path / "none", {}, version="0.3.0")

@@ -2,8 +2,12 @@
 
 For every ok clip: ``delta, err = so3.calibrate(R_sfm, R_pred)`` (``R_pred ≈ R_sfm @ delta``);
 the new release carries ``R_cali = R_sfm @ delta``, its Euler angles and ``cali_err_deg``,
-``calibrated: true``, the stage-1 checkpoint's sha256 and the input as ``parent``. The input
-release is not modified. The numpy part needs no torch.
+``calibrated: true``, the stage-1 checkpoint's sha256 and the input as ``parent`` (its name,
+version and manifest sha256). The input release is not modified. The numpy part needs no torch.
+
+Versions: a version names one content, so the calibrated release never reuses its parent's
+version. By default it is the parent's with the minor number bumped (``0.1.0`` → ``0.2.0``,
+:func:`calibrated_version`); an explicit ``version`` must differ from the parent's.
 """
 
 from __future__ import annotations
@@ -16,13 +20,24 @@ from typing import Any, Dict, Mapping, Optional
 import numpy as np
 
 from .. import so3
+from ..errors import CheckpointError, ConfigError
+from ..eval.formats import PredictionFormatError
 from ..loader import load, open_release
 from ..writer import FrameSample, VideoEntry, check_output, write_release
 
 
-def _bump_minor(version: str) -> str:
-    major, minor, _ = (int(v) for v in version.split("."))
+def calibrated_version(parent_version: str) -> str:
+    """The default version of a release calibrated from one at ``parent_version``: the minor
+    number bumped (``0.1.0`` → ``0.2.0``)."""
+    major, minor, _ = (int(v) for v in parent_version.split("."))
     return f"{major}.{minor + 1}.0"
+
+
+def _check_version(version: str, parent_version: str) -> str:
+    if version == parent_version:
+        raise ConfigError(f"version {version} is the uncalibrated parent's version; a calibrated release needs its "
+                          f"own version (default {calibrated_version(parent_version)})")
+    return version
 
 
 def calibrate_release(
@@ -39,16 +54,18 @@ def calibrate_release(
     """Write the calibrated version of release ``source`` to ``out_dir``.
 
     ``predictions`` maps every sample key to its stage-1 rotation (3×3, camera-from-object in
-    the network's frame). ``version`` defaults to the input's with the minor number bumped.
+    the network's frame). ``version`` defaults to :func:`calibrated_version` of the input's and
+    may not equal it.
     ``out_dir`` follows :func:`acciturn_data.writer.check_output` (a release of ours is replaced
     only with ``overwrite``; never the input or a folder around it).
     """
     check_output(out_dir, "release", overwrite=overwrite, inputs=[source] if Path(str(source)).exists() else [])
     release = open_release(source)
+    version = _check_version(version or calibrated_version(release.version), release.version)
     ds = load(split=None, source=source)
     missing = [k for k in ds.keys if k not in predictions]
     if missing:
-        raise ValueError(f"no prediction for {len(missing)} sample(s), e.g. {missing[:3]}")
+        raise PredictionFormatError(f"predictions for {source}", [f"no prediction for sample {k}" for k in missing])
     by_video: Dict[str, list] = {}
     for i, vid in enumerate(ds.video_ids):
         by_video.setdefault(vid, []).append(i)
@@ -77,7 +94,7 @@ def calibrate_release(
     manifest_sha = hashlib.sha256(release.manifest_raw).hexdigest()
     config = dict(release.manifest["build"]["config"], calibration={"parent_manifest_sha256": manifest_sha, "refine": refine,
                                                                      "stage1_checkpoint_sha256": checkpoint_sha256})
-    return write_release(out_dir, entries, name=release.name, version=version or _bump_minor(release.version),
+    return write_release(out_dir, entries, name=release.name, version=version,
                          build_config=config, license=release.manifest.get("license"), shard_target_bytes=shard_target_bytes,
                          stage1_checkpoint_sha256=checkpoint_sha256, overwrite=overwrite,
                          parent={"name": release.name, "version": release.version, "manifest_sha256": manifest_sha})
@@ -93,7 +110,7 @@ def predict_release(checkpoint: "str | Path", source: str, split: Any = None, ba
 
     model, state = load_checkpoint(checkpoint)
     if require_stage and state["stage"] != require_stage:
-        raise ValueError(f"{checkpoint}: is a {state['stage']} checkpoint; this needs a {require_stage} checkpoint "
+        raise CheckpointError(f"{checkpoint}: is a {state['stage']} checkpoint; this needs a {require_stage} checkpoint "
                          f"(acciturn train {require_stage})")
     ds = load(split=split, source=source)
     out: Dict[str, np.ndarray] = {}

@@ -14,25 +14,22 @@ import numpy as np
 import torch
 from PIL import Image, ImageOps
 
+from ..torch import image_to_tensor
+from ..torch import letterbox as _letterbox
+
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
 def letterbox(image: Image.Image, size: int) -> Image.Image:
-    """Resize so the longer side is ``size`` and zero-pad (centred) to a square."""
-    image = image.convert("RGB")
-    scale = size / max(image.size)
-    w, h = max(1, round(image.width * scale)), max(1, round(image.height * scale))
-    resized = image.resize((w, h), Image.BILINEAR)
-    canvas = Image.new("RGB", (size, size))
-    canvas.paste(resized, ((size - w) // 2, (size - h) // 2))
-    return canvas
+    """Resize so the longer side is ``size`` and zero-pad (centred) to a square (RGB)."""
+    return _letterbox(image.convert("RGB"), size)
 
 
 def to_tensor(image: Image.Image, size: int) -> torch.Tensor:
     """``(3, size, size)`` float32, ImageNet-normalised."""
-    arr = (np.asarray(letterbox(image, size), dtype=np.float32) / 255.0 - MEAN) / STD
-    return torch.from_numpy(arr.transpose(2, 0, 1).copy())
+    x = image_to_tensor(image, size)
+    return (x - torch.from_numpy(MEAN)[:, None, None]) / torch.from_numpy(STD)[:, None, None]
 
 
 def augment(image: Image.Image, angles_deg: np.ndarray, rng: np.random.Generator, flip: bool = True,

@@ -1,13 +1,21 @@
 """Stage-1 and stage-2 training, resumable and deterministic on CPU.
 
-A run folder holds ``config.json``, ``last.pt`` (model, optimiser, epoch and step; written
-atomically every ``checkpoint_every`` steps and at every epoch end), ``epoch_NNN.pt``,
-``metrics.csv`` and, when the ``tensorboard`` package is installed, TensorBoard events. The run
-folder must be new, empty or a run of ours (``config.json`` with ``stage`` and ``release``),
-and never inside or above the release; a folder holding anything else is refused.
-Rerunning the same command resumes from ``last.pt``: the data order of an epoch is a function
-of ``(seed, epoch, rank)`` and augmentation of ``(seed, epoch, sample)``, so a run killed
-mid-epoch and resumed ends with the same weights as an uninterrupted run.
+A run folder holds ``config.json`` (the effective configuration after overrides, the stage, and
+the release it trains on: its path, name, version and the sha256 of its manifest),
+``metrics.csv``, ``last.pt`` while the run is under way (model, optimiser, epoch and step:
+what resuming needs; written atomically every ``checkpoint_every`` steps and at every epoch
+end), ``model.pt`` once it is complete (the final weights, ``last.pt`` is then removed) and,
+when the ``tensorboard`` package is installed, TensorBoard events.
+
+The run folder must be new, empty or a run of ours, and never inside or above the release. A
+run of ours is continued only when asked (``resume=True``, ``acciturn train --resume``) and only
+with the same stage, release (by manifest sha256) and configuration (``num_workers`` and
+``checkpoint_every`` may change); any difference is refused and named. The data order of an
+epoch is a function of ``(seed, epoch, rank)`` and augmentation of ``(seed, epoch, sample)``, so
+a run killed mid-epoch and resumed ends with the same weights as an uninterrupted run.
+An epoch is ``steps_per_epoch`` optimiser steps when that is set (the epoch's items are
+repeated in order when they are fewer than ``steps_per_epoch × batch_size``), otherwise one pass
+over the items (a last partial batch is dropped, unless it is the only one).
 
 Multi-process: start with ``torchrun``; each rank reads its own share of the epoch and
 gradients are averaged by DDP (gloo on CPU, nccl on GPU).
@@ -16,10 +24,15 @@ gradients are averaged by DDP (gloo on CPU, nccl on GPU).
 from __future__ import annotations
 
 import csv
+import hashlib
+import io
 import json
 import os
+import pickle
 import time
-from dataclasses import asdict, dataclass, field
+import typing
+import warnings
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -29,9 +42,10 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from .. import load
-from ..loader import IndexSampler
+from ..errors import CheckpointError, ConfigError, RunMismatchError, SelectionError
+from ..loader import IndexSampler, open_release
 from ..pairs import PairSampler
-from ..writer import check_output, write_atomic
+from ..writer import OutputError, check_output, read_json_dict, write_atomic
 from .bins import encode
 from .data import augment, to_tensor
 from .losses import bin_loss, relative_loss, rotation_from_6d
@@ -65,17 +79,80 @@ class TrainConfig:
 
     @classmethod
     def from_file(cls, path: Optional[str], overrides: Optional[Dict[str, Any]] = None) -> "TrainConfig":
+        """The config in JSON file ``path`` or the shipped config of that name (see
+        :func:`shipped_configs`), with ``overrides`` applied; every value is checked against
+        its field's type. Raises :class:`~acciturn_data.errors.ConfigError` naming the file or key."""
         data: Dict[str, Any] = {}
         if path:
             p = Path(path)
-            if not p.is_file() and (CONFIG_DIR / f"{path}.json").is_file():
-                p = CONFIG_DIR / f"{path}.json"
-            data = json.loads(p.read_text())
+            if not p.is_file():
+                if (CONFIG_DIR / f"{path}.json").is_file():
+                    p = CONFIG_DIR / f"{path}.json"
+                else:
+                    raise ConfigError(f"unknown config {path!r}: not a file, and the shipped configs are "
+                                      f"{', '.join(shipped_configs())}")
+            try:
+                data = json.loads(p.read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise ConfigError(f"{p}: not a readable JSON config ({exc})") from None
+            if not isinstance(data, dict):
+                raise ConfigError(f"{p}: a config is a JSON object of settings, not {type(data).__name__}")
         data.update(overrides or {})
-        unknown = set(data) - set(cls.__dataclass_fields__)
+        return cls.checked(data, where=str(path) if path else "config")
+
+    @classmethod
+    def checked(cls, data: Dict[str, Any], where: str = "config") -> "TrainConfig":
+        """A config from ``data`` after checking its keys and the type of every value."""
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(known))
         if unknown:
-            raise ValueError(f"unknown config keys {sorted(unknown)}")
-        return cls(**data)
+            raise ConfigError(f"{where}: unknown config key(s) {unknown}; keys are {', '.join(sorted(known))}")
+        hints = typing.get_type_hints(cls)
+        for key, value in data.items():
+            problem = _type_problem(hints[key], value)
+            if problem:
+                raise ConfigError(f"{where}: {key}={value!r}: {problem}")
+        pairs = data.get("pairs")
+        if pairs is not None:
+            allowed = set(cls().pairs)
+            bad = sorted(set(pairs) - allowed)
+            if bad:
+                raise ConfigError(f"{where}: pairs: unknown key(s) {bad}; keys are {', '.join(sorted(allowed))}")
+            data = dict(data, pairs=dict(cls().pairs, **pairs))
+        cfg = cls(**data)
+        for key in ("epochs", "batch_size", "image_size"):
+            if getattr(cfg, key) < 1:
+                raise ConfigError(f"{where}: {key}={getattr(cfg, key)}: must be at least 1")
+        return cfg
+
+
+def shipped_configs() -> List[str]:
+    """Names of the configs shipped in ``acciturn_data/baseline/configs``."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+
+
+_TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false", dict: "a JSON object"}
+
+
+def _type_problem(hint: Any, value: Any) -> Optional[str]:
+    """Why ``value`` does not fit the annotation ``hint`` (None when it fits)."""
+    args = typing.get_args(hint) if typing.get_origin(hint) is typing.Union else ()
+    optional = type(None) in args
+    base = next((a for a in args if a is not type(None)), hint) if args else hint
+    base = typing.get_origin(base) or base  # Dict[str, Any] -> dict
+    if value is None:
+        return None if optional else f"expected {_TYPE_WORDS.get(base, base)}, not null"
+    if base is bool:
+        ok = isinstance(value, bool)
+    elif base is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif base is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, base)
+    if ok:
+        return None
+    return f"expected {_TYPE_WORDS.get(base, base)}{' or null' if optional else ''}, got {type(value).__name__}"
 
 
 def _dist() -> Tuple[int, int]:
@@ -130,38 +207,80 @@ def rank_share(items: np.ndarray, rank: int, world: int) -> np.ndarray:
 
 
 def _atomic_save(obj: Dict[str, Any], path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    write_atomic(path, buf.getvalue())
 
 
-def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop_after_steps: Optional[int] = None) -> Path:
+# settings that may change when a run is resumed: they do not change what is trained
+RESUMABLE_CHANGES = ("num_workers", "checkpoint_every")
+RUN_CONFIG = "config.json"
+FINAL = "model.pt"
+LAST = "last.pt"
+
+
+def run_record(stage: str, release: str, cfg: TrainConfig) -> Dict[str, Any]:
+    """What ``config.json`` records: the effective config, the stage and the release's identity."""
+    opened = open_release(release)
+    return dict(asdict(cfg), stage=stage, release=str(release), release_name=opened.name,
+                release_version=opened.version, release_manifest_sha256=hashlib.sha256(opened.manifest_raw).hexdigest())
+
+
+def run_differences(recorded: Dict[str, Any], now: Dict[str, Any]) -> List[str]:
+    """The differences that forbid resuming a run recorded as ``recorded`` with ``now``, each
+    as ``key: <in the run> -> <now>``."""
+    out = []
+    if recorded.get("stage") != now["stage"]:
+        out.append(f"stage: {recorded.get('stage')} -> {now['stage']}")
+    if recorded.get("release_manifest_sha256") != now["release_manifest_sha256"]:
+        was = f"{recorded.get('release_name', '?')} {recorded.get('release_version', '?')} ({recorded.get('release', '?')}, " \
+              f"manifest sha256 {str(recorded.get('release_manifest_sha256'))[:12]})"
+        out.append(f"release: {was} -> {now['release_name']} {now['release_version']} ({now['release']}, "
+                   f"manifest sha256 {now['release_manifest_sha256'][:12]})")
+    for f in fields(TrainConfig):
+        if f.name in RESUMABLE_CHANGES:
+            continue
+        if f.name not in recorded:
+            out.append(f"{f.name}: (not recorded) -> {now[f.name]!r}")
+        elif recorded[f.name] != now[f.name]:
+            out.append(f"{f.name}: {recorded[f.name]!r} -> {now[f.name]!r}")
+    return out
+
+
+def _bind_run(out: Path, record: Dict[str, Any], resume: bool, release: str, rank: int) -> bool:
+    """Check the run folder against ``record``; True when a run of ours is there to continue."""
+    if rank == 0:
+        check_output(out, "run", resume=True, inputs=[release] if Path(str(release)).exists() else [])
+    recorded = read_json_dict(out / RUN_CONFIG)
+    if recorded is None:
+        return False
+    if not resume:
+        raise OutputError(f"{out}: already holds a training run ({recorded.get('stage')} on "
+                          f"{recorded.get('release_name', recorded.get('release'))} {recorded.get('release_version', '')}); "
+                          "pass --resume (resume=True in Python) to continue it, or choose another --out")
+    diffs = run_differences(recorded, record)
+    if diffs:
+        raise RunMismatchError(f"{out}: cannot resume: the run differs in " + "; ".join(diffs)
+                               + " (choose another --out to train anew)")
+    return True
+
+
+def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, resume: bool = False,
+          stop_after_steps: Optional[int] = None) -> Path:
     """Train ``stage`` (``stage1`` | ``stage2``) on ``release`` into the run folder ``out``;
-    returns the path of the final checkpoint. ``stop_after_steps`` ends the process's work after
-    that many optimiser steps (used to test resuming)."""
+    returns the path of the final checkpoint (``out/model.pt``). An existing run in ``out`` is
+    continued only with ``resume`` and only when its stage, release and config match (see the
+    module docstring); a complete one is then returned as it is. ``stop_after_steps`` ends the
+    process's work after that many optimiser steps (used to test resuming)."""
     if stage not in ("stage1", "stage2"):
-        raise ValueError(f"stage must be stage1 or stage2, not {stage!r}")
+        raise ConfigError(f"stage must be stage1 or stage2, not {stage!r}")
     rank, world = _dist()
     out = Path(out)
-    if rank == 0:  # only rank 0 writes into the run folder
-        check_output(out, "run", resume=True, inputs=[release] if Path(str(release)).exists() else [])
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
-    model = build_model(stage, cfg.backbone, cfg.init, cfg.weights_path).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start_epoch, start_step, global_step = 0, 0, 0
-    last = out / "last.pt"
-    if last.exists():
-        state = torch.load(last, map_location="cpu", weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        start_epoch, start_step, global_step = state["epoch"], state["step"], state["global_step"]
-    elif rank == 0:
-        write_atomic(out / "config.json", json.dumps(dict(asdict(cfg), stage=stage, release=str(release)), indent=2))
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
-
+    record = run_record(stage, release, cfg)
+    continuing = _bind_run(out, record, resume, release, rank)  # only rank 0 writes into the run folder
+    final = out / FINAL
+    if continuing and final.is_file():
+        return final
     if stage == "stage1":
         ds = load(split=cfg.split, source=release)
         sampler = PairSampler.from_dataset(ds, seed=cfg.seed, rank=0, world_size=1,
@@ -170,8 +289,30 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop
         ds = load(split=cfg.split, max_cali_err=cfg.max_cali_err, source=release)
         sampler = IndexSampler(len(ds), rank=0, world_size=1, shuffle=True, seed=cfg.seed)
     if len(ds) == 0:
-        raise ValueError(f"{release}: no training samples for split={cfg.split!r}"
-                         + (f", max_cali_err={cfg.max_cali_err}" if stage == "stage2" else ""))
+        raise SelectionError(f"{release}: no training samples for split={cfg.split!r}"
+                             + (f", max_cali_err={cfg.max_cali_err}" if stage == "stage2" else ""))
+
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
+    model = build_model(stage, cfg.backbone, cfg.init, cfg.weights_path).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start_epoch, start_step, global_step = 0, 0, 0
+    last = out / LAST
+    if continuing and last.exists():
+        try:
+            state = torch.load(last, map_location="cpu", weights_only=True)
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            start_epoch, start_step, global_step = state["epoch"], state["step"], state["global_step"]
+        except Exception as exc:  # a damaged file or weights of another model
+            first = (str(exc).strip().splitlines() or [""])[0][:160]
+            raise CheckpointError(f"{last}: cannot resume from it ({type(exc).__name__}: {first}); "
+                                  "choose another --out to train anew") from None
+    elif rank == 0:
+        write_atomic(out / RUN_CONFIG, json.dumps(record, indent=2))
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
     def epoch_items(epoch: int) -> torch.utils.data.Dataset:
         sampler.set_epoch(epoch)
@@ -197,22 +338,26 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop
         except Exception:  # tensorboard not installed: CSV only
             tb = None
 
+    identity = {k: record[k] for k in ("release_name", "release_version", "release_manifest_sha256")}
+
     def save(epoch: int, step: int) -> None:
         if rank == 0:
             _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
-                          "global_step": global_step, "stage": stage, "config": asdict(cfg)}, last)
+                          "global_step": global_step, "stage": stage, "config": asdict(cfg), **identity}, last)
 
     done_steps = 0
     for epoch in range(start_epoch, cfg.epochs):
         items = epoch_items(epoch)
         batch = cfg.batch_size
-        n_steps = len(items) // batch if len(items) >= batch else (1 if len(items) else 0)
-        if cfg.steps_per_epoch:
-            n_steps = min(n_steps, cfg.steps_per_epoch)
+        if cfg.steps_per_epoch and len(items):
+            n_steps, end = cfg.steps_per_epoch, cfg.steps_per_epoch * batch  # items repeat when fewer
+        else:
+            n_steps = len(items) // batch if len(items) >= batch else (1 if len(items) else 0)
+            end = min(n_steps * batch, len(items))
         first = start_step if epoch == start_epoch else 0
         if first >= n_steps:
             continue
-        batch_ids = list(range(first * batch, min(n_steps * batch, len(items))))
+        batch_ids = [k % len(items) for k in range(first * batch, end)]
         loader = torch.utils.data.DataLoader(items, batch_size=batch, sampler=batch_ids, num_workers=cfg.num_workers,
                                              drop_last=False, persistent_workers=False)
         net.train()
@@ -245,38 +390,57 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, stop
                 save(epoch, step + 1)
             if stop_after_steps is not None and done_steps >= stop_after_steps:
                 return last
-        save(epoch + 1, 0)
-        if rank == 0:
-            torch.save({"model": model.state_dict(), "stage": stage, "config": asdict(cfg), "epoch": epoch + 1},
-                       out / f"epoch_{epoch + 1:03d}.pt")
+        if epoch + 1 < cfg.epochs:
+            save(epoch + 1, 0)
     if metrics:
         metrics.close()
+    if tb:
+        tb.close()
+    if rank == 0:  # the final weights, then the resume state is no longer needed
+        _atomic_save({"model": model.state_dict(), "stage": stage, "config": asdict(cfg), "epoch": cfg.epochs,
+                      "global_step": global_step, **identity}, final)
+        if last.exists():
+            last.unlink()
     if world > 1:
         dist.barrier()
-    return last
+    return final
 
 
 def load_checkpoint(path: "str | Path") -> Tuple[torch.nn.Module, Dict[str, Any]]:
-    """Model (eval mode, CPU) and the checkpoint's metadata (``stage``, ``config``)."""
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
+    """Model (eval mode, CPU) and the checkpoint's metadata (``stage``, ``config``); a file
+    that is not a checkpoint of ``acciturn train`` (a folder, a pickle, other weights) raises
+    :class:`~acciturn_data.errors.CheckpointError` naming it. Nothing is ever unpickled beyond
+    tensors and plain containers (``weights_only``)."""
+    path = Path(path)
+    if path.is_dir():
+        hint = f" (the run's checkpoint is {path / FINAL})" if (path / FINAL).is_file() else ""
+        raise CheckpointError(f"{path}: is a folder, not a checkpoint file{hint}")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
     try:  # weights_only: tensors and plain containers, never arbitrary pickled objects
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's notes on pickle protocols
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise CheckpointError(f"{path}: not a checkpoint written by acciturn train (it holds pickled Python objects "
+                              "other than tensors, which are never loaded)") from None
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise ValueError(f"{path}: not a checkpoint written by acciturn train ({type(exc).__name__}: {first[:160]})") from None
+        raise CheckpointError(f"{path}: not a checkpoint written by acciturn train ({type(exc).__name__}: {first[:160]})") from None
     missing = [k for k in ("model", "stage", "config") if not isinstance(state, dict) or k not in state]
     if missing:
-        raise ValueError(f"{path}: not a checkpoint written by acciturn train (no {', '.join(missing)})")
+        raise CheckpointError(f"{path}: not a checkpoint written by acciturn train (no {', '.join(missing)})")
     if state["stage"] not in ("stage1", "stage2"):
-        raise ValueError(f"{path}: unknown stage {state['stage']!r} (expected stage1 or stage2)")
+        raise CheckpointError(f"{path}: unknown stage {state['stage']!r} (expected stage1 or stage2)")
     cfg = state["config"]
+    if not isinstance(cfg, dict) or cfg.get("backbone") not in ("resnet18", "resnet34", "resnet50"):
+        raise CheckpointError(f"{path}: not a checkpoint written by acciturn train (no known backbone in its config)")
     model = build_model(state["stage"], cfg["backbone"], "random")
     try:
         model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: weights do not fit a {state['stage']} {cfg['backbone']} model "
-                         f"({str(exc).strip().splitlines()[0][:160]})") from None
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        raise CheckpointError(f"{path}: weights do not fit a {state['stage']} {cfg['backbone']} model "
+                              f"({str(exc).strip().splitlines()[0][:160]})") from None
     model.eval()
     return model, state
 

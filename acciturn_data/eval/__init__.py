@@ -16,9 +16,10 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 import numpy as np
 
 from .. import __version__, so3
+from ..errors import EvalError
 from .benchmarks import BENCHMARKS, Benchmark, Item, get_benchmark, ids_sha256
 from .formats import PredictionFormatError, RotationTable, read_rotations, write_rotations
-from .metrics import by_azimuth, global_alignment, relative_pair_errors_deg, rotation_errors_deg, summarize
+from .metrics import by_azimuth, global_alignment, relative_pair_errors_deg, relative_pairs, rotation_errors_deg, summarize
 from ..writer import check_output
 from .report import write_report
 
@@ -32,7 +33,7 @@ def parse_calibrate_on(spec: Optional[str]) -> Optional[tuple]:
         return None
     split, _, n = spec.partition(":")
     if split not in ("train", "gt") or not n.isdigit() or int(n) < 1:
-        raise ValueError(f"--calibrate-on {spec!r}: expected train:N (benchmarks) or gt:N (custom ground truth)")
+        raise EvalError(f"--calibrate-on {spec!r}: expected train:N (benchmarks) or gt:N (custom ground truth)")
     return split, int(n)
 
 
@@ -76,7 +77,11 @@ def evaluate(
     Give ``benchmark`` (+ ``data``: the PASCAL3D+ root, or a release for turntable-heldout) or
     ``ground_truth`` (a file in the prediction format). ``calibrate_on="train:100"`` estimates the
     global ``ΔR`` (``R_gt ≈ R_pred @ ΔR``) on 100 seeded train items, whose predictions must
-    be in the file too; ``"gt:N"`` uses N seeded ground-truth rows of a custom set.
+    be in the file too; ``"gt:N"`` uses N seeded ground-truth rows of a custom set, which are
+    then left out of the scored items (the report's ``benchmark.n_items`` and ``metrics.n``
+    count what was scored; ``calibration.n`` what was used to calibrate).
+    ``turntable-heldout`` scores relative rotations against the release's ``R_sfm`` (exact for
+    relative rotations, whatever each clip's SfM frame).
     ``unit``/``convention`` are the file-level defaults for rows that do not say.
     ``out`` must be new, empty, or (with ``overwrite``) a report folder of ours, and not inside
     or above an input (:func:`acciturn_data.writer.check_output`).
@@ -95,21 +100,25 @@ def evaluate(
         relative = False
         if cal_spec:
             if cal_spec[0] != "gt":
-                raise ValueError("with --ground-truth, calibrate with gt:N")
-            pick = np.random.default_rng(seed).choice(len(items), size=min(cal_spec[1], len(items)), replace=False)
-            cal_items = [items[i] for i in np.sort(pick)]
+                raise EvalError("with --ground-truth, calibrate with gt:N")
+            if cal_spec[1] >= len(items):
+                raise EvalError(f"{ground_truth}: gt:{cal_spec[1]} would calibrate on all {len(items)} ground-truth "
+                                "rows and leave none to score; use fewer")
+            pick = set(np.random.default_rng(seed).choice(len(items), size=cal_spec[1], replace=False).tolist())
+            cal_items = [it for i, it in enumerate(items) if i in pick]
+            items = [it for i, it in enumerate(items) if i not in pick]  # calibration rows are not scored
     else:
         if benchmark is None or data is None:
-            raise ValueError("give a benchmark and its data, or a ground-truth file")
+            raise EvalError("give a benchmark and its data, or a ground-truth file")
         bench: Benchmark = get_benchmark(benchmark)
         items = bench.items(data)
         bench_info = {"name": bench.name, "version": bench.version, "description": bench.description}
         relative = bench.relative
         if cal_spec:
             if relative:
-                raise ValueError(f"{bench.name} is scored on relative rotations and needs no calibration")
+                raise EvalError(f"{bench.name} is scored on relative rotations and needs no calibration")
             if cal_spec[0] != "train":
-                raise ValueError("with --benchmark, calibrate with train:N")
+                raise EvalError("with --benchmark, calibrate with train:N")
             cal_items = bench.calibration_items(data, cal_spec[1], seed)
     ids = [it.image_id for it in items]
     all_ids = list(dict.fromkeys(ids + [it.image_id for it in cal_items]))
@@ -129,7 +138,8 @@ def evaluate(
     if relative:
         groups = np.array([it.group for it in items])
         errors = relative_pair_errors_deg(R_pred, R_gt, groups)
-        scored_ids, scored_az, breakdown = [f"pair{k}" for k in range(len(errors))], None, None
+        pairs = relative_pairs(groups)
+        scored_ids, scored_az, breakdown = [(ids[i], ids[j]) for i, j in pairs], None, None
     else:
         errors = rotation_errors_deg(R_pred, R_gt)
         scored_ids, scored_az = ids, azimuth
@@ -180,7 +190,7 @@ def evaluate_model(
         batch = items[start : start + batch_size]
         R = np.asarray(model([it.load_crop() for it in batch]), dtype=np.float64).reshape(-1, 3, 3)
         if len(R) != len(batch):
-            raise ValueError(f"model returned {len(R)} rotations for {len(batch)} images")
+            raise EvalError(f"model returned {len(R)} rotations for {len(batch)} images")
         ids += [it.image_id for it in batch]
         mats.append(R)
     out_dir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="acciturn-eval-"))

@@ -28,6 +28,7 @@ import numpy as np
 from PIL import Image
 
 from .. import so3
+from ..errors import EvalError
 from .pascal3d import select_objects
 
 
@@ -70,7 +71,7 @@ class Benchmark:
         raise NotImplementedError
 
     def calibration_items(self, data: str, n: int, seed: int) -> List[Item]:
-        raise ValueError(f"benchmark {self.name} has no calibration split")
+        raise EvalError(f"benchmark {self.name} has no calibration split")
 
     def train_ids(self, data: str) -> List[str]:
         """Ids of the calibration (train) split; empty where there is none."""
@@ -95,7 +96,7 @@ class Pascal3DCar(Benchmark):
         """``n`` train items drawn with ``seed`` (the paper's 100 PASCAL3D+ train images)."""
         train = self._items(data, "train")
         if n > len(train):
-            raise ValueError(f"{self.name}: asked for {n} calibration items, the train split has {len(train)}")
+            raise EvalError(f"{self.name}: asked for {n} calibration items, the train split has {len(train)}")
         pick = np.sort(np.random.default_rng(seed).choice(len(train), size=n, replace=False))
         return [train[i] for i in pick]
 
@@ -135,13 +136,13 @@ class SyntheticHeldout(Benchmark):
         try:
             meta = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
-            raise ValueError(f"{path}: not found; write the benchmark with python -m builders.heldout --out {root}") from None
+            raise EvalError(f"{path}: not found; write the benchmark with python -m builders.heldout --out {root}") from None
         except (OSError, ValueError) as exc:
-            raise ValueError(f"{path}: cannot read it ({exc})") from None
+            raise EvalError(f"{path}: cannot read it ({exc})") from None
         if not isinstance(meta, dict) or meta.get("benchmark") != self.name:
-            raise ValueError(f"{path}: is not a {self.name} benchmark (benchmark = {meta.get('benchmark') if isinstance(meta, dict) else None!r})")
+            raise EvalError(f"{path}: is not a {self.name} benchmark (benchmark = {meta.get('benchmark') if isinstance(meta, dict) else None!r})")
         if meta.get("version") != self.version:
-            raise ValueError(f"{path}: version {meta.get('version')!r}; this library reads version {self.version}")
+            raise EvalError(f"{path}: version {meta.get('version')!r}; this library reads version {self.version}")
         return meta
 
     def _items(self, data: str, split: str) -> List[Item]:
@@ -152,10 +153,10 @@ class SyntheticHeldout(Benchmark):
         try:
             raw = path.read_bytes()
         except OSError as exc:
-            raise ValueError(f"{path}: cannot read it ({exc.strerror})") from None
+            raise EvalError(f"{path}: cannot read it ({exc.strerror})") from None
         expected = meta.get("files", {}).get(name)
         if hashlib.sha256(raw).hexdigest() != expected:
-            raise ValueError(f"{path}: its sha256 differs from the one in benchmark.json (the ground truth was changed)")
+            raise EvalError(f"{path}: its sha256 differs from the one in benchmark.json (the ground truth was changed)")
         items = []
         for n, line in enumerate(raw.decode("utf-8").splitlines(), 1):
             try:
@@ -164,11 +165,11 @@ class SyntheticHeldout(Benchmark):
                 bbox = tuple(float(v) for v in row["bbox_xyxy"])
                 image, sha, image_id, az = root / row["file"], str(row["sha256"]), str(row["image_id"]), float(row["azimuth"])
             except (ValueError, KeyError, TypeError) as exc:
-                raise ValueError(f"{path}: line {n}: not a benchmark row ({type(exc).__name__}: {exc})") from None
+                raise EvalError(f"{path}: line {n}: not a benchmark row ({type(exc).__name__}: {exc})") from None
             if len(bbox) != 4 or not bool(so3.is_rotation(R, atol=1e-6)):
-                raise ValueError(f"{path}: line {n}: bbox_xyxy needs 4 numbers and R must be a rotation")
+                raise EvalError(f"{path}: line {n}: bbox_xyxy needs 4 numbers and R must be a rotation")
             if root.resolve() not in image.resolve().parents:
-                raise ValueError(f"{path}: line {n}: file {row['file']!r} lies outside {root}")
+                raise EvalError(f"{path}: line {n}: file {row['file']!r} lies outside {root}")
             items.append(Item(image_id, R, az, None, _checked_crop_loader(image, sha, bbox)))
         return items
 
@@ -182,7 +183,7 @@ class SyntheticHeldout(Benchmark):
         """``n`` calibration items drawn with ``seed`` (all 100 with the default ``train:100``)."""
         cal = self._items(data, "calibration")
         if n > len(cal):
-            raise ValueError(f"{self.name}: asked for {n} calibration items, {data} has {len(cal)}")
+            raise EvalError(f"{self.name}: asked for {n} calibration items, {data} has {len(cal)}")
         pick = np.sort(np.random.default_rng(seed).choice(len(cal), size=n, replace=False))
         return [cal[i] for i in pick]
 
@@ -191,7 +192,7 @@ def _checked_crop_loader(path: Path, sha256: str, bbox: tuple) -> Callable[[], I
     def load() -> Image.Image:
         data = path.read_bytes()
         if hashlib.sha256(data).hexdigest() != sha256:
-            raise ValueError(f"{path}: its sha256 differs from the benchmark's record")
+            raise EvalError(f"{path}: its sha256 differs from the benchmark's record")
         return _crop(io.BytesIO(data), bbox)
     return load
 
@@ -210,5 +211,5 @@ BENCHMARKS: Dict[str, Benchmark] = {
 
 def get_benchmark(name: str) -> Benchmark:
     if name not in BENCHMARKS:
-        raise ValueError(f"unknown benchmark {name!r}; known: {', '.join(sorted(BENCHMARKS))}")
+        raise EvalError(f"unknown benchmark {name!r}; known: {', '.join(sorted(BENCHMARKS))}")
     return BENCHMARKS[name]

@@ -23,6 +23,7 @@ from typing import Any, Container, Dict, Iterable, List, Optional, Sequence, Tup
 import numpy as np
 
 from .. import so3
+from ..errors import AcciturnError
 from ..schema import schema_errors
 
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
@@ -31,14 +32,17 @@ QUAT_COLUMNS = ["qw", "qx", "qy", "qz"]
 EULER = ("azimuth", "elevation", "inplane")
 
 
-class PredictionFormatError(ValueError):
-    """A prediction or ground-truth file has problems; ``problems`` lists every one."""
+class PredictionFormatError(AcciturnError, ValueError):
+    """A prediction or ground-truth file has problems; ``problems`` lists every one (the
+    message lists up to 200, one per line; ``cli_message`` is one line with the first three)."""
 
     def __init__(self, path: str, problems: List[str]) -> None:
         self.path, self.problems = path, problems
         shown = "\n  ".join(problems[:200])
         more = f"\n  ... and {len(problems) - 200} more" if len(problems) > 200 else ""
         super().__init__(f"{path}: {len(problems)} problem(s):\n  {shown}{more}")
+        rest = f" and {len(problems) - 3} more (--debug lists them all)" if len(problems) > 3 else ""
+        self.cli_message = f"{path}: {len(problems)} problem(s): " + "; ".join(problems[:3]) + rest
 
 
 @dataclass

@@ -74,6 +74,19 @@ def global_alignment(R_pred: np.ndarray, R_gt: np.ndarray, refine: bool = False)
     return so3.calibrate(R_pred, R_gt, refine=refine)
 
 
+def relative_pairs(groups: np.ndarray) -> np.ndarray:
+    """Positions ``(P, 2)`` of the pairs i < j within each group, in the order of
+    :func:`relative_pair_errors_deg`."""
+    groups = np.asarray(groups)
+    out = []
+    for g in dict.fromkeys(groups.tolist()):
+        sel = np.flatnonzero(groups == g)
+        if len(sel) > 1:
+            i, j = np.triu_indices(len(sel), k=1)
+            out.append(np.stack([sel[i], sel[j]], 1))
+    return np.concatenate(out) if out else np.zeros((0, 2), dtype=np.int64)
+
+
 def relative_pair_errors_deg(R_pred: np.ndarray, R_gt: np.ndarray, groups: np.ndarray) -> np.ndarray:
     """Errors of relative rotations ``R_i R_jᵀ`` over all pairs i < j within each group
     (clip), degrees. Invariant to any per-clip right-multiplied frame of either side."""

@@ -29,6 +29,7 @@ import numpy as np
 import scipy.io
 
 from .. import so3
+from ..errors import EvalError, MissingDataError
 
 
 @dataclass
@@ -75,9 +76,9 @@ def read_annotation(mat_path: Path, image_dir: Path, category: str = "car") -> L
     try:
         mat = scipy.io.loadmat(str(mat_path), squeeze_me=True, struct_as_record=False)
     except Exception as exc:  # scipy raises several types for unreadable files
-        raise ValueError(f"{mat_path}: unreadable annotation ({exc})") from None
+        raise EvalError(f"{mat_path}: unreadable annotation ({exc})") from None
     if "record" not in mat:
-        raise ValueError(f"{mat_path}: no 'record' struct")
+        raise EvalError(f"{mat_path}: no 'record' struct")
     record = mat["record"]
     objects = np.atleast_1d(_field(record, "objects", np.array([])))
     name = mat_path.stem
@@ -112,7 +113,7 @@ def read_annotation(mat_path: Path, image_dir: Path, category: str = "car") -> L
 
 def _read_ids(path: Path) -> List[str]:
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: image set list not found (is --data the PASCAL3D+_release1.1 folder?)")
+        raise MissingDataError(f"{path}: image set list not found (is --data the PASCAL3D+_release1.1 folder?)")
     return [line.split()[0] for line in path.read_text().splitlines() if line.strip()]
 
 
@@ -135,7 +136,7 @@ def select_objects(root: Path, source: str, split: str, category: str = "car",
     ann_dir = root / "Annotations" / f"{category}_{source}"
     img_dir = root / "Images" / f"{category}_{source}"
     if not ann_dir.is_dir():
-        raise FileNotFoundError(f"{ann_dir}: annotation folder not found (is --data the PASCAL3D+_release1.1 folder?)")
+        raise MissingDataError(f"{ann_dir}: annotation folder not found (is --data the PASCAL3D+_release1.1 folder?)")
     names = image_set(root, source, split, category) if limit_ids is None else limit_ids
     out = []
     for name in names:

@@ -1,12 +1,15 @@
 """Writing an evaluation report: ``report.json``, ``report.md``, ``per_image.csv`` and PNG
-plots (error CDF, error against ground-truth azimuth)."""
+plots: ``error_cdf.png`` always, ``error_vs_azimuth.png`` when the scored items have
+ground-truth azimuths (not for relative-pair benchmarks such as ``turntable-heldout``).
+``per_image.csv`` has one row per scored item (``id``, ``error_deg``, ``gt_azimuth_deg``) or,
+for relative pairs, one per pair (``id_i``, ``id_j``, ``error_deg``)."""
 
 from __future__ import annotations
 
 import csv
 import json
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -48,16 +51,22 @@ def _plots(out: Path, errors: np.ndarray, azimuth: Optional[np.ndarray], title: 
     return files
 
 
-def write_report(out_dir: "str | Path", report: Dict[str, Any], ids: List[str], errors: np.ndarray,
-                 azimuth: Optional[np.ndarray]) -> Path:
-    """Write the report files into ``out_dir`` and return it."""
+def write_report(out_dir: "str | Path", report: Dict[str, Any], ids: Sequence[Union[str, Tuple[str, str]]],
+                 errors: np.ndarray, azimuth: Optional[np.ndarray]) -> Path:
+    """Write the report files into ``out_dir`` and return it; ``ids`` are item ids, or
+    ``(id_i, id_j)`` per scored pair."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "per_image.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["id", "error_deg", "gt_azimuth_deg"])
-        for k, e, a in zip(ids, errors, azimuth if azimuth is not None else [None] * len(ids)):
-            w.writerow([k, f"{e:.6f}", "" if a is None or not np.isfinite(a) else f"{a:.3f}"])
+        if report["scored_on"] == "relative_pairs":
+            w.writerow(["id_i", "id_j", "error_deg"])
+            for (a, b), e in zip(ids, errors):
+                w.writerow([a, b, f"{e:.6f}"])
+        else:
+            w.writerow(["id", "error_deg", "gt_azimuth_deg"])
+            for k, e, a in zip(ids, errors, azimuth if azimuth is not None else [None] * len(ids)):
+                w.writerow([k, f"{e:.6f}", "" if a is None or not np.isfinite(a) else f"{a:.3f}"])
     bench = report["benchmark"]
     report["files"] = ["report.json", "report.md", "per_image.csv"] + _plots(
         out, errors, azimuth, f"{bench['name']} v{bench['version']}")
@@ -68,7 +77,8 @@ def write_report(out_dir: "str | Path", report: Dict[str, Any], ids: List[str], 
         f"# {bench['name']} (v{bench['version']})",
         "",
         f"- scored: {m['n']} {'pairs' if report['scored_on'] == 'relative_pairs' else 'items'} "
-        f"({bench['n_items']} items, ids sha256 `{bench['ids_sha256'][:16]}…`)",
+        f"({bench['n_items']} items, ids sha256 `{bench['ids_sha256'][:16]}…`)"
+        + (f"; {report['calibration']['n']} other items used only for calibration" if report.get("calibration") else ""),
         f"- predictions: `{report['predictions']['path']}` (sha256 `{report['predictions']['sha256'][:16]}…`)",
         f"- acciturn-data {report['library_version']}",
         "",
