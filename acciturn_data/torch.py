@@ -21,13 +21,14 @@ This module imports torch; ``import acciturn_data`` never does.
 from __future__ import annotations
 
 import math
-from typing import Any, Dict
+from pathlib import Path
+from typing import Any, Dict, Optional
 
 import numpy as np
 import torch
 from PIL import Image
 
-__all__ = ["letterbox", "image_to_tensor", "to_torch"]
+__all__ = ["letterbox", "image_to_tensor", "to_torch", "hub_weights_file", "torchvision_state_dict"]
 
 _MATRICES = ("R_sfm", "R_cali", "R_gt", "K")
 _FLOATS = ("azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
@@ -76,3 +77,36 @@ def to_torch(sample: Any, image_size: int = 224) -> Any:
         out["bbox_xyxy"] = torch.full((4,), math.nan, dtype=torch.float64) if box is None else torch.as_tensor(
             np.asarray(box, dtype=np.float64))
     return out
+
+
+def hub_weights_file(weights: Any) -> Path:
+    """Where torchvision keeps the file of ``weights`` (a weights enum member such as
+    ``MaskRCNN_ResNet50_FPN_Weights.COCO_V1``): ``<torch hub dir>/checkpoints/<file name>``, the
+    hub dir being ``$TORCH_HOME/hub`` (default ``~/.cache/torch/hub``)."""
+    return Path(torch.hub.get_dir()) / "checkpoints" / Path(weights.url).name
+
+
+def torchvision_state_dict(weights: Any, weights_path: Optional["str | Path"] = None) -> Dict[str, torch.Tensor]:
+    """The state dict of torchvision ``weights``, as torchvision's weights API gets it.
+
+    From ``weights_path`` when given; otherwise from the torch hub cache
+    (:func:`hub_weights_file`), downloaded there on first use (torchvision's URL, its hash
+    checked). With ``ACCITURN_OFFLINE=1`` or ``HF_HUB_OFFLINE=1`` nothing is downloaded and a
+    missing file raises :class:`~acciturn_data.errors.OfflineError` naming the expected path.
+    Files are read with ``weights_only=True`` (tensors only, nothing unpickled beyond them).
+    """
+    from .errors import MissingDataError, OfflineError
+    from .remote import is_offline
+
+    if weights_path is not None:
+        path = Path(weights_path)
+        if not path.is_file():
+            raise MissingDataError(f"{path}: weights file not found")
+        return torch.load(path, map_location="cpu", weights_only=True)
+    path = hub_weights_file(weights)
+    if not path.is_file() and is_offline():
+        raise OfflineError(f"{type(weights).__name__}.{weights.name} weights are not in the torch hub cache ({path}) and "
+                           "downloads are off (ACCITURN_OFFLINE / HF_HUB_OFFLINE); put torchvision's file "
+                           f"{path.name} there (from {weights.url}), pass weights_path, or allow downloads")
+    return torch.hub.load_state_dict_from_url(weights.url, map_location="cpu", progress=False, check_hash=True,
+                                              weights_only=True)

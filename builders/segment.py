@@ -1,6 +1,7 @@
 """Object masks, pluggable: ``static-background`` (default offline), ``given`` (masks shipped
 with the clip), ``maskrcnn`` (torchvision Mask R-CNN, COCO car/bus/truck/airplane/boat; weights
-from a local file or the torch cache, never downloaded) and ``none`` (frames already are
+from a local file or the torch hub cache, downloaded there on first use unless
+``ACCITURN_OFFLINE=1`` / ``HF_HUB_OFFLINE=1``) and ``none`` (frames already are
 object-centred crops on a clean background: the mask is everything that differs from the
 border colour).
 
@@ -91,22 +92,33 @@ def no_segmentation(frames: Sequence[Image.Image], threshold: float = 20.0) -> L
     return out
 
 
+def maskrcnn_model(weights_path: Optional[str] = None) -> "torch.nn.Module":
+    """torchvision's COCO Mask R-CNN (ResNet-50 FPN, ``COCO_V1`` weights) in eval mode.
+
+    Weights come from ``weights_path`` or, as with torchvision's own weights API, from the torch
+    hub cache (``$TORCH_HOME/hub/checkpoints``), downloaded there on first use; with
+    ``ACCITURN_OFFLINE=1`` (or ``HF_HUB_OFFLINE=1``) a missing file is an error naming the path
+    (see :func:`acciturn_data.torch.torchvision_state_dict`)."""
+    import torchvision
+
+    from acciturn_data.torch import torchvision_state_dict
+
+    weights = torchvision.models.detection.MaskRCNN_ResNet50_FPN_Weights.COCO_V1
+    state = torchvision_state_dict(weights, weights_path)
+    model = torchvision.models.detection.maskrcnn_resnet50_fpn(weights=None, weights_backbone=None,
+                                                               num_classes=len(weights.meta["categories"]))
+    model.load_state_dict(state)
+    return model.eval()
+
+
 def maskrcnn(frames: Sequence[Image.Image], category: str, weights_path: Optional[str] = None,
              score_threshold: float = 0.5) -> List[Optional[np.ndarray]]:
     """torchvision Mask R-CNN (COCO) masks of ``category``; the tracked instance per frame."""
     import torch
-    import torchvision
 
     if category not in COCO_CLASSES:
         raise ValueError(f"maskrcnn: category {category!r} is not one of {sorted(COCO_CLASSES)}")
-    weights = torchvision.models.detection.MaskRCNN_ResNet50_FPN_Weights.COCO_V1
-    path = Path(weights_path) if weights_path else Path(torch.hub.get_dir()) / "checkpoints" / Path(weights.url).name
-    if not path.is_file():
-        raise FileNotFoundError(f"Mask R-CNN weights not found at {path}; put torchvision's {Path(weights.url).name} "
-                                "there or pass weights_path. Weights are never downloaded.")
-    model = torchvision.models.detection.maskrcnn_resnet50_fpn(weights=None, weights_backbone=None)
-    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-    model.eval()
+    model = maskrcnn_model(weights_path)
     out, center = [], None
     with torch.no_grad():
         for f in frames:
