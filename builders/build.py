@@ -184,6 +184,10 @@ def build(source: str, out: "str | Path", *, workers: int = 1, executor: str = "
     if clips_file and not recipe.get("synthetic"):  # a bad clip list fails before the work folder exists
         check_output(out, "release", overwrite=overwrite, inputs=[c.path for c in read_clip_list(clips_file)])
     cfg = BuildConfig.from_dict(recipe.get("config", {}))
+    if "corrupt" in recipe:  # a bad setting fails before any work
+        from .corrupt import check_spec
+
+        check_spec(recipe["corrupt"], source)
     work.mkdir(parents=True, exist_ok=True)
     with work_lock(work):
         return _build_locked(recipe, out, work, cfg, workers, executor, clips_file, stage1_config, overwrite)
@@ -202,7 +206,7 @@ def _work_problem(work: Path) -> Optional[str]:
     return "is not an acciturn build work folder (no state.json written by acciturn build)"
 
 
-_WORK_NAMES = {STATE_FILE, "sources", "report", "stage1", "release-uncalibrated", "release-uncalibrated.partial",
+_WORK_NAMES = {STATE_FILE, "sources", "report", "stage1", "corruption.json", "release-uncalibrated", "release-uncalibrated.partial",
                ".release-uncalibrated.replaced-by-acciturn"}
 
 
@@ -281,6 +285,12 @@ def _build_locked(recipe: Dict[str, Any], out: Path, work: Path, cfg: BuildConfi
                                              "clips": {}}, indent=1))
     _run(clips, work, cfg, workers, executor)
     entries = _entries(clips, work)
+    if recipe.get("corrupt") is not None:  # after SfM and QA; not part of the per-clip work's sha
+        from .corrupt import corrupt_entries
+
+        entries, corruption = corrupt_entries(entries, recipe["corrupt"])
+        config = dict(config, corruption=corruption)
+        write_atomic(work / "corruption.json", json.dumps(corruption, indent=1))
     name, version = recipe.get("name", "acciturn"), recipe.get("version", "0.1.0")
     if stage1 and any(e.status == "ok" for e in entries):
         release = _calibrated(entries, work, out, name, version, config, stage1, recipe.get("license"), overwrite)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import asdict, replace
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -54,8 +54,13 @@ def train_instance_seeds(n_instances: int, seed: int = 0) -> List[int]:
 
 def clip_specs(n_instances: int = 150, frames: int = 60, seed: int = 0, *, category: str = "car", image_size: int = 256,
                min_turn_deg: float = 200.0, max_turn_deg: float = 400.0,
-               max_elevation_deg: float = 35.0) -> List[SyntheticClipSpec]:
-    """The clips of :func:`recipe` as specs (``split`` is in :func:`recipe`'s dicts)."""
+               max_elevation_deg: float = 35.0, motion_shares: Sequence[float] = MOTION_SHARES) -> List[SyntheticClipSpec]:
+    """The clips of :func:`recipe` as specs (``split`` is in :func:`recipe`'s dicts);
+    ``motion_shares`` are the probabilities of donut, roundabout and pass."""
+    shares = np.asarray(motion_shares, dtype=np.float64)
+    if shares.shape != (3,) or (shares < 0).any() or not np.isclose(shares.sum(), 1.0):
+        raise ValueError(f"motion_shares must be 3 non-negative numbers (donut, roundabout, pass) summing to 1, "
+                         f"got {list(motion_shares)}")
     if category not in procedural.CATEGORIES:
         raise ValueError(f"category {category!r}: use one of {', '.join(procedural.CATEGORIES)}")
     if frames < 8:
@@ -63,7 +68,7 @@ def clip_specs(n_instances: int = 150, frames: int = 60, seed: int = 0, *, categ
     rng = np.random.default_rng([int(seed), 12])
     specs = []
     for k, inst in enumerate(train_instance_seeds(n_instances, seed)):
-        motion = str(rng.choice(MOTIONS, p=MOTION_SHARES))
+        motion = str(rng.choice(MOTIONS, p=shares))
         direction = 1.0 if rng.random() < 0.5 else -1.0
         turn = rng.uniform(min_turn_deg, max_turn_deg)
         spec = SyntheticClipSpec(
@@ -87,7 +92,8 @@ def clip_specs(n_instances: int = 150, frames: int = 60, seed: int = 0, *, categ
 
 def recipe(n_instances: int = 150, frames: int = 60, seed: int = 0, *, category: str = "car", image_size: int = 256,
            val_share: float = 0.1, min_turn_deg: float = 200.0, max_turn_deg: float = 400.0,
-           max_elevation_deg: float = 35.0, name: Optional[str] = None, version: str = "0.1.0",
+           max_elevation_deg: float = 35.0, motion_shares: Sequence[float] = MOTION_SHARES,
+           name: Optional[str] = None, version: str = "0.1.0",
            config: Optional[Dict[str, Any]] = None, stage1: Any = None) -> Dict[str, Any]:
     """A recipe dict with ``n_instances`` clips of ``frames`` frames each (see the module
     docstring); a share ``val_share`` of the instances goes to split ``val`` (for choosing
@@ -95,13 +101,14 @@ def recipe(n_instances: int = 150, frames: int = 60, seed: int = 0, *, category:
     if not 0.0 <= val_share < 1.0:
         raise ValueError(f"val_share must lie in [0, 1), got {val_share}")
     specs = clip_specs(n_instances, frames, seed, category=category, image_size=image_size,
-                       min_turn_deg=min_turn_deg, max_turn_deg=max_turn_deg, max_elevation_deg=max_elevation_deg)
+                       min_turn_deg=min_turn_deg, max_turn_deg=max_turn_deg, max_elevation_deg=max_elevation_deg,
+                       motion_shares=motion_shares)
     n_val = int(round(val_share * n_instances))
     val = set(np.random.default_rng([int(seed), 13]).choice(n_instances, size=n_val, replace=False).tolist()) if n_val else set()
     clips = [dict(asdict(s), split="val" if k in val else "train") for k, s in enumerate(specs)]
     params = {"name": "synthetic-cars", "n_instances": n_instances, "frames": frames, "seed": seed, "category": category,
               "image_size": image_size, "val_share": val_share, "min_turn_deg": min_turn_deg, "max_turn_deg": max_turn_deg,
-              "max_elevation_deg": max_elevation_deg}
+              "max_elevation_deg": max_elevation_deg, "motion_shares": list(motion_shares)}
     out: Dict[str, Any] = {"name": name or ("synthetic-cars" if category == "car" else f"synthetic-{category}s"),
                            "version": version, "license": "CC0-1.0", "generator": params,
                            "config": dict(config) if config is not None else dict(DEFAULT_CONFIG), "synthetic": clips}

@@ -247,3 +247,11 @@ def test_category_field_end_to_end(tmp_path):
         assert len(planes) == 0 and videos["plane_b"]["failure_reason"]
     res = json.loads((tmp_path / "out.work" / "car_a" / "result.json").read_text())
     assert res["gt_error_deg"]["median"] < 3.0, res["gt_error_deg"]
+
+
+def test_motion_shares_choose_the_motions():
+    assert {c["motion"] for c in recipe(12, frames=8, motion_shares=[0.0, 1.0, 0.0])["synthetic"]} == {"roundabout"}
+    assert {c["motion"] for c in recipe(12, frames=8, motion_shares=[0.5, 0.5, 0.0])["synthetic"]} <= {"donut", "roundabout"}
+    assert recipe(3, frames=8)["generator"]["motion_shares"] == [0.45, 0.4, 0.15]
+    with pytest.raises(ValueError, match="motion_shares must be 3 non-negative numbers"):
+        recipe(3, frames=8, motion_shares=[0.5, 0.6, 0.0])
