@@ -18,6 +18,8 @@ import re
 from pathlib import Path
 from typing import Optional
 
+from .errors import AcciturnError
+
 MANIFEST = "manifest.json"
 INDEX = "index.parquet"
 VIDEOS = "videos.parquet"
@@ -56,7 +58,7 @@ REL_PATH_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9._-]{0,254}(/[A-Za-z0-9_][A-Za-z0-9.
 _REL_PATH = re.compile(REL_PATH_PATTERN)
 
 
-class UnsafePathError(ValueError):
+class UnsafePathError(AcciturnError, ValueError):
     """A path from a release or a mirror that could leave the release folder."""
 
 

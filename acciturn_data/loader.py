@@ -958,6 +958,8 @@ def load(
         raise SelectionError(f"max_cali_err must be a number of degrees or None, not {max_cali_err!r}")
     release = open_release(source, version=version)
     rows = release.select(split=split, max_cali_err=max_cali_err, categories=categories, video_ids=video_ids)
+    if hasattr(release.files, "select"):  # remote sources fetch only the selected samples
+        release.files.select(rows)
     return AcciTurnDataset(
         release,
         rows,

@@ -14,13 +14,15 @@ from typing import Any, Callable, Dict, List, Optional
 
 import jsonschema
 
+from .errors import AcciturnError
+
 SCHEMA_VERSION = "1.0.0"
 SCHEMA_MAJOR = int(SCHEMA_VERSION.split(".")[0])
 SCHEMA_NAMES = ("sample", "video", "manifest", "prediction")
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"
 
 
-class SchemaError(ValueError):
+class SchemaError(AcciturnError, ValueError):
     """A record does not follow its schema; the message names where it came from."""
 
 
@@ -81,7 +83,7 @@ def check_schema_version(version: str, where: str) -> None:
 # error messages. Schemas using any other keyword are refused by the compiler.
 
 _Check = Callable[[Any], bool]
-_SUPPORTED = {"$schema", "$id", "$defs", "title", "description", "x-unit", "x-schema-version", "type",
+_SUPPORTED = {"$schema", "$id", "$defs", "title", "description", "x-unit", "x-schema-version", "x-since", "type",
               "properties", "required", "additionalProperties", "items", "minItems", "maxItems", "enum",
               "const", "pattern", "minimum", "maximum", "maxLength", "anyOf", "$ref"}
 _TYPES: Dict[str, Callable[[Any], bool]] = {
@@ -95,7 +97,7 @@ _TYPES: Dict[str, Callable[[Any], bool]] = {
 }
 
 
-_ANNOTATIONS = {"description", "title", "x-unit", "$schema", "$id", "$defs", "x-schema-version"}
+_ANNOTATIONS = {"description", "title", "x-unit", "$schema", "$id", "$defs", "x-schema-version", "x-since"}
 
 
 def _number_array(node: Dict[str, Any], root: Dict[str, Any]) -> Optional[_Check]:

@@ -32,6 +32,7 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from . import __version__, so3
+from .errors import AcciturnError
 from .format import INDEX, MANIFEST, SPLITS, VIDEOS, check_id, sample_key, shard_name
 from .schema import SCHEMA_VERSION, validate
 
@@ -173,7 +174,7 @@ REPORT_FILES = ("report.json", "report.md", "per_image.csv", "error_cdf.png", "e
 STAGING_FILES = ("README.md", "croissant.json", "CITATION.cff")
 
 
-class OutputError(FileExistsError):
+class OutputError(AcciturnError, FileExistsError):
     """An output path that may not be written; the message is one line naming the path."""
 
 

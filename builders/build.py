@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 import filelock
 
+from acciturn_data.errors import AcciturnError
 from acciturn_data.writer import (FrameSample, OutputError, VideoEntry, read_json_dict, canonical_json, check_output, write_atomic,
                                   write_release)
 
@@ -123,7 +124,8 @@ def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor
             record(process_clip(c, work, cfg))
             bar.update(1)
     else:
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent) as pool:
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
+                                    initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(process_clip, c, work, cfg) for c in pending]
             for f in cf.as_completed(futures):
                 record(f.result())
@@ -227,7 +229,7 @@ def _reset_work(work: Path, state: Dict[str, Any]) -> None:
             p.unlink()
 
 
-class BuildLocked(RuntimeError):
+class BuildLocked(AcciturnError, RuntimeError):
     """Another build holds the work folder."""
 
 
@@ -314,9 +316,10 @@ def _calibrated(entries, work: Path, out: Path, name: str, version: str, config:
                         license=license, overwrite=True)
     cfg = TrainConfig.from_file(stage1 if isinstance(stage1, str) else None, stage1 if isinstance(stage1, dict) else None)
     run = work / "stage1"
-    ckpt = train("stage1", str(raw), run, cfg)
+    ckpt = train("stage1", str(raw), run, cfg, resume=True)  # a resumed build reuses its own stage-1 run
     preds = predict_release(ckpt, str(raw), split=None, require_stage="stage1")
-    return calibrate_release(str(raw), out, preds, version=version, checkpoint_sha256=sha256_file(ckpt), overwrite=overwrite)
+    # the calibrated release gets its own version (a minor bump of the uncalibrated parent's)
+    return calibrate_release(str(raw), out, preds, version=None, checkpoint_sha256=sha256_file(ckpt), overwrite=overwrite)
 
 
 def register(sub: Any) -> None:

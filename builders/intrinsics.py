@@ -9,7 +9,8 @@ comes from, first match wins:
 
 1. ``clip-list``: ``fx, fy, cx, cy`` all given in the clip list → the camera is **fixed**
    (``given = True``) and SfM does not refine it;
-2. ``clip-list-fov``: a ``fov_deg`` (or ``focal_px``) column for the clip → a prior;
+2. ``clip-list-fov``: a ``fov_deg`` or ``focal_px`` column for the clip, or ``fx`` (and ``fy``)
+   without ``cx, cy`` → a prior;
 3. ``recipe-fov``: the build configuration's ``focal_prior_fov_deg`` → a prior;
 4. ``video-metadata``: a 35 mm-equivalent focal length in the video's metadata, where PyAV
    exposes one (phones write e.g. ``com.apple.quicktime.camera.focal_length.35mm_equivalent``)
@@ -86,6 +87,15 @@ class SourceCamera:
         f = self.focal_prior_px if focal_px is None else float(focal_px)
         return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
+    def scaled(self, sigma: float) -> "SourceCamera":
+        """The same camera for the frame scaled by ``sigma`` (pixel sizes rounded, the principal
+        point kept exact)."""
+        cx, cy = self.principal_point
+        mul = lambda v: None if v is None else v * sigma  # noqa: E731
+        return SourceCamera(max(1, round(self.width * sigma)), max(1, round(self.height * sigma)), self.given,
+                            self.focal_prior_px * sigma, self.focal_source, mul(self.fx), mul(self.fy),
+                            cx * sigma, cy * sigma, self.distortion)
+
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
 
@@ -125,6 +135,8 @@ def source_camera(width: int, height: int, *, fx: Optional[float] = None, fy: Op
     if None not in (fx, fy, cx, cy):
         return SourceCamera(width, height, True, float(fx), "clip-list", float(fx), float(fy), float(cx), float(cy))
     pp = dict(cx=cx, cy=cy) if None not in (cx, cy) else {}
+    if focal_px is None and fx is not None:  # a focal without the rest of K: a prior, not a fixed camera
+        focal_px = float(fx) if fy is None else (float(fx) + float(fy)) / 2
     if focal_px is not None:
         prior, source = float(focal_px), "clip-list-fov"
     elif fov_deg is not None:

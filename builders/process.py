@@ -10,19 +10,19 @@ import sys
 _PR_SET_PDEATHSIG = 1
 
 
-def die_with_parent() -> None:
-    """Ask the kernel to SIGKILL this process when its parent dies; call first thing in a child.
+def die_with_parent(parent_pid: int) -> None:
+    """Ask the kernel to SIGKILL this process when its parent dies; call first thing in a child,
+    with the pid the parent had when it started the child (``os.getpid()`` in the parent).
 
-    A no-op where the call does not exist (not Linux). If the parent is already gone (the
-    child was re-parented before the call took effect) the child exits at once.
+    A no-op where the call does not exist (not Linux). If the parent is already gone (the child
+    was re-parented before the call took effect), the child exits at once.
     """
     if not sys.platform.startswith("linux"):
         return
-    parent = os.getppid()
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     except (OSError, AttributeError):
         return
-    if os.getppid() != parent or parent == 1:
+    if os.getppid() != parent_pid:
         os._exit(1)

@@ -11,20 +11,23 @@ wrong poses).
 * for turning clips (median step ≥ 0.5°), the rotation axes of consecutive steps agree: the mean
   resultant length of the sign-aligned unit axes ≥ ``min_axis_consistency``;
 * for turning clips, the median steps of the first and the second half of the clip agree within a
-  factor ``max_step_half_ratio`` (a camera whose focal drifts while the model grows stretches one
-  half against the other).
+  factor ``max_step_half_ratio`` (a reconstruction bent or split between its halves; real speed
+  changes of a turning car stay well within it).
 
 Camera checks (statistics from :func:`builders.sfm.camera_checks`; a wrong focal length gives a
 smooth, consistent turn of the wrong size that the checks above accept):
 
 * the refined focal's horizontal field of view lies in [``min_fov_deg``, ``max_fov_deg``] and is
   not pinned at COLMAP's focal bounds;
-* unknown camera: re-running bundle adjustment from the focal perturbed by ±20% changes the
-  per-frame turn by at most ``max_focal_perturb_turn_change`` (relative); more means the images
-  do not determine the rotation;
+* unknown camera, turning clip: bundle adjustment restarted from the focal perturbed by ±20%
+  returns to it (within ``max_focal_perturb_focal_change``) and changes the per-frame turn by at
+  most ``max_focal_perturb_turn_change`` (relative; changes below
+  ``min_focal_perturb_turn_change_deg`` always pass); otherwise the images do not determine the
+  rotation;
 * given camera: with its focal set free, bundle adjustment keeps it within
-  ``max_given_focal_disagreement`` (relative) of the given value; more means the given
-  intrinsics disagree with the images.
+  ``max_given_focal_disagreement`` (relative) of the given value, or gains less than
+  ``min_given_focal_error_gain`` of reprojection error by moving it (the images do not pin the
+  focal, so moving it is no evidence); otherwise the given intrinsics disagree with the images.
 """
 
 from __future__ import annotations
@@ -50,11 +53,14 @@ class QAOptions:
     min_axis_consistency: float = 0.8
     max_jump_deg: float = 30.0
     max_jump_ratio: float = 8.0
-    max_step_half_ratio: float = 2.0
+    max_step_half_ratio: float = 3.0
     min_fov_deg: float = PLAUSIBLE_FOV_DEG[0]
     max_fov_deg: float = PLAUSIBLE_FOV_DEG[1]
     max_focal_perturb_turn_change: float = 0.05
+    min_focal_perturb_turn_change_deg: float = 0.02  # below this absolute change the turn counts as stable
+    max_focal_perturb_focal_change: float = 0.1  # relative; a focal that does not return is not determined
     max_given_focal_disagreement: float = 0.25
+    min_given_focal_error_gain: float = 0.02  # relative drop of the reprojection error that makes a free focal evidence
 
 
 def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, float]:
@@ -96,23 +102,30 @@ def camera_reason(camera: Dict[str, Any], opts: QAOptions = QAOptions()) -> Opti
         if not opts.min_fov_deg <= fov <= opts.max_fov_deg:
             return (f"QA: refined focal {camera['focal_refined_px']:.0f} px gives an implausible field of view "
                     f"{fov:.1f}° (outside {opts.min_fov_deg:g}-{opts.max_fov_deg:g}°)")
-    change = checks.get("focal_perturb_turn_change")
-    if change is not None and change > opts.max_focal_perturb_turn_change:
-        return (f"QA: the images do not determine the focal length: restarting bundle adjustment from it ±20% "
-                f"changes the turn per frame by {change:.0%} (> {opts.max_focal_perturb_turn_change:.0%})")
-    ratio = checks.get("given_focal_free_ratio")
-    if ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement:
+    change, turn = checks.get("focal_perturb_turn_change"), checks.get("turn_per_frame_deg") or 0.0
+    if change is not None and turn >= 0.5:
+        if change > opts.max_focal_perturb_turn_change and change * turn > opts.min_focal_perturb_turn_change_deg:
+            return (f"QA: the images do not determine the focal length: restarting bundle adjustment from it ±20% "
+                    f"changes the turn per frame by {change:.0%} (> {opts.max_focal_perturb_turn_change:.0%})")
+        back = checks.get("focal_perturb_focal_change")
+        if back is not None and back > opts.max_focal_perturb_focal_change:
+            return (f"QA: the images do not determine the focal length: bundle adjustment restarted from it ±20% "
+                    f"ends {back:.0%} away from it (> {opts.max_focal_perturb_focal_change:.0%})")
+    ratio, gain = checks.get("given_focal_free_ratio"), checks.get("given_focal_free_error_gain", 1.0)
+    if ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement and gain >= opts.min_given_focal_error_gain:
         return (f"QA: the given intrinsics disagree with the images: set free, bundle adjustment moves the focal "
                 f"from {camera['focal_refined_px']:.0f} px to {ratio * camera['focal_refined_px']:.0f} px "
-                f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%})")
+                f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}) and the reprojection error "
+                f"drops by {gain:.0%}")
     return None
 
 
-def camera_stats(camera: Optional[Dict[str, Any]]) -> Dict[str, float]:
-    """The camera statistics QA records beside the geometric ones (floats; NaN when not measured)."""
+def camera_stats(camera: Optional[Dict[str, Any]]) -> Dict[str, Any]:
+    """The camera statistics QA records beside the geometric ones (None when not measured)."""
     checks = (camera or {}).get("checks") or {}
-    keys = ("fov_deg", "focal_perturb_turn_change", "focal_perturb_focal_change", "given_focal_free_ratio")
-    return {k: float(checks[k]) if checks.get(k) is not None else float("nan") for k in keys}
+    keys = ("fov_deg", "focal_at_bound", "focal_perturb_turn_change", "focal_perturb_focal_change",
+            "given_focal_free_ratio", "given_focal_free_error_gain")
+    return {k: checks.get(k) for k in keys}
 
 
 def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray,

@@ -47,6 +47,7 @@ def _rows(clips, work: Path) -> List[Dict[str, Any]]:
             "source_frames": r.get("num_source_frames"), "dropped": r.get("dropped", {}),
             "registered": sfm.get("registered"), "sfm_images": sfm.get("num_images"), "matching": sfm.get("matching"),
             "mean_reproj_error_px": sfm.get("mean_reproj_error_px"), "qa": r.get("qa"), "gt_error_deg": r.get("gt_error_deg"),
+            "camera": {k: (r.get("camera") or {}).get(k) for k in ("given", "focal_source", "focal_prior_px", "focal_refined_px")},
             "timings_s": dict(r.get("timings_s", {}), **{f"sfm_{k}": v for k, v in sfm.get("timings_s", {}).items()}),
         })
     return rows
@@ -74,14 +75,20 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     lines = [f"# Build report: {manifest['name']} {manifest['version']}", "",
              f"clips ok {summary['counts']['ok']}, rejected {summary['counts']['rejected']}, failed {summary['counts']['failed']}; "
              f"calibrated: {manifest['calibrated']}", "",
-             "| clip | split | status | frames | registered | reproj px | GT median ° | GT p90 ° | SfM s | reason |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| clip | split | status | frames | registered | reproj px | focal px (prior → refined) | FOV ° | "
+             "GT median ° | GT p90 ° | SfM s | reason |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         gt = r["gt_error_deg"] or {}
         sfm_s = sum(v for k, v in r["timings_s"].items() if k.startswith("sfm_"))
+        cam, qa = r["camera"], r["qa"] or {}
+        focal = ("-" if cam["focal_prior_px"] is None else
+                 f"{cam['focal_prior_px']:.0f} (given)" if cam["given"] else
+                 f"{cam['focal_prior_px']:.0f} ({cam['focal_source']}) → {_fmt(cam['focal_refined_px'], '.0f')}")
         lines.append(f"| {r['clip_id']} | {r['split']} | {r['status']} | {r['source_frames']} | "
                      f"{r['registered'] if r['registered'] is not None else '-'}/{r['sfm_images'] or '-'} | "
-                     f"{_fmt(r['mean_reproj_error_px'])} | {_fmt(gt.get('median'))} | {_fmt(gt.get('p90'))} | "
+                     f"{_fmt(r['mean_reproj_error_px'])} | {focal} | {_fmt(qa.get('fov_deg'), '.1f')} | "
+                     f"{_fmt(gt.get('median'))} | {_fmt(gt.get('p90'))} | "
                      f"{sfm_s:.1f} | {r['reason'] or ''} |")
     ds = acciturn_data.load(split=None, source=release)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))

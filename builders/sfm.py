@@ -35,7 +35,9 @@ order crashes).
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
+import os
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -266,8 +268,9 @@ def _pairs_file(work: Path, pairs: List[tuple]) -> str:
 
 
 def _focal(model) -> float:
+    """The model's focal length (the mean of fx and fy for a PINHOLE camera), work-frame pixels."""
     (cam,) = model.cameras.values()
-    return float(cam.params[0])
+    return float(cam.mean_focal_length())
 
 
 def _at_bound(focal_px: float, camera: SourceCamera, ratio_lo: float = 0.1, ratio_hi: float = 10.0) -> bool:
@@ -288,9 +291,12 @@ def _map_once(db_path: Path, image_dir: Path, out: Path, opts: SfmOptions, refin
     out.mkdir(parents=True, exist_ok=True)
     if opts.mapper == "global":
         gopts = pycolmap.GlobalPipelineOptions()
-        for name in ("ba_refine_focal_length",):
-            if hasattr(gopts, name):
-                setattr(gopts, name, refine_focal)
+        gopts.num_threads = opts.num_threads
+        gopts.random_seed = opts.seed
+        ba = gopts.mapper.bundle_adjustment
+        ba.refine_focal_length = refine_focal
+        ba.refine_principal_point = False
+        ba.refine_extra_params = distortion
         models = pycolmap.global_mapping(db_path, image_dir, out, options=gopts)
     else:
         mopts = pycolmap.IncrementalPipelineOptions()
@@ -317,10 +323,13 @@ def _support(model, camera: SourceCamera) -> tuple:
     return (plausible, model.num_reg_images(), -float(model.compute_mean_reprojection_error()))
 
 
-def _needs_restart(model, camera: SourceCamera, opts: SfmOptions) -> bool:
-    """An unknown camera whose refined focal is implausible or moved too far from its prior."""
-    if camera.given or model is None:
+def _needs_restart(model, camera: SourceCamera, opts: SfmOptions, num_images: int) -> bool:
+    """An unknown camera that gave no model, a partial one, or a focal that is implausible or
+    moved too far from its prior."""
+    if camera.given:
         return False
+    if model is None or model.num_reg_images() < opts.fallback_share * num_images:
+        return True
     ratio = _focal(model) / camera.focal_prior_px
     return not _plausible(_focal(model), camera) or not 1 / opts.focal_restart_ratio <= ratio <= opts.focal_restart_ratio
 
@@ -375,9 +384,9 @@ def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     m = pycolmap.Reconstruction(model)
     (cam,) = m.cameras.values()
     params = list(cam.params)
-    if cam.model == pycolmap.CameraModelId.PINHOLE:  # a given camera: free one focal, keep the aspect
+    if cam.model == pycolmap.CameraModelId.PINHOLE:  # a given camera: fx and fy are both set free
         aspect = params[1] / params[0]
-        params[0], params[1] = start_focal_px, start_focal_px * aspect
+        params[0], params[1] = start_focal_px / math.sqrt(aspect), start_focal_px * math.sqrt(aspect)
     else:
         params[0] = start_focal_px
     cam.params = params
@@ -391,7 +400,7 @@ def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     return m
 
 
-def camera_checks(model, camera: SourceCamera, opts: SfmOptions) -> Dict[str, Any]:
+def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 1.0) -> Dict[str, Any]:
     """Statistics that tell whether the model's rotations are determined by the images.
 
     * ``fov_deg``: horizontal field of view of the model's focal; ``focal_at_bound``.
@@ -405,14 +414,16 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions) -> Dict[str, An
     """
     f = _focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
-    checks: Dict[str, Any] = {"fov_deg": fov_from_focal(camera.width, f), "focal_at_bound": _at_bound(f, camera),
-                              "turn_per_frame_deg": turn}
+    checks: Dict[str, Any] = {"fov_deg": fov_from_focal(camera.width, f / sigma),
+                              "focal_at_bound": _at_bound(f / sigma, camera), "turn_per_frame_deg": turn}
     if model.num_reg_images() < 3 or turn <= 0:
         return checks
     if camera.given:
         free = _rebundle(model, opts, f, camera.distortion)
         checks["given_focal_free_ratio"] = _focal(free) / f
         checks["given_focal_free_turn_change"] = abs(per_frame_turn_deg(_ordered_rotations(free)) / turn - 1)
+        fixed_err = float(model.compute_mean_reprojection_error())
+        checks["given_focal_free_error_gain"] = 1 - float(free.compute_mean_reprojection_error()) / max(fixed_err, 1e-12)
         return checks
     turn_changes, focal_changes = [], []
     for factor in (1 - opts.focal_perturbation, 1 + opts.focal_perturbation):
@@ -435,6 +446,13 @@ def run_sfm(image_dir: Path, names: List[str], camera: SourceCamera, work: Path,
     themselves when ``to_source`` is None); ``to_source[name] = (s, x0, y0)`` maps crop pixels to
     source-frame pixels. ``camera`` is the clip's source camera.
 
+    Geometry runs in a *work frame*: source-frame pixels scaled by ``sigma = min(1, median crop
+    scale)``. When crops shrink the object (a large object in a high-resolution frame), COLMAP's
+    pixel thresholds (RANSAC, triangulation, filtering) and the reported reprojection error then
+    mean what they mean on the crops features were detected on, instead of being tighter by the
+    crop scale; crops that enlarge the object keep source-frame pixels. Focal lengths and K are
+    reported in source-frame pixels.
+
     Matching is sequential (each frame with the next ``overlap``) first; when the largest model
     then registers fewer than ``fallback_share`` of a clip of at most ``exhaustive_max_frames``
     frames, the clip is matched exhaustively and mapped again, and the model registering more
@@ -446,6 +464,11 @@ def run_sfm(image_dir: Path, names: List[str], camera: SourceCamera, work: Path,
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
+    sigma = min(1.0, float(np.median([v[0] for v in to_source.values()]))) if to_source else 1.0
+    source = camera
+    camera = camera.scaled(sigma)
+    if to_source:
+        to_source = {k: (sc / sigma, x0 * sigma, y0 * sigma) for k, (sc, x0, y0) in to_source.items()}
     work.mkdir(parents=True, exist_ok=True)
     db_path = work / "database.db"
     for p in [db_path, work / "database.db-shm", work / "database.db-wal"]:
@@ -502,7 +525,7 @@ def run_sfm(image_dir: Path, names: List[str], camera: SourceCamera, work: Path,
         tried.append((kind, model.num_reg_images() if model is not None else 0, model, verified))
     kind, registered, best, verified = max(tried, key=lambda x: (x[1], x[0] == "sequential"))
     attempts = [_attempt(best, camera.focal_prior_px, camera.focal_source)]
-    if _needs_restart(best, camera, opts):
+    if _needs_restart(best, camera, opts, len(names)):
         t4 = time.perf_counter()
         if kind != tried[-1][0]:  # the database holds the other matching: redo the winner's
             clear_matches()
@@ -511,16 +534,21 @@ def run_sfm(image_dir: Path, names: List[str], camera: SourceCamera, work: Path,
         attempts += more
         t["mapping_restarts_s"] = time.perf_counter() - t4
     label = f"sequential-{opts.overlap}" if kind == "sequential" else "exhaustive (sequential registered too few)"
-    cam_record: Dict[str, Any] = {"given": camera.given, "focal_prior_px": camera.focal_prior_px,
-                                  "focal_source": camera.focal_source, "width": camera.width, "height": camera.height,
-                                  "model": _camera_model(camera)[0], "attempts": attempts}
+    for a in attempts:  # work frame → source frame
+        a["start_focal_px"] /= sigma
+        if a["focal_px"] is not None:
+            a["focal_px"] /= sigma
+    cam_record: Dict[str, Any] = {"given": source.given, "focal_prior_px": source.focal_prior_px,
+                                  "focal_source": source.focal_source, "width": source.width, "height": source.height,
+                                  "model": _camera_model(source)[0], "work_scale": sigma, "attempts": attempts}
     if best is None:
         return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
                          verified_pairs=verified, timings_s=t, camera=cam_record)
     t3 = time.perf_counter()
     (cam,) = best.cameras.values()
-    cam_record.update(focal_refined_px=_focal(best), K=np.asarray(cam.calibration_matrix()).tolist(),
-                      checks=camera_checks(best, camera, opts))
+    K_source = np.diag([1 / sigma, 1 / sigma, 1.0]) @ np.asarray(cam.calibration_matrix())
+    cam_record.update(focal_refined_px=_focal(best) / sigma, K=K_source.tolist(),
+                      checks=camera_checks(best, source, opts, sigma))
     t["camera_checks_s"] = time.perf_counter() - t3
     R = {}
     for image in best.images.values():
@@ -544,12 +572,12 @@ def _verified_pairs(db_path: Path) -> int:
 
 
 def _child(image_dir: str, names: List[str], camera: dict, work: str, opts: dict, mask_dir: Optional[str],
-           to_source: Optional[Dict[str, list]]) -> None:
+           to_source: Optional[Dict[str, list]], parent_pid: int) -> None:
     from acciturn_data.writer import write_atomic
 
     from .process import die_with_parent
 
-    die_with_parent()
+    die_with_parent(parent_pid)
     out = Path(work) / "sfm_result.json"
     try:
         res = run_sfm(Path(image_dir), names, SourceCamera(**camera), Path(work), SfmOptions(**opts),
@@ -570,7 +598,8 @@ def run_sfm_isolated(image_dir: Path, names: List[str], camera: SourceCamera, wo
     ctx = mp.get_context("spawn")
     proc = ctx.Process(target=_child, args=(str(image_dir), list(names), camera.to_dict(), str(work), asdict(opts),
                                             str(mask_dir) if mask_dir else None,
-                                            {k: list(v) for k, v in to_source.items()} if to_source else None))
+                                            {k: list(v) for k, v in to_source.items()} if to_source else None,
+                                            os.getpid()))
     proc.start()
     proc.join(timeout_s)
     if proc.is_alive():

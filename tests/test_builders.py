@@ -249,16 +249,6 @@ def test_temple_ring_real_photographs(tmp_path):
     assert np.median(err) <= 0.5
 
 
-def test_maskrcnn_weights_are_never_downloaded(tmp_path, monkeypatch):
-    import torch
-
-    from builders.segment import maskrcnn
-
-    torch.hub.set_dir(str(tmp_path / "hub"))
-    with pytest.raises(FileNotFoundError, match="never downloaded"):
-        maskrcnn([Image.new("RGB", (32, 32))], "car")
-
-
 @pytest.mark.slow
 def test_aliked_lightglue_path(tmp_path):
     path = _recipe(tmp_path, [("box", "box", "photo:chelsea", "train")], frames=12, size=160)

@@ -284,8 +284,6 @@ def test_streaming_a_remote_selection_with_two_workers_sees_every_sample_once(en
     assert all(held_spans(p) is not None for p in (env / "cache" / "ranged").glob("*/*/*") if p.name != "held.json")
 
 
-@pytest.mark.xfail(strict=True, reason="load() does not yet pass its selection to a remote source "
-                   "(RemoteFiles.select); see docs/remote.md")
 def test_load_from_a_url_fetches_only_the_selection(env, big):
     vids = _every(big, 10)
     rows, selected = _selected(big, vids)

@@ -50,7 +50,8 @@ def test_doc_table_matches_schema(name):
         assert typ == t, f"{name}.{field}: doc says {typ}, schema says {t}"
         assert (nullable == "yes") == n, f"{name}.{field}: nullability differs"
         assert unit == schema["properties"][field].get("x-unit", "-"), f"{name}.{field}: unit differs"
-    assert set(schema["required"]) == set(schema["properties"])
+    # every field is required except those added in a later minor version (old releases lack them)
+    assert set(schema["required"]) == {k for k, v in schema["properties"].items() if "x-since" not in v}
 
 
 def _arrow_name(t):

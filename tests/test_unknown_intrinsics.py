@@ -39,8 +39,10 @@ def test_focal_prior_order():
     default = source_camera(640, 480)
     assert default.focal_source == "default-fov" and fov_from_focal(640, default.focal_prior_px) == pytest.approx(DEFAULT_FOV_DEG)
     assert default.principal_point == (320.0, 240.0)
-    partial = source_camera(640, 480, fx=500)  # an incomplete K is not a given camera
-    assert not partial.given and partial.focal_source == "default-fov"
+    partial = source_camera(640, 480, fx=500)  # a focal without cx, cy: a prior, not a fixed camera
+    assert not partial.given and partial.focal_source == "clip-list-fov" and partial.focal_prior_px == 500
+    scaled = source_camera(640, 480, fx=500, fy=500, cx=300, cy=250).scaled(0.5)
+    assert (scaled.width, scaled.height, scaled.fx, scaled.principal_point) == (320, 240, 250, (150, 125))
 
 
 def test_focal_from_video_metadata(tmp_path):
@@ -68,22 +70,29 @@ def _camera(given=False, **checks):
 
 
 def test_camera_qa_reasons():
-    assert camera_reason(_camera(focal_perturb_turn_change=0.001)) is None
+    assert camera_reason(_camera(focal_perturb_turn_change=0.001, turn_per_frame_deg=3.0)) is None
     assert "pinned at a bound" in camera_reason(_camera(focal_at_bound=True))
     assert "implausible field of view" in camera_reason(_camera(fov_deg=152.0))
     assert "implausible field of view" in camera_reason(_camera(fov_deg=3.0))
-    assert "do not determine the focal" in camera_reason(_camera(focal_perturb_turn_change=0.2))
-    assert "given intrinsics disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.6))
+    assert "do not determine the focal" in camera_reason(_camera(focal_perturb_turn_change=0.2, turn_per_frame_deg=3.0))
+    assert "ends 15% away" in camera_reason(_camera(focal_perturb_turn_change=0.0, focal_perturb_focal_change=0.15,
+                                                    turn_per_frame_deg=3.0))
+    # a clip that hardly turns: the relative change of a tiny turn is noise, not evidence
+    assert camera_reason(_camera(focal_perturb_turn_change=0.5, turn_per_frame_deg=0.1)) is None
+    assert "given intrinsics disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.6,
+                                                                given_focal_free_error_gain=0.1))
+    # a free focal that moves but explains the images no better is no evidence against the given one
+    assert camera_reason(_camera(given=True, given_focal_free_ratio=1.4, given_focal_free_error_gain=0.002)) is None
     assert camera_reason(_camera(given=True, given_focal_free_ratio=1.1)) is None
     assert camera_reason(_camera(given=True, fov_deg=150.0)) is None  # a given camera is not second-guessed by FOV
 
 
 def test_step_halves_that_disagree_are_rejected():
     n = 40
-    steps = np.where(np.arange(n) < n // 2, 2.0, 5.0)  # the turn per frame jumps from 2 to 5 degrees
+    steps = np.where(np.arange(n) < n // 2, 1.5, 6.0)  # the turn per frame jumps from 1.5 to 6 degrees
     R = so3.euler_to_matrix(np.cumsum(steps), np.full(n, 20.0), np.zeros(n), degrees=True)
     reason, stats = check(n, n, 0.5, R, QAOptions(step_abs_tol_deg=10, max_jump_ratio=100))
-    assert stats["step_half_ratio"] == pytest.approx(2.5, rel=1e-6) and "halves" in reason
+    assert stats["step_half_ratio"] == pytest.approx(4.0, rel=1e-6) and "halves" in reason
     smooth = so3.euler_to_matrix(np.arange(n) * 3.0, np.full(n, 20.0), np.zeros(n), degrees=True)
     assert check(n, n, 0.5, smooth, camera=_camera(focal_perturb_turn_change=0.0))[0] is None
 
@@ -138,6 +147,9 @@ def test_renders_without_intrinsics_are_accurate(withheld_build, cid):
     assert g["registered_share"] >= 0.95 and g["median"] <= 1.5 and g["p90"] <= 3.0, (cid, g)
     assert not cam["given"] and cam["focal_source"] == "default-fov"
     assert abs(cam["focal_refined_px"] / truth[cid] - 1) <= 0.05, (cid, cam["focal_refined_px"], truth[cid])
+    assert r["qa"]["mean_reproj_error_px"] <= 2.0  # in work-frame (about crop) pixels
+    if cid == "duck_tele":  # the 60 degree prior is 3.6x too short: mapping restarted from other priors
+        assert len(cam["attempts"]) >= 2 and cam["attempts"][0]["start"] == "default-fov", cam["attempts"]
 
 
 @pytest.mark.parametrize("cid", ["box_half_k", "duck_tele_half_k"])
