@@ -80,7 +80,12 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     if problems:
         print(f"FAILED: {len(problems)} problem(s) in {source}", file=sys.stderr)
         return 1
-    print(f"OK: {source}: every checksum, member and record verified")
+    from .loader import open_release
+    from .ranged import view_holdings
+
+    holdings = view_holdings(open_release(source))
+    held = f" ({'; '.join(holdings.notes)})" if holdings is not None and holdings.notes else ""
+    print(f"OK: {source}: every checksum, member and record verified{held}")
     return 0
 
 

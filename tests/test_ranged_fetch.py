@@ -116,6 +116,9 @@ def test_whole_shards_flag_keeps_whole_shards(env, big):
     assert 0 < rows.num_rows < 250 and ranged <= 1.2 * selected
     assert whole == sum(sizes[p] for p in shards)  # today's behaviour: every shard holding a selected sample
     assert verify_release(env / "W") == [] and verify_release(env / "R") == []
+    out = subprocess.run([sys.executable, "-m", "acciturn_data.cli", "verify", str(env / "R")], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and "a partial download: holds" in out.stdout and "not held" in out.stdout, out.stdout
     record = json.loads((env / "W" / DOWNLOAD_RECORD).read_text())["files"]
     assert {r for r, info in record.items() if info["held"] == "whole" and r.endswith(".tar")} == shards
 
