@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv test test-slow demo bench clean
+.PHONY: venv test test-slow demo bench bench-method clean
 
 CFFCONVERT := $(VENV)/cffconvert-env/bin/cffconvert
 
@@ -32,6 +32,12 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_download.py --out benchmarks/results
 	$(BIN)/python benchmarks/bench_sfm.py --out benchmarks/results
 	$(BIN)/python benchmarks/bench_baseline.py --out benchmarks/results
+
+# The method end to end (build → stage 1 → calibration → stage 2 at max_cali_err none/30/15/7 →
+# held-out evaluation); SIZE=tiny|small|full|paper. Report: experiment-method-$(SIZE)/report.md
+SIZE ?= small
+bench-method: $(STAMP)
+	$(BIN)/acciturn experiment method --size $(SIZE) --out experiment-method-$(SIZE)
 
 clean:
 	rm -rf $(VENV) demo-out benchmarks/results
