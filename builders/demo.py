@@ -3,15 +3,21 @@ release with ``acciturn_data.load``.
 
 Clips are rendered with pybullet, segmented against the static background, cropped, posed by
 pycolmap (SIFT, one child process per clip), QA-checked, written as a release, and calibrated
-with a short CPU stage-1 run of the baseline.
+with a short CPU stage-1 run of the baseline. One clip (``expected_failures`` in the recipe) is
+plain-coloured on purpose, to show how a clip that SfM cannot pose is recorded.
+
+The terminal shows the progress bars and a summary; native log output (pycolmap, pybullet) and
+Python warnings go to ``<out>/demo.log``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import warnings
 from pathlib import Path
-from typing import List, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
@@ -20,17 +26,22 @@ from acciturn_data import so3
 from acciturn_data.verify import verify_release
 from acciturn_data.writer import OWNERS, OutputError, check_output, read_json_dict
 
-from .build import STATE_FILE, BuildLocked, _reset_work, _work_problem, build, work_lock
+from .build import RECIPES_DIR, STATE_FILE, BuildLocked, _reset_work, _work_problem, build, work_lock
+from .terminal import LOG_HEADER as _LOG_HEADER
+from .terminal import folder_size, log_problem, native_output_to
 
-DEMO_ENTRIES = ("release", "release.partial", ".release.replaced-by-acciturn", "work")
+DEMO_ENTRIES = ("release", "release.partial", ".release.replaced-by-acciturn", "work", "demo.log")
+RECIPE = "synthetic-mini"
+GOOD_CALI_ERR_DEG = 7.0
 
 
 def _demo_problem(out: Path) -> Optional[str]:
-    """None when ``out`` holds only what an earlier demo wrote (its release and work folder)."""
+    """None when ``out`` holds only what an earlier demo wrote (its release, work folder and log)."""
     for entry in sorted(out.iterdir()):
         if entry.name not in DEMO_ENTRIES:
             return f"is not demo output (it holds {entry.name})"
-        check = {"release": OWNERS["release"], "work": _work_problem}.get(entry.name, OWNERS["partial"])
+        check = {"release": OWNERS["release"], "work": _work_problem, "demo.log": log_problem}.get(entry.name,
+                                                                                                   OWNERS["partial"])
         problem = check(entry)
         if problem:
             return f"is not demo output ({entry.name} {problem})"
@@ -48,6 +59,10 @@ def prepare_output(out: Path) -> None:
             _reset_work(work, read_json_dict(work / STATE_FILE) or {})
 
 
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", default="demo-out", help="demo folder; an earlier demo's output there is replaced")
@@ -56,36 +71,75 @@ def main(argv: Optional[List[str]] = None) -> int:
     out = Path(args.out)
     try:
         prepare_output(out)
+        out.mkdir(parents=True, exist_ok=True)
         return _run(out, args.workers)
     except (OutputError, BuildLocked) as exc:
         print(f"demo: error: {exc}", file=sys.stderr)
         return 2
 
 
+def _recipe() -> Dict[str, Any]:
+    return json.loads((RECIPES_DIR / f"{RECIPE}.json").read_text())
+
+
 def _run(out: Path, workers: int) -> int:
-    print("demo: building the synthetic-mini recipe (render → segment → crop → SfM → QA → stage 1 → calibration)")
-    release = build("synthetic-mini", out / "release", workers=workers, work=out / "work", overwrite=True)
-    print((out / "work" / "report" / "build_report.md").read_text())
+    recipe = _recipe()
+    expected = recipe.get("expected_failures", {})
+    log = out / "demo.log"
+    print(f"demo: building the {RECIPE} recipe: {len(recipe['synthetic'])} rendered clips → segment → crop → SfM → QA "
+          "→ stage 1 → calibration")
+    for clip_id, why in expected.items():
+        print(f"demo: {clip_id} is meant to fail: {why}")
+    print(f"demo: native log output goes to {log}")
+    import torch
+
+    torch.set_num_threads(1)  # 1 thread trained faster than 2 on a shared 2-core machine
+    with native_output_to(log):
+        release = build(RECIPE, out / "release", workers=workers, work=out / "work", overwrite=True)
     problems = verify_release(release)
-    print(f"demo: verify: {'OK' if not problems else problems}")
+    print(f"\ndemo: verify: {'OK, every file matches its checksum' if not problems else problems}")
+    ds_all = acciturn_data.load(split=None, source=release)
+    R = ds_all.R_sfm()
+    sfm_err: Dict[str, float] = {}
+    for vid in dict.fromkeys(ds_all.video_ids):
+        idx = [i for i, v in enumerate(ds_all.video_ids) if v == vid]
+        gt = np.stack([ds_all[i]["R_gt"] for i in idx])
+        sfm_err[vid] = float(np.median(so3.pairwise_relative_errors_deg(R[idx], gt)))
+    videos = acciturn_data.open_release(release).videos.to_pylist()
+    print("\ndemo: clips")
+    print(f"  {'clip':<16}{'category':<10}{'split':<7}{'status':<10}{'frames':>7}{'SfM err':>9}{'cali err':>10}")
+    for v in videos:
+        n = v.get("num_frames") or sum(1 for x in ds_all.video_ids if x == v["video_id"])
+        sfm = f"{sfm_err[v['video_id']]:.2f}°" if v["video_id"] in sfm_err else "–"
+        cali = f"{v['cali_err_deg']:.1f}°" if v.get("cali_err_deg") is not None else "–"
+        line = f"  {v['video_id']:<16}{v['category']:<10}{v['split']:<7}{v['status']:<10}{n:>7}{sfm:>9}{cali:>10}"
+        if v["status"] != "ok":
+            line += f"   {'(expected) ' if v['video_id'] in expected else ''}{v.get('failure_reason') or ''}"
+        print(line)
+    good = [v for v in videos if v["status"] == "ok"]
+    within = [v for v in good if v["cali_err_deg"] is not None and v["cali_err_deg"] <= GOOD_CALI_ERR_DEG]
+    print("\n  SfM err: median error of the clip's SfM relative rotations R_i R_jᵀ against the renders' ground truth\n"
+          "           (degrees; under 2° is a good reconstruction).\n"
+          "  cali err: cali_err_deg, the mean angle between the stage-1 network's pose of each frame and the clip's\n"
+          f"           SfM pose after the best single rotation per clip; ≤ {GOOD_CALI_ERR_DEG:.0f}° marks a clean clip "
+          "(the paper trains stage 2\n"
+          "           on those), above 25° is typically a front/rear confusion. A test clip is calibrated by a network\n"
+          "           that never saw it, so its error is larger.")
+    print(f"\ndemo: {len(within)} of {len(good)} posed clips have cali_err_deg ≤ {GOOD_CALI_ERR_DEG:.0f}°")
     for split in ("train", "test"):
-        ds = acciturn_data.load(split=split, source=release)
-        if len(ds) == 0:
-            print(f"demo: load(split={split!r}): no samples")
-            continue
-        R = ds.R_sfm()
-        errs = []
-        for vid in dict.fromkeys(ds.video_ids):
-            idx = [i for i, v in enumerate(ds.video_ids) if v == vid]
-            gt = np.stack([ds[i]["R_gt"] for i in idx])
-            errs.append(so3.pairwise_relative_errors_deg(R[idx], gt))
-        e = np.concatenate(errs)
-        print(f"demo: load(split={split!r}): {len(ds)} samples from {len(set(ds.video_ids))} clips; SfM relative-rotation "
-              f"error vs ground truth: median {np.median(e):.2f} deg, p90 {np.percentile(e, 90):.2f} deg")
-    cal = acciturn_data.open_release(release).videos.to_pylist()
-    print("demo: calibration error per clip (deg): " + ", ".join(
-        f"{v['video_id']}={v['cali_err_deg']:.1f}" for v in cal if v["cali_err_deg"] is not None))
-    print(f"demo: release in {release}; report in {out / 'work' / 'report'}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = acciturn_data.load(split=split, max_cali_err=GOOD_CALI_ERR_DEG, source=release)
+        print(f"demo: acciturn_data.load(split={split!r}, max_cali_err={GOOD_CALI_ERR_DEG:.0f}) → {len(ds)} samples "
+              f"from {len(set(ds.video_ids))} clips")
+    work = out / "work"
+    manifest = acciturn_data.open_release(release).manifest
+    parent = (manifest.get("parent") or {}).get("version")
+    print(f"\ndemo: release {release}: version {manifest.get('version')}"
+          + (f" (calibrated; its uncalibrated parent {parent} is in {work / 'release-uncalibrated'})" if parent else "")
+          + f", {_mb(folder_size(release))}; build report {work / 'report' / 'build_report.md'}")
+    print(f"demo: work folder {work}: {_mb(folder_size(work))} of renders, crops and SfM models, not needed to use the "
+          f"release; remove it with: rm -rf {work}   (everything: rm -rf {out})")
     return 0 if not problems else 1
 
 
