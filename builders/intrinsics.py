@@ -13,8 +13,8 @@ comes from, first match wins:
    without ``cx, cy`` → a prior;
 3. ``recipe-fov``: the build configuration's ``focal_prior_fov_deg`` → a prior;
 4. ``video-metadata``: a 35 mm-equivalent focal length in the video's metadata, where PyAV
-   exposes one (phones write e.g. ``com.apple.quicktime.camera.focal_length.35mm_equivalent``)
-   → a prior;
+   exposes one (phones write e.g. ``com.apple.quicktime.camera.focal_length.35mm_equivalent``),
+   or the EXIF ``FocalLengthIn35mmFilm`` of a folder's first photo → a prior;
 5. ``default-fov``: :data:`DEFAULT_FOV_DEG` → a prior.
 
 A prior only initialises bundle adjustment, which refines the focal length (principal point
@@ -125,6 +125,22 @@ def video_focal_35mm(path: str) -> Optional[float]:
     except Exception:  # an unreadable video fails later, when its frames are read, with its own reason
         return None
     return focal_35mm_from_metadata(meta)
+
+
+def image_focal_35mm(path: str) -> Optional[float]:
+    """The EXIF ``FocalLengthIn35mmFilm`` of a photo (mm), or None."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            value = im.getexif().get_ifd(0x8769).get(0xA405)
+    except Exception:  # an unreadable image fails later, when its frames are read, with its own reason
+        return None
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        return None
+    return f if 5.0 <= f <= 2000.0 else None
 
 
 def source_camera(width: int, height: int, *, fx: Optional[float] = None, fy: Optional[float] = None,

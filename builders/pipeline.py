@@ -28,9 +28,9 @@ from acciturn_data import so3
 from acciturn_data.writer import write_atomic
 
 from . import segment
-from .clips import Clip, iter_frames
+from .clips import IMAGE_SUFFIXES, Clip, iter_frames
 from .crops import crop_transform, drop_reason, make_crop
-from .intrinsics import SourceCamera, source_camera, video_focal_35mm
+from .intrinsics import SourceCamera, image_focal_35mm, source_camera, video_focal_35mm
 from .qa import QAOptions, check
 from .sfm import SfmOptions, run_sfm_isolated
 
@@ -97,7 +97,12 @@ def _clip_camera(clip: Clip, frame_size: tuple, cfg: BuildConfig) -> SourceCamer
             raise ValueError(f"clip {clip.clip_id}: {key} must be a number, got {value!r}") from None
 
     src = Path(clip.path)
-    meta_focal = video_focal_35mm(str(src)) if src.is_file() and clip.K() is None else None
+    meta_focal = None
+    if clip.K() is None and src.is_file():
+        meta_focal = video_focal_35mm(str(src))
+    elif clip.K() is None and src.is_dir():
+        photos = sorted(p for p in src.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        meta_focal = image_focal_35mm(str(photos[0])) if photos else None
     return source_camera(*frame_size, fx=clip.fx, fy=clip.fy, cx=clip.cx, cy=clip.cy, fov_deg=number("fov_deg"),
                          focal_px=number("focal_px"), recipe_fov_deg=cfg.focal_prior_fov_deg, focal_35mm=meta_focal,
                          distortion=cfg.camera_distortion)

@@ -548,6 +548,7 @@ def run_sfm(image_dir: Path, names: List[str], camera: SourceCamera, work: Path,
     (cam,) = best.cameras.values()
     K_source = np.diag([1 / sigma, 1 / sigma, 1.0]) @ np.asarray(cam.calibration_matrix())
     cam_record.update(focal_refined_px=_focal(best) / sigma, K=K_source.tolist(),
+                      extra_params=[float(cam.params[i]) for i in cam.extra_params_idxs()],
                       checks=camera_checks(best, source, opts, sigma))
     t["camera_checks_s"] = time.perf_counter() - t3
     R = {}

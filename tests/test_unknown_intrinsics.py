@@ -58,6 +58,16 @@ def test_focal_from_video_metadata(tmp_path):
         for p in s.encode():
             c.mux(p)
     assert video_focal_35mm(str(path)) == 26.0
+    from PIL import Image
+
+    from builders.intrinsics import image_focal_35mm
+
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 28  # FocalLengthIn35mmFilm
+    Image.new("RGB", (64, 48)).save(tmp_path / "photo.jpg", exif=exif)
+    assert image_focal_35mm(str(tmp_path / "photo.jpg")) == 28.0
+    Image.new("RGB", (64, 48)).save(tmp_path / "plain.jpg")
+    assert image_focal_35mm(str(tmp_path / "plain.jpg")) is None
     assert focal_35mm_from_metadata({"encoder": "Lavf", "comment": "35"}) is None
     assert video_focal_35mm(str(tmp_path / "missing.mp4")) is None
 
