@@ -23,6 +23,39 @@ def fresh_release(tmp_path):
     return make_release(tmp_path / "release", videos=6, frames=8, seed=5)
 
 
+@pytest.fixture
+def env(tmp_path, monkeypatch):
+    """A private download cache, fast retries, online."""
+    monkeypatch.setenv("ACCITURN_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("ACCITURN_BACKOFF", "0.01")
+    monkeypatch.delenv("ACCITURN_OFFLINE", raising=False)
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    return tmp_path
+
+
+@pytest.fixture
+def rel(tmp_path):
+    """A small release with one clip per shard, to serve from a mirror."""
+    return make_release(tmp_path / "release", videos=8, frames=10, seed=11, shard_target_bytes=1)
+
+
+@pytest.fixture
+def cli(capsys):
+    """``acciturn ARGS`` in this process: (exit status, stdout, stderr)."""
+    from acciturn_data.cli import main
+
+    def run(*args):
+        capsys.readouterr()
+        try:
+            rc = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse
+            rc = exc.code
+        out = capsys.readouterr()
+        return rc, out.out, out.err.strip()
+
+    return run
+
+
 def reseal(root: Path, index_updates=None):
     """After tampering with shards on purpose, refresh the index hashes given and the manifest,
     so that only the tampered member (not the manifest) tells the story."""

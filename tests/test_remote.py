@@ -16,20 +16,6 @@ from acciturn_data.testing import make_release
 from acciturn_data.testing_http import FileServer
 
 
-@pytest.fixture
-def env(tmp_path, monkeypatch):
-    monkeypatch.setenv("ACCITURN_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("ACCITURN_BACKOFF", "0.01")
-    monkeypatch.delenv("ACCITURN_OFFLINE", raising=False)
-    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
-    return tmp_path
-
-
-@pytest.fixture
-def rel(tmp_path):
-    return make_release(tmp_path / "release", videos=8, frames=10, seed=11, shard_target_bytes=1)
-
-
 def _manifest(rel):
     return json.loads((rel / "manifest.json").read_text())
 

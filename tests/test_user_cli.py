@@ -13,20 +13,6 @@ from acciturn_data.testing_http import FileServer
 OURS = ("info", "verify", "eval", "download", "publish", "train", "calibrate", "predict")
 
 
-@pytest.fixture
-def cli(capsys):
-    def run(*args):
-        capsys.readouterr()
-        try:
-            rc = main([str(a) for a in args])
-        except SystemExit as exc:
-            rc = exc.code
-        out = capsys.readouterr()
-        return rc, out.out, out.err.strip()
-
-    return run
-
-
 def test_info_and_verify_read_ACCITURN_SOURCE(cli, release, monkeypatch):
     monkeypatch.delenv("ACCITURN_SOURCE", raising=False)
     rc, _, err = cli("info")

@@ -16,20 +16,6 @@ from acciturn_data.eval import evaluate, write_rotations
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture
-def cli(capsys):
-    def run(*args):
-        capsys.readouterr()
-        try:
-            rc = main([str(a) for a in args])
-        except SystemExit as exc:
-            rc = exc.code
-        out = capsys.readouterr()
-        return rc, out.out, out.err.strip()
-
-    return run
-
-
 def _custom(tmp_path, n=20):
     rng = np.random.default_rng(0)
     R = so3.random_rotations(n, rng)

@@ -21,22 +21,6 @@ TINY = {"backbone": "resnet18", "init": "random", "image_size": 32, "batch_size"
         "epochs": 1, "steps_per_epoch": 1, "checkpoint_every": 0, "lr": 1e-3}
 
 
-@pytest.fixture
-def cli(capsys):
-    """``acciturn ARGS`` in this process: (exit status, stdout, stderr)."""
-
-    def run(*args):
-        capsys.readouterr()
-        try:
-            rc = main([str(a) for a in args])
-        except SystemExit as exc:  # argparse
-            rc = exc.code
-        out = capsys.readouterr()
-        return rc, out.out, out.err.strip()
-
-    return run
-
-
 @pytest.fixture(scope="module")
 def run(release, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "s1"
