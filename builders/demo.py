@@ -27,7 +27,6 @@ from acciturn_data.verify import verify_release
 from acciturn_data.writer import OWNERS, OutputError, check_output, read_json_dict
 
 from .build import RECIPES_DIR, STATE_FILE, BuildLocked, _reset_work, _work_problem, build, work_lock
-from .terminal import LOG_HEADER as _LOG_HEADER
 from .terminal import folder_size, log_problem, native_output_to
 
 DEMO_ENTRIES = ("release", "release.partial", ".release.replaced-by-acciturn", "work", "demo.log")

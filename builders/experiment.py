@@ -338,7 +338,7 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
         if step(name):
             kept = [v for v in videos if v["split"] == "train" and v["status"] == "ok"
                     and (thr is None or (v["cali_err_deg"] is not None and v["cali_err_deg"] <= thr))]
-            info: Dict[str, Any] = {"train_clips": len(kept), "train_frames": None}
+            info: Dict[str, Any] = {"train_clips": len(kept)}
             if kept:
                 shutil.rmtree(out / name, ignore_errors=True)
                 t = time.perf_counter()
