@@ -382,7 +382,7 @@ def register(sub: Any) -> None:
     p.add_argument("--out", default=None, help="experiment folder (default experiment-method-<size>); reruns resume")
     p.add_argument("--workers", type=int, default=2, help="build processes (default 2)")
     p.add_argument("--threads", type=int, default=1, help="torch threads for training and prediction (default 1)")
-    p.add_argument("--overwrite", action="store_true", help="start over an earlier experiment folder with other settings")
+    p.add_argument("--overwrite", action="store_true", help="rerun an earlier experiment folder with other settings (redoes only the steps they change)")
 
     def run(args: argparse.Namespace) -> int:
         if args.workers < 1 or args.threads < 1:

@@ -128,3 +128,17 @@ def test_bad_settings_name_the_recipe_and_the_problem(spec, message):
     with pytest.raises(ValueError, match=message) as info:
         check_spec(spec, "my.json")
     assert str(info.value).startswith("my.json:")
+
+
+def test_a_bad_corrupt_setting_fails_the_build_before_any_work(tmp_path):
+    import json
+
+    from builders.build import build
+
+    recipe = {"name": "r", "version": "0.1.0", "config": {}, "corrupt": {"share": 2},
+              "synthetic": [{"clip_id": "a", "mesh": "box", "frames": 8}]}
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(recipe))
+    with pytest.raises(ValueError, match=r"r\.json: corrupt\.share must be a number in \[0, 1\]"):
+        build(str(path), tmp_path / "out", work=tmp_path / "work")
+    assert not (tmp_path / "work").exists() and not (tmp_path / "out").exists()
