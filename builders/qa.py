@@ -25,13 +25,18 @@ smooth, consistent turn of the wrong size that the checks above accept):
   ``min_focal_perturb_turn_change_deg`` always pass); otherwise the images do not determine the
   rotation;
 * given camera: with its focal set free, bundle adjustment keeps it within
-  ``max_given_focal_disagreement`` (relative) of the given value, or gains less than
-  ``min_given_focal_error_gain`` of reprojection error by moving it (the images do not pin the
-  focal, so moving it is no evidence); otherwise the given intrinsics disagree with the images.
+  ``max_given_focal_disagreement`` (relative) of the given value; or the move explains the images
+  hardly better (the relative drop of the reprojection error per unit of ``|ln(focal ratio)|``
+  stays below ``min_given_focal_error_slope``) *and* leaves the rotations as they were (the turn
+  per frame changes by at most ``max_given_focal_free_turn_change``). Otherwise the given
+  intrinsics disagree with the images and the rotations depend on it. Measured on renders and
+  templeSparseRing: true focals that drift when freed gave slopes 0.005-0.03 and turn changes
+  1-3.7%; focals given at half the truth gave slopes 0.04-1.0 and turn changes 5.4-26%.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Dict, Optional, Tuple
 
@@ -60,7 +65,9 @@ class QAOptions:
     min_focal_perturb_turn_change_deg: float = 0.02  # below this absolute change the turn counts as stable
     max_focal_perturb_focal_change: float = 0.1  # relative; a focal that does not return is not determined
     max_given_focal_disagreement: float = 0.25
-    min_given_focal_error_gain: float = 0.02  # relative drop of the reprojection error that makes a free focal evidence
+    # reprojection-error drop per unit of |ln(focal ratio)| that makes a moved free focal evidence
+    min_given_focal_error_slope: float = 0.06
+    max_given_focal_free_turn_change: float = 0.045  # relative change of the turn per frame, focal set free
 
 
 def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, float]:
@@ -112,11 +119,17 @@ def camera_reason(camera: Dict[str, Any], opts: QAOptions = QAOptions()) -> Opti
             return (f"QA: the images do not determine the focal length: bundle adjustment restarted from it ±20% "
                     f"ends {back:.0%} away from it (> {opts.max_focal_perturb_focal_change:.0%})")
     ratio, gain = checks.get("given_focal_free_ratio"), checks.get("given_focal_free_error_gain", 1.0)
-    if ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement and gain >= opts.min_given_focal_error_gain:
+    if ratio is not None and gain < -0.5:
+        return (f"QA: the given intrinsics could not be checked: with the focal set free, bundle adjustment "
+                f"diverged (reprojection error x{1 - gain:.1f})")
+    turn_change = checks.get("given_focal_free_turn_change", 1.0)
+    if (ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement
+            and (gain / abs(math.log(ratio)) >= opts.min_given_focal_error_slope
+                 or turn_change > opts.max_given_focal_free_turn_change)):
         return (f"QA: the given intrinsics disagree with the images: set free, bundle adjustment moves the focal "
                 f"from {camera['focal_refined_px']:.0f} px to {ratio * camera['focal_refined_px']:.0f} px "
-                f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}) and the reprojection error "
-                f"drops by {gain:.0%}")
+                f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}), the reprojection error "
+                f"drops by {gain:.1%} and the turn per frame changes by {turn_change:.1%}")
     return None
 
 

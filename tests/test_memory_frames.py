@@ -33,11 +33,14 @@ def video(tmp_path_factory) -> Path:
     return path
 
 
+# Peak RSS from VmHWM (this process's own memory map): ru_maxrss of an exec'd child keeps the
+# high-water mark of the process it was forked from (a large pytest process).
 _CHILD = """
-import json, resource, sys
+import json, sys
 from builders.clips import Clip, iter_frames
 frames = [(n, im.size) for n, im, _ in iter_frames(Clip("v", sys.argv[1], max_frames=10))]
-print(json.dumps({"frames": frames, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+print(json.dumps({"frames": frames, "peak_mb": hwm / 1024}))
 """
 
 

@@ -90,9 +90,20 @@ def test_camera_qa_reasons():
     # a clip that hardly turns: the relative change of a tiny turn is noise, not evidence
     assert camera_reason(_camera(focal_perturb_turn_change=0.5, turn_per_frame_deg=0.1)) is None
     assert "given intrinsics disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.6,
-                                                                given_focal_free_error_gain=0.1))
-    # a free focal that moves but explains the images no better is no evidence against the given one
-    assert camera_reason(_camera(given=True, given_focal_free_ratio=1.4, given_focal_free_error_gain=0.002)) is None
+                                                                given_focal_free_error_gain=0.1,
+                                                                given_focal_free_turn_change=0.2))
+    # a free focal that moves but explains the images hardly better is no evidence against the given one
+    assert camera_reason(_camera(given=True, given_focal_free_ratio=1.4, given_focal_free_error_gain=0.002,
+                                 given_focal_free_turn_change=0.026)) is None
+    assert camera_reason(_camera(given=True, given_focal_free_ratio=2.9, given_focal_free_error_gain=0.03,
+                                 given_focal_free_turn_change=0.01)) is None
+    assert "disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.7, given_focal_free_error_gain=0.06,
+                                               given_focal_free_turn_change=0.01))
+    assert "could not be checked" in camera_reason(_camera(given=True, given_focal_free_ratio=1.1,
+                                                           given_focal_free_error_gain=-2000.0))
+    # weak evidence in the error, but the rotations move with the focal: reject
+    assert "disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.97, given_focal_free_error_gain=0.028,
+                                               given_focal_free_turn_change=0.054))
     assert camera_reason(_camera(given=True, given_focal_free_ratio=1.1)) is None
     assert camera_reason(_camera(given=True, fov_deg=150.0)) is None  # a given camera is not second-guessed by FOV
 
@@ -169,7 +180,7 @@ def test_a_wrong_given_focal_is_rejected_or_correct(withheld_build, cid):
     if r["status"] == "ok":
         assert r["gt_error_deg"]["median"] <= 5.0, r["gt_error_deg"]
     else:
-        assert r["status"] == "rejected" and "given intrinsics disagree" in r["reason"], r["reason"]
+        assert r["status"] == "rejected" and "given intrinsics" in r["reason"], r["reason"]
 
 
 def test_no_wrong_clip_is_released_and_rows_record_the_camera(withheld_build):
@@ -211,7 +222,9 @@ def _middlebury(name):
 
 
 @pytest.mark.skipif(not (REALDATA / "middlebury").is_dir(), reason="../shared/realdata not present")
-@pytest.mark.parametrize("name,min_registered,max_median", [("templeRing", 45, 1.0), ("templeSparseRing", 15, 2.0)])
+@pytest.mark.parametrize("name,min_registered,max_median", [
+    pytest.param("templeRing", 45, 1.0, marks=pytest.mark.slow),  # about 4 minutes: exhaustive pairs and restarts
+    ("templeSparseRing", 15, 2.0)])
 def test_middlebury_rings_without_intrinsics(tmp_path, name, min_registered, max_median):
     from builders.sfm import SfmOptions, run_sfm_isolated
 
@@ -229,4 +242,4 @@ def test_middlebury_rings_without_intrinsics(tmp_path, name, min_registered, max
     reg = [n for n in names if n in wrong.R]
     err = so3.pairwise_relative_errors_deg(wrong.rotations(reg), np.stack([Rs[n] for n in reg]))
     if np.median(err) > 5.0:
-        assert "given intrinsics disagree" in (camera_reason(wrong.camera) or ""), wrong.camera["checks"]
+        assert "given intrinsics" in (camera_reason(wrong.camera) or ""), wrong.camera["checks"]
