@@ -27,11 +27,13 @@ smooth, consistent turn of the wrong size that the checks above accept):
 * given camera: with its focal set free, bundle adjustment keeps it within
   ``max_given_focal_disagreement`` (relative) of the given value; or the move explains the images
   hardly better (the relative drop of the reprojection error per unit of ``|ln(focal ratio)|``
-  stays below ``min_given_focal_error_slope``) *and* leaves the rotations as they were (the turn
-  per frame changes by at most ``max_given_focal_free_turn_change``). Otherwise the given
-  intrinsics disagree with the images and the rotations depend on it. Measured on renders and
-  templeSparseRing: true focals that drift when freed gave slopes 0.005-0.03 and turn changes
-  1-3.7%; focals given at half the truth gave slopes 0.04-1.0 and turn changes 5.4-26%.
+  stays below ``min_given_focal_error_slope``) *and* either leaves the rotations as they were (the
+  turn per frame changes by at most ``max_given_focal_free_turn_change``) or lowers the error by
+  less than ``min_given_focal_error_gain`` (a free focal that drifts on a flat cost). Otherwise the
+  given intrinsics disagree with the images and the rotations depend on them. Measured on renders
+  and templeSparseRing: true focals that drift when freed gave error drops of 0.2-2.8%, slopes
+  0.005-0.03 and, where the drop exceeded 1%, turn changes of 1%; focals given at half the truth
+  gave drops of 2.8-65%, slopes 0.04-1.0 and turn changes of 5.4-26%.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class QAOptions:
     # reprojection-error drop per unit of |ln(focal ratio)| that makes a moved free focal evidence
     min_given_focal_error_slope: float = 0.06
     max_given_focal_free_turn_change: float = 0.045  # relative change of the turn per frame, focal set free
+    min_given_focal_error_gain: float = 0.01  # ... counted only with at least this drop of the reprojection error
 
 
 def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, float]:
@@ -125,7 +128,7 @@ def camera_reason(camera: Dict[str, Any], opts: QAOptions = QAOptions()) -> Opti
     turn_change = checks.get("given_focal_free_turn_change", 1.0)
     if (ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement
             and (gain / abs(math.log(ratio)) >= opts.min_given_focal_error_slope
-                 or turn_change > opts.max_given_focal_free_turn_change)):
+                 or (turn_change > opts.max_given_focal_free_turn_change and gain >= opts.min_given_focal_error_gain))):
         return (f"QA: the given intrinsics disagree with the images: set free, bundle adjustment moves the focal "
                 f"from {camera['focal_refined_px']:.0f} px to {ratio * camera['focal_refined_px']:.0f} px "
                 f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}), the reprojection error "

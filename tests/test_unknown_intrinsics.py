@@ -101,6 +101,9 @@ def test_camera_qa_reasons():
                                                given_focal_free_turn_change=0.01))
     assert "could not be checked" in camera_reason(_camera(given=True, given_focal_free_ratio=1.1,
                                                            given_focal_free_error_gain=-2000.0))
+    # a sphere: the free focal drifts on a flat cost and the turn follows it; no evidence against the given one
+    assert camera_reason(_camera(given=True, given_focal_free_ratio=1.52, given_focal_free_error_gain=0.005,
+                                 given_focal_free_turn_change=0.08)) is None
     # weak evidence in the error, but the rotations move with the focal: reject
     assert "disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.97, given_focal_free_error_gain=0.028,
                                                given_focal_free_turn_change=0.054))
