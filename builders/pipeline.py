@@ -172,10 +172,8 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         if len(kept) < cfg.min_frames:
             return _write_result(folder, dict(base, status="failed",
                                               reason=f"too few usable frames ({len(kept)}; dropped {dict(dropped)})"))
-        to_source = {}
-        for r in kept:
-            T = crop_transform(r["bbox_xyxy"], cfg.crop_size)
-            to_source[r["name"]] = (float(T[0, 0]), r["bbox_xyxy"][0], r["bbox_xyxy"][1])
+        T = {r["name"]: crop_transform(r["bbox_xyxy"], cfg.crop_size) for r in kept}  # source → crop pixels
+        to_source = {r["name"]: (float(T[r["name"]][0, 0]), r["bbox_xyxy"][0], r["bbox_xyxy"][1]) for r in kept}
         sfm = run_sfm_isolated(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
                                folder / "sfm_masks", to_source)
         base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera")}
@@ -186,7 +184,7 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         K_source = np.asarray(sfm.camera["K"])
         registered = [r for r in kept if r["name"] in sfm.R]
         for r in registered:
-            r["K"] = (crop_transform(r["bbox_xyxy"], cfg.crop_size) @ K_source).tolist()
+            r["K"] = (T[r["name"]] @ K_source).tolist()
             r["R_sfm"] = sfm.R[r["name"]]
         R = np.asarray([r["R_sfm"] for r in registered])
         reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa, sfm.camera)
