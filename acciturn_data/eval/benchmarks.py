@@ -61,6 +61,15 @@ def _crop_loader(path: Path, bbox: tuple) -> Callable[[], Image.Image]:
     return lambda: _crop(path, bbox)
 
 
+def _draw(pool: List[Item], n: int, seed: int, asked: str) -> List[Item]:
+    """``n`` items of ``pool`` drawn without replacement with ``seed``, in pool order; ``asked``
+    starts the error message when the pool is too small."""
+    if n > len(pool):
+        raise EvalError(f"{asked} has {len(pool)}")
+    pick = np.sort(np.random.default_rng(seed).choice(len(pool), size=n, replace=False))
+    return [pool[i] for i in pick]
+
+
 class Benchmark:
     name = ""
     version = 1
@@ -94,11 +103,7 @@ class Pascal3DCar(Benchmark):
 
     def calibration_items(self, data: str, n: int, seed: int) -> List[Item]:
         """``n`` train items drawn with ``seed`` (the paper's 100 PASCAL3D+ train images)."""
-        train = self._items(data, "train")
-        if n > len(train):
-            raise EvalError(f"{self.name}: asked for {n} calibration items, the train split has {len(train)}")
-        pick = np.sort(np.random.default_rng(seed).choice(len(train), size=n, replace=False))
-        return [train[i] for i in pick]
+        return _draw(self._items(data, "train"), n, seed, f"{self.name}: asked for {n} calibration items, the train split")
 
 
 class TurntableHeldout(Benchmark):
@@ -181,11 +186,7 @@ class SyntheticHeldout(Benchmark):
 
     def calibration_items(self, data: str, n: int, seed: int) -> List[Item]:
         """``n`` calibration items drawn with ``seed`` (all 100 with the default ``train:100``)."""
-        cal = self._items(data, "calibration")
-        if n > len(cal):
-            raise EvalError(f"{self.name}: asked for {n} calibration items, {data} has {len(cal)}")
-        pick = np.sort(np.random.default_rng(seed).choice(len(cal), size=n, replace=False))
-        return [cal[i] for i in pick]
+        return _draw(self._items(data, "calibration"), n, seed, f"{self.name}: asked for {n} calibration items, {data}")
 
 
 def _checked_crop_loader(path: Path, sha256: str, bbox: tuple) -> Callable[[], Image.Image]:
