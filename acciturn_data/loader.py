@@ -10,7 +10,6 @@ shard and sample. Only JPEG, PNG and JSON members listed in the index are ever d
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -27,6 +26,8 @@ import pyarrow.parquet as pq
 from PIL import Image, UnidentifiedImageError
 
 from .errors import EmptySelectionWarning, NotCalibratedError, ReleaseError, SelectionError
+from .hashing import sha256_bytes
+from .partition import part_number
 from .format import INDEX, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path, join_inside
 from .schema import SchemaError, check_schema_version, fast_schema_errors, validate
 
@@ -34,10 +35,6 @@ __all__ = ["AcciTurnDataset", "IndexSampler", "Release", "ReleaseError", "load",
 
 
 _MEMBER_SUFFIX = {"jpg": "jpg", "json": "json", "mask": "mask.png"}
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 class LocalFiles:
@@ -389,9 +386,9 @@ def _open(files: Any, raw: bytes, version: Optional[str], check_index: bool) -> 
         if actual_size != entry["size"]:
             raise ReleaseError(f"{path}: {actual_size} bytes, the manifest says {entry['size']}")
         data = path.read_bytes()
-        if _sha256(data) != entry["sha256"]:
+        if sha256_bytes(data) != entry["sha256"]:
             raise ReleaseError(
-                f"{files.describe()}/{rel}: sha256 {_sha256(data)} does not match the manifest's {entry['sha256']}"
+                f"{files.describe()}/{rel}: sha256 {sha256_bytes(data)} does not match the manifest's {entry['sha256']}"
             )
         tables.append(read_parquet_bytes(data, f"{files.describe()}/{rel}"))
     release.index, release.videos = tables
@@ -404,34 +401,6 @@ def _open(files: Any, raw: bytes, version: Optional[str], check_index: bool) -> 
 
 def _matrix_or_none(x: Any) -> Optional[np.ndarray]:
     return None if x is None else np.asarray(x, dtype=np.float64)
-
-
-def _default_rank() -> Tuple[int, int]:
-    """(rank, world size) from an initialised torch.distributed, else RANK/WORLD_SIZE, else (0, 1)."""
-    dist = sys.modules.get("torch.distributed")
-    if dist is not None and dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
-
-
-def part_number(rank: Optional[int] = None, world_size: Optional[int] = None) -> Tuple[int, int]:
-    """(this process's part, number of parts) over ranks × DataLoader workers; ``None`` takes
-    the rank / world size from :func:`_default_rank`."""
-    default_rank, default_world = _default_rank()
-    rank = default_rank if rank is None else rank
-    world = default_world if world_size is None else world_size
-    worker, workers = _worker()
-    return rank * workers + worker, world * workers
-
-
-def _worker() -> Tuple[int, int]:
-    """(worker id, number of workers) inside a torch DataLoader worker, else (0, 1)."""
-    data = sys.modules.get("torch.utils.data")
-    if data is not None:
-        info = data.get_worker_info()
-        if info is not None:
-            return info.id, info.num_workers
-    return 0, 1
 
 
 class AcciTurnDataset:
@@ -600,7 +569,7 @@ class AcciTurnDataset:
         data = memoryview(buf)[lo - base : lo - base + size] if buf is not None else memoryview(self._read(shard, lo, size))
         if len(data) != size:
             raise ReleaseError(f"{self._path(shard)}: truncated in sample {self.keys[i]}")
-        if _sha256(data) != self._span[2][i]:
+        if sha256_bytes(data) != self._span[2][i]:
             if buf is not None:  # part of a longer read: read the sample again on its own
                 return self._sample_bytes(i)
             if shard not in self._repaired and self.release.repair(shard):

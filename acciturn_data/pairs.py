@@ -16,13 +16,13 @@ an epoch got so a resumed run continues with the next pair.
 
 from __future__ import annotations
 
-import hashlib
 from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from . import so3
-from .loader import part_number
+from .hashing import seed_from_text
+from .partition import part_number, split_part
 
 
 def eligible_pairs(
@@ -114,7 +114,7 @@ class PairSampler:
 
     def _part(self) -> np.ndarray:
         number, parts = part_number(self.rank, self.world_size)
-        return np.array_split(self.epoch_pairs(), parts)[number]
+        return split_part(self.epoch_pairs(), number, parts)
 
     def __len__(self) -> int:
         return len(self._part())
@@ -163,7 +163,7 @@ def stream_pairs(
         group.sort(key=lambda s: s["frame_index"])
         R = np.stack([s["R_sfm"] for s in group])
         cand = eligible_pairs(R, min_gap, max_gap, min_angle_deg, max_angle_deg)
-        vid_seed = int.from_bytes(hashlib.sha256(group[0]["video_id"].encode()).digest()[:8], "little")
+        vid_seed = seed_from_text(group[0]["video_id"])
         rng = np.random.default_rng([seed, epoch, vid_seed])
         n = pairs_per_video if pairs_per_video is not None else len(group)
         for a, b in draw_pairs(cand, n, rng).tolist():

@@ -162,6 +162,11 @@ def _wrap_pi(x: np.ndarray) -> np.ndarray:
     return (x + np.pi) % (2 * np.pi) - np.pi
 
 
+def wrap_deg(x: "np.ndarray | float") -> np.ndarray:
+    """Wrap angles in degrees into [-180, 180)."""
+    return (np.asarray(x, dtype=np.float64) + 180.0) % 360.0 - 180.0
+
+
 def matrix_to_euler(
     R: np.ndarray, degrees: bool = False, gimbal_eps: float = 1e-9
 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:

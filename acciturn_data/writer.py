@@ -15,7 +15,6 @@ caller asked (``overwrite``); an output equal to, inside or above an input is re
 from __future__ import annotations
 
 import errno
-import hashlib
 import io
 import json
 import os
@@ -32,7 +31,9 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from . import __version__, so3
+from .atomic import canonical_json, read_json_dict, write_atomic
 from .errors import AcciturnError
+from .hashing import file_hash, sha256_bytes, sha256_file  # noqa: F401  (re-exported for callers not yet moved)
 from .format import INDEX, MANIFEST, SPLITS, VIDEOS, check_id, sample_key, shard_name
 from .schema import SCHEMA_VERSION, validate
 
@@ -143,30 +144,6 @@ class VideoEntry:
     cali_err_deg: Optional[float] = None
 
 
-def file_hash(path: Path, chunk: int = 1 << 20) -> "hashlib._Hash":
-    """sha256 hash object over a file's bytes (callers may keep feeding it, e.g. to resume)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    return file_hash(path).hexdigest()
-
-
-def write_atomic(path: Path, data: "bytes | str") -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and an atomic
-    rename, so readers see either the old file or the whole new one."""
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
-    os.replace(tmp, path)
-    return path
-
-
 # --- Output paths: what may be written or replaced -------------------------------------------
 
 PARTIAL_MARKER = ".acciturn-partial"  # inside a ``<release>.partial`` folder while it is written
@@ -176,14 +153,6 @@ STAGING_FILES = ("README.md", "croissant.json", "CITATION.cff")
 
 class OutputError(AcciturnError, FileExistsError):
     """An output path that may not be written; the message is one line naming the path."""
-
-
-def read_json_dict(path: Path) -> Optional[Dict[str, Any]]:
-    try:
-        obj = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    return obj if isinstance(obj, dict) else None
 
 
 def _files_under(folder: Path) -> List[str]:
@@ -393,11 +362,6 @@ def replace_release(tmp: Path, out: Path) -> Path:
     return out
 
 
-def canonical_json(obj: Any) -> bytes:
-    """Sorted-key, compact, UTF-8 JSON: the form whose sha256 identifies a configuration."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
-
-
 def _matrix(x: Optional[np.ndarray]) -> Optional[List[List[float]]]:
     return None if x is None else np.asarray(x, dtype=np.float64).reshape(3, 3).tolist()
 
@@ -462,7 +426,7 @@ class _ShardSet:
         self.tar.fileobj.flush()
         with open(self.root / self.name, "rb") as f:
             f.seek(start)
-            return hashlib.sha256(f.read(end - start)).hexdigest()
+            return sha256_bytes(f.read(end - start))
 
     def close(self) -> None:
         if self.tar is not None:
@@ -655,7 +619,7 @@ def write_release(
             "categories": sorted({v.category for v in ok}),
             "splits": {s: split_counts[s] for s in SPLITS if s in split_counts},
             "files": files,
-            "build": {"config": build_config, "config_sha256": hashlib.sha256(canonical_json(build_config)).hexdigest()},
+            "build": {"config": build_config, "config_sha256": sha256_bytes(canonical_json(build_config))},
             "license": license,
         }
         validate("manifest", manifest, f"{out / MANIFEST}")

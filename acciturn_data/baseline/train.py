@@ -24,8 +24,6 @@ gradients are averaged by DDP (gloo on CPU, nccl on GPU).
 from __future__ import annotations
 
 import csv
-import hashlib
-import io
 import json
 import os
 import pickle
@@ -45,7 +43,10 @@ from .. import load
 from ..errors import CheckpointError, ConfigError, RunMismatchError, SelectionError
 from ..loader import IndexSampler, open_release
 from ..pairs import PairSampler
-from ..writer import OutputError, check_output, read_json_dict, write_atomic
+from ..atomic import read_json_dict, write_atomic, write_atomic_with
+from ..hashing import sha256_bytes
+from ..partition import equal_share
+from ..writer import OutputError, check_output
 from .bins import encode
 from .data import augment, to_tensor
 from .losses import bin_loss, relative_loss, rotation_from_6d
@@ -198,18 +199,8 @@ class _EulerItems(torch.utils.data.Dataset):
         return to_tensor(image, self.cfg.image_size), torch.from_numpy(idx[0]), torch.from_numpy(off[0]).float()
 
 
-def rank_share(items: np.ndarray, rank: int, world: int) -> np.ndarray:
-    """Rank ``rank``'s contiguous share of an epoch's items; shares are disjoint and of equal
-    length (DDP needs the same number of steps on every rank), so up to ``world - 1`` items of
-    the epoch are left out."""
-    per_rank = len(items) // world
-    return items[rank * per_rank : (rank + 1) * per_rank]
-
-
 def _atomic_save(obj: Dict[str, Any], path: Path) -> None:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    write_atomic(path, buf.getvalue())
+    write_atomic_with(path, lambda f: torch.save(obj, f))
 
 
 # settings that may change when a run is resumed: they do not change what is trained
@@ -223,7 +214,7 @@ def run_record(stage: str, release: str, cfg: TrainConfig) -> Dict[str, Any]:
     """What ``config.json`` records: the effective config, the stage and the release's identity."""
     opened = open_release(release)
     return dict(asdict(cfg), stage=stage, release=str(release), release_name=opened.name,
-                release_version=opened.version, release_manifest_sha256=hashlib.sha256(opened.manifest_raw).hexdigest())
+                release_version=opened.version, release_manifest_sha256=sha256_bytes(opened.manifest_raw))
 
 
 def run_differences(recorded: Dict[str, Any], now: Dict[str, Any]) -> List[str]:
@@ -320,7 +311,7 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, resu
             everything = sampler.epoch_pairs()
         else:
             everything = sampler.indices()
-        share = rank_share(everything, rank, world)
+        share = equal_share(everything, rank, world)
         return _PairBatches(ds, share, cfg.image_size) if stage == "stage1" else _EulerItems(ds, share, cfg, epoch)
 
     metrics_path = out / "metrics.csv"
