@@ -1,4 +1,5 @@
-"""Layout of a release directory: file names, shard member names and sample keys.
+"""The release contract in one place: file names, shard member names, sample keys, the
+columns of the two parquet tables, and the rules for paths a release names.
 
 A release is a directory holding::
 
@@ -7,7 +8,10 @@ A release is a directory holding::
     videos.parquet           one row per clip, including failed and rejected clips
     shards/<split>-NNNNNN.tar WebDataset shards: <key>.jpg, <key>.json, optional <key>.mask.png
 
-Shards hold one split each, every clip's frames are contiguous, and a clip never spans
+The JSON records inside the shards and the video rows follow the versioned JSON Schemas in
+``acciturn_data/schemas`` (:mod:`acciturn_data.schema`); the parquet columns are
+:data:`INDEX_SCHEMA` and :data:`VIDEO_SCHEMA` below (docs/schema.md documents both; a test
+checks that the docs and these agree). Shards hold one split each, every clip's frames are contiguous, and a clip never spans
 shards unless it alone exceeds the shard size target.
 """
 
@@ -18,6 +22,8 @@ import re
 from pathlib import Path
 from typing import Optional
 
+import pyarrow as pa
+
 from .errors import AcciturnError
 
 MANIFEST = "manifest.json"
@@ -25,8 +31,73 @@ INDEX = "index.parquet"
 VIDEOS = "videos.parquet"
 SHARD_DIR = "shards"
 SPLITS = ("train", "val", "test")
-MEMBERS = ("jpg", "json", "mask.png")  # member suffixes, in the order written
+# a sample's members: index column prefix -> tar member suffix (``<key>.<suffix>``), in the
+# order they are written; ``mask`` is optional
+MEMBER_SUFFIX = {"jpg": "jpg", "json": "json", "mask": "mask.png"}
+MEMBERS = tuple(MEMBER_SUFFIX.values())
+# files a publish staging folder holds besides the release's own
+STAGING_FILES = ("README.md", "croissant.json", "CITATION.cff")
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,80}$")
+
+
+# a 3×3 rotation, row-major, float64
+MATRIX = pa.list_(pa.list_(pa.float64(), 3), 3)
+# ``index.parquet``: one row per sample, sorted by (split, video_id, frame_index)
+
+INDEX_SCHEMA = pa.schema(
+    [
+        ("key", pa.string()),
+        ("video_id", pa.string()),
+        ("frame_index", pa.int64()),
+        ("split", pa.string()),
+        ("category", pa.string()),
+        ("shard", pa.string()),
+        ("sample_offset", pa.int64()),
+        ("sample_size", pa.int64()),
+        ("sample_sha256", pa.string()),
+        ("jpg_offset", pa.int64()),
+        ("jpg_size", pa.int64()),
+        ("json_offset", pa.int64()),
+        ("json_size", pa.int64()),
+        ("mask_offset", pa.int64()),
+        ("mask_size", pa.int64()),
+        ("R_sfm", MATRIX),
+        ("R_cali", MATRIX),
+        ("azimuth_deg", pa.float64()),
+        ("elevation_deg", pa.float64()),
+        ("inplane_deg", pa.float64()),
+        ("cali_err_deg", pa.float64()),
+    ]
+)
+
+# ``videos.parquet``: one row per clip, failed and rejected clips included
+VIDEO_SCHEMA = pa.schema(
+    [
+        ("video_id", pa.string()),
+        ("split", pa.string()),
+        ("category", pa.string()),
+        ("status", pa.string()),
+        ("failure_reason", pa.string()),
+        ("source_url", pa.string()),
+        ("license", pa.string()),
+        ("num_source_frames", pa.int64()),
+        ("num_samples", pa.int64()),
+        ("sfm_registered", pa.int64()),
+        ("sfm_num_points3d", pa.int64()),
+        ("sfm_mean_reproj_error_px", pa.float64()),
+        ("intrinsics_estimated", pa.bool_()),
+        ("focal_source", pa.string()),
+        ("focal_prior_px", pa.float64()),
+        ("focal_refined_px", pa.float64()),
+        ("focal_ratio", pa.float64()),
+        ("qa_fov_deg", pa.float64()),
+        ("qa_step_half_ratio", pa.float64()),
+        ("qa_focal_perturb_turn_change", pa.float64()),
+        ("qa_given_focal_free_ratio", pa.float64()),
+        ("cali_err_deg", pa.float64()),
+        ("delta_R", MATRIX),
+    ]
+)
 
 
 def check_id(video_id: str) -> str:

@@ -28,13 +28,12 @@ from PIL import Image, UnidentifiedImageError
 from .errors import EmptySelectionWarning, NotCalibratedError, ReleaseError, SelectionError
 from .hashing import sha256_bytes
 from .partition import part_number
-from .format import INDEX, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path, join_inside
+from .format import INDEX, MANIFEST, MEMBER_SUFFIX, SPLITS, VIDEOS, UnsafePathError, check_rel_path, join_inside
 from .schema import SchemaError, check_schema_version, fast_schema_errors, validate
 
 __all__ = ["AcciTurnDataset", "IndexSampler", "Release", "ReleaseError", "load", "open_release"]
 
 
-_MEMBER_SUFFIX = {"jpg": "jpg", "json": "json", "mask": "mask.png"}
 
 
 class LocalFiles:
@@ -455,7 +454,7 @@ class AcciTurnDataset:
         self.frame_indices = np.asarray(cols["frame_index"], dtype=np.int64)
         self._shard: List[str] = cols["shard"]
         self._span = (cols["sample_offset"], cols["sample_size"], cols["sample_sha256"])
-        self._loc = {m: (cols[f"{m}_offset"], cols[f"{m}_size"]) for m in _MEMBER_SUFFIX}
+        self._loc = {m: (cols[f"{m}_offset"], cols[f"{m}_size"]) for m in MEMBER_SUFFIX}
         self.shards = sorted(set(self._shard))
         self._checked = bytearray(len(self.keys))  # records already validated in this process
         self._paths: Dict[str, Path] = {}
@@ -583,12 +582,12 @@ class AcciTurnDataset:
         return data
 
     def _member_names(self, i: int) -> List[str]:
-        return [f"{self.keys[i]}.{suffix}" for m, suffix in _MEMBER_SUFFIX.items() if self._loc[m][0][i] is not None]
+        return [f"{self.keys[i]}.{suffix}" for m, suffix in MEMBER_SUFFIX.items() if self._loc[m][0][i] is not None]
 
     def raw(self, i: int) -> Dict[str, bytes]:
         """Undecoded, checksum-verified members of sample ``i``: ``{"jpg": ..., "json": ..., "mask.png": ...}``."""
         data = self._sample_bytes(i)
-        out = {suffix: self._member(i, m, data) for m, suffix in _MEMBER_SUFFIX.items()}
+        out = {suffix: self._member(i, m, data) for m, suffix in MEMBER_SUFFIX.items()}
         return {k: v for k, v in out.items() if v is not None}
 
     def _member(self, i: int, member: str, data: memoryview) -> Optional[bytes]:

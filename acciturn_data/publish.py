@@ -21,7 +21,7 @@ from typing import Any, Dict, Optional
 
 from .format import MANIFEST, UnsafePathError, join_inside
 from .loader import Release, ReleaseError, open_release
-from .writer import check_output, remove_ours
+from .outputs import check_output, remove_ours
 
 PAPER = {
     "title": "Accidental Turntables: Learning 3D Pose by Watching Objects Turn",

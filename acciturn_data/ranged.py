@@ -52,7 +52,7 @@ from filelock import FileLock
 from .format import MANIFEST, UnsafePathError, check_rel_path
 from .remote import (ChecksumError, DownloadError, _backoff_s, _retries, _transient, cache_dir, is_offline,
                      transfer_deadline_s)
-from .writer import read_json_dict, write_atomic
+from .atomic import read_json_dict, write_atomic
 
 DOWNLOAD_RECORD = "download.json"
 HELD = "held.json"
@@ -454,10 +454,10 @@ class Holdings:
     def members(rows: Sequence[Dict[str, Any]]) -> Dict[str, List[Tuple[int, int]]]:
         """Member name -> [(offset, size)] as the index places them (a partial shard has no tar
         headers to read them from; each sample's bytes are checked against its sha256)."""
-        from .loader import _MEMBER_SUFFIX
+        from .format import MEMBER_SUFFIX
 
         return {f"{r['key']}.{suffix}": [(r[f"{m}_offset"], r[f"{m}_size"])] for r in rows
-                for m, suffix in _MEMBER_SUFFIX.items() if r[f"{m}_offset"] is not None}
+                for m, suffix in MEMBER_SUFFIX.items() if r[f"{m}_offset"] is not None}
 
     def owns(self, problem: str) -> bool:
         """True for verify's "not listed" problem about the record file itself."""

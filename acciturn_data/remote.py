@@ -54,8 +54,9 @@ from tqdm import tqdm
 
 from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, check_rel_path, join_inside
 from .loader import ReleaseError, open_release
-from .writer import (PARTIAL_MARKER, check_output, file_hash, read_json_dict, recover_release,
-                     release_problem, remove_ours, replace_release, write_atomic)
+from .atomic import read_json_dict, write_atomic
+from .hashing import file_hash
+from .outputs import PARTIAL_MARKER, check_output, recover_release, release_problem, remove_ours, replace_release
 
 CHUNK = 1 << 20
 _TRUE = {"1", "true", "yes", "on"}

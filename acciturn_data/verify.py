@@ -12,7 +12,6 @@ unpickled or executed, and no byte range from the index is read before it is che
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import tarfile
@@ -20,11 +19,11 @@ from collections import Counter
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
 
-from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, check_rel_path
-from .loader import _MEMBER_SUFFIX, LocalFiles, Release, ReleaseError, index_faults, open_release
+from .format import INDEX, MANIFEST, MEMBER_SUFFIX, STAGING_FILES, VIDEOS, UnsafePathError, check_rel_path
+from .loader import LocalFiles, Release, ReleaseError, index_faults, open_release
 from .ranged import view_holdings
 from .schema import schema_errors
-from .writer import STAGING_FILES, sha256_file
+from .hashing import sha256_bytes, sha256_file
 
 _INDEX_FIELDS = ("key", "video_id", "frame_index", "split", "category", "R_sfm", "R_cali",
                  "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
@@ -102,7 +101,7 @@ def _check_rows(path: str, rows: List[dict], members: Dict[str, List[Tuple[int, 
     problems = []
     with open(path, "rb") as f:
         for row in rows:
-            names = {m: f"{row['key']}.{suffix}" for m, suffix in _MEMBER_SUFFIX.items() if row[f"{m}_offset"] is not None}
+            names = {m: f"{row['key']}.{suffix}" for m, suffix in MEMBER_SUFFIX.items() if row[f"{m}_offset"] is not None}
             missing = [n for n in names.values() if n not in members]
             if missing and not tar_broken:
                 problems.append(f"{path}: member {', '.join(missing)} is missing")
@@ -114,7 +113,7 @@ def _check_rows(path: str, rows: List[dict], members: Dict[str, List[Tuple[int, 
                                     f"the tar holds it at {o}+{s}")
             f.seek(row["sample_offset"])
             span = f.read(row["sample_size"])
-            if hashlib.sha256(span).hexdigest() != row["sample_sha256"]:
+            if sha256_bytes(span) != row["sample_sha256"]:
                 if not missing:
                     problems.append(f"{path}: sample {row['key']} ({', '.join(names.values())}) "
                                     f"does not match its sha256 in {INDEX}")
@@ -181,7 +180,7 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
         problems += tar_problems
         shard_rows = by_shard.get(shard, [])
         problems += _check_rows(path, shard_rows, members, any("unreadable tar" in p for p in tar_problems))
-        expected = {f"{row['key']}.{suffix}" for row in shard_rows for m, suffix in _MEMBER_SUFFIX.items()
+        expected = {f"{row['key']}.{suffix}" for row in shard_rows for m, suffix in MEMBER_SUFFIX.items()
                     if row[f"{m}_offset"] is not None}
         for name in sorted(set(members) - expected):
             problems.append(f"{path}: unexpected member {name} (not in {INDEX}; never decoded)")

@@ -6,20 +6,14 @@ Output is byte-for-byte deterministic for the same input: clips are ordered by
 The release is assembled in ``<out>.partial`` and renamed into place after
 ``manifest.json`` is written, so a directory without a manifest is never a release.
 
-Every command that writes decides with :func:`check_output` whether its output path may be
-written: a missing path or an empty folder may; an existing one is replaced only when it holds
-our output (a release whose manifest lists every file in it, a report, a run, ...) and the
-caller asked (``overwrite``); an output equal to, inside or above an input is refused.
+Whether the output path may be written is decided by :mod:`acciturn_data.outputs`.
 """
 
 from __future__ import annotations
 
-import errno
 import io
 import json
 import os
-import shutil
-import sys
 import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,68 +25,13 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from . import __version__, so3
-from .atomic import canonical_json, read_json_dict, write_atomic
-from .errors import AcciturnError
+from .atomic import canonical_json, read_json_dict, write_atomic  # noqa: F401
 from .hashing import file_hash, sha256_bytes, sha256_file  # noqa: F401  (re-exported for callers not yet moved)
-from .format import INDEX, MANIFEST, SPLITS, VIDEOS, check_id, sample_key, shard_name
+from .outputs import (OWNERS, PARTIAL_MARKER, OutputError, check_output, recover_release, remove_ours,  # noqa: F401
+                      replace_release)
+from .format import (INDEX, INDEX_SCHEMA, MANIFEST, MATRIX, MEMBER_SUFFIX, SPLITS, VIDEO_SCHEMA, VIDEOS,  # noqa: F401
+                     check_id, sample_key, shard_name)
 from .schema import SCHEMA_VERSION, validate
-
-MATRIX = pa.list_(pa.list_(pa.float64(), 3), 3)
-
-INDEX_SCHEMA = pa.schema(
-    [
-        ("key", pa.string()),
-        ("video_id", pa.string()),
-        ("frame_index", pa.int64()),
-        ("split", pa.string()),
-        ("category", pa.string()),
-        ("shard", pa.string()),
-        ("sample_offset", pa.int64()),
-        ("sample_size", pa.int64()),
-        ("sample_sha256", pa.string()),
-        ("jpg_offset", pa.int64()),
-        ("jpg_size", pa.int64()),
-        ("json_offset", pa.int64()),
-        ("json_size", pa.int64()),
-        ("mask_offset", pa.int64()),
-        ("mask_size", pa.int64()),
-        ("R_sfm", MATRIX),
-        ("R_cali", MATRIX),
-        ("azimuth_deg", pa.float64()),
-        ("elevation_deg", pa.float64()),
-        ("inplane_deg", pa.float64()),
-        ("cali_err_deg", pa.float64()),
-    ]
-)
-
-VIDEO_SCHEMA = pa.schema(
-    [
-        ("video_id", pa.string()),
-        ("split", pa.string()),
-        ("category", pa.string()),
-        ("status", pa.string()),
-        ("failure_reason", pa.string()),
-        ("source_url", pa.string()),
-        ("license", pa.string()),
-        ("num_source_frames", pa.int64()),
-        ("num_samples", pa.int64()),
-        ("sfm_registered", pa.int64()),
-        ("sfm_num_points3d", pa.int64()),
-        ("sfm_mean_reproj_error_px", pa.float64()),
-        ("intrinsics_estimated", pa.bool_()),
-        ("focal_source", pa.string()),
-        ("focal_prior_px", pa.float64()),
-        ("focal_refined_px", pa.float64()),
-        ("focal_ratio", pa.float64()),
-        ("qa_fov_deg", pa.float64()),
-        ("qa_step_half_ratio", pa.float64()),
-        ("qa_focal_perturb_turn_change", pa.float64()),
-        ("qa_given_focal_free_ratio", pa.float64()),
-        ("cali_err_deg", pa.float64()),
-        ("delta_R", MATRIX),
-    ]
-)
-
 
 @dataclass
 class FrameSample:
@@ -142,224 +81,6 @@ class VideoEntry:
     qa_given_focal_free_ratio: Optional[float] = None
     delta_R: Optional[np.ndarray] = None
     cali_err_deg: Optional[float] = None
-
-
-# --- Output paths: what may be written or replaced -------------------------------------------
-
-PARTIAL_MARKER = ".acciturn-partial"  # inside a ``<release>.partial`` folder while it is written
-REPORT_FILES = ("report.json", "report.md", "per_image.csv", "error_cdf.png", "error_vs_azimuth.png", "predictions.jsonl")
-STAGING_FILES = ("README.md", "croissant.json", "CITATION.cff")
-
-
-class OutputError(AcciturnError, FileExistsError):
-    """An output path that may not be written; the message is one line naming the path."""
-
-
-def _files_under(folder: Path) -> List[str]:
-    """Relative POSIX paths of every non-directory entry under ``folder`` (symlinks not followed)."""
-    out = []
-    for root, dirs, files in os.walk(folder, followlinks=False):
-        rel = Path(root).relative_to(folder)
-        out += [(rel / d).as_posix() for d in dirs if (Path(root) / d).is_symlink()]
-        out += [(rel / f).as_posix() for f in files]
-    return sorted(out)
-
-
-def release_problem(folder: "str | os.PathLike", extra: Sequence[str] = ()) -> Optional[str]:
-    """``None`` when ``folder`` is a release this library wrote (an acciturn ``manifest.json``
-    and no file the manifest does not list, besides the names in ``extra``); otherwise why not."""
-    folder = Path(folder)
-    manifest = read_json_dict(folder / MANIFEST)
-    if manifest is None or manifest.get("format") != "acciturn-data":
-        return "is not an acciturn release (no acciturn manifest.json)"
-    listed = {e.get("path") for e in manifest.get("files", []) if isinstance(e, dict)} | {MANIFEST, *extra}
-    unlisted = [p for p in _files_under(folder) if p not in listed]
-    if unlisted:
-        return f"holds {len(unlisted)} file(s) its manifest does not list (e.g. {unlisted[0]})"
-    return None
-
-
-def _partial_problem(folder: Path) -> Optional[str]:
-    if (folder / PARTIAL_MARKER).is_file() or release_problem(folder) is None:
-        return None
-    return "is not an unfinished release written by acciturn"
-
-
-def _staging_problem(folder: Path) -> Optional[str]:
-    return release_problem(folder, STAGING_FILES)
-
-
-def _report_problem(folder: Path) -> Optional[str]:
-    names = _files_under(folder)
-    unknown = [n for n in names if n not in REPORT_FILES]
-    if unknown:
-        return f"is not an acciturn report folder (it holds {unknown[0]})"
-    report = read_json_dict(folder / "report.json")
-    if report is not None and {"benchmark", "metrics", "library_version"} <= set(report):
-        return None
-    if names == ["predictions.jsonl"] and _predictions_problem(folder / "predictions.jsonl") is None:
-        return None
-    return "is not an acciturn report folder (no acciturn report.json)"
-
-
-def _run_problem(folder: Path) -> Optional[str]:
-    config = read_json_dict(folder / "config.json")
-    if config is not None and {"stage", "release"} <= set(config):
-        return None
-    return "is not an acciturn training run (no config.json written by acciturn train)"
-
-
-def _predictions_problem(path: Path) -> Optional[str]:
-    if not path.is_file():
-        return "is not a file"
-    try:
-        with open(path, encoding="utf-8") as f:
-            first = json.loads(f.readline())
-    except (OSError, ValueError):
-        first = None
-    if isinstance(first, dict) and {"image_id", "R", "convention"} <= set(first):
-        return None
-    return "is not a prediction file written by acciturn"
-
-
-OWNERS: Dict[str, Any] = {
-    "release": release_problem,
-    "partial": _partial_problem,
-    "staging": _staging_problem,
-    "report": _report_problem,
-    "run": _run_problem,
-    "predictions": _predictions_problem,
-}
-KIND_WORDS = {"release": "a release", "partial": "an unfinished release", "staging": "a publish staging folder",
-              "report": "an evaluation report", "run": "a training run", "predictions": "predictions",
-              "work": "a build work folder", "demo": "demo output"}
-
-
-def _inside(a: Path, b: Path) -> bool:
-    return a == b or b in a.parents
-
-
-def check_output(
-    path: "str | os.PathLike",
-    kind: str,
-    *,
-    overwrite: bool = False,
-    inputs: Iterable["str | os.PathLike"] = (),
-    resume: bool = False,
-    owner: Optional[Any] = None,
-) -> Path:
-    """Decide whether the output ``path`` may be written; return it or raise :class:`OutputError`.
-
-    ``path`` may be written when it does not exist or is an empty folder. An existing one may be
-    replaced only when it holds our output of ``kind`` (``OWNERS[kind]``, or ``owner``: a function
-    of the path returning ``None`` when it is ours, else the reason) *and* ``overwrite`` is set;
-    with ``resume`` our output is reused as it is (a training run goes on). A path equal to,
-    inside or above any of ``inputs`` is refused, as is a symbolic link. Every refusal is one
-    line naming the path and the flag (``--overwrite`` on the command line, ``overwrite=True``
-    in Python).
-    """
-    path = Path(path)
-    here = path.resolve()
-    for inp in inputs:
-        if inp is None:
-            continue
-        there = Path(inp).resolve()
-        if _inside(here, there) or _inside(there, here):
-            where = "is" if here == there else ("is inside" if _inside(here, there) else "contains")
-            raise OutputError(f"{path}: output {where} the input {inp}; choose an output outside the inputs")
-    if path.is_symlink():
-        raise OutputError(f"{path}: is a symbolic link; give the real path as the output")
-    if not path.exists():
-        return path
-    if path.is_dir() and kind != "predictions" and not any(path.iterdir()):
-        return path
-    check = owner or OWNERS[kind]
-    problem = check(path)
-    if problem:
-        raise OutputError(f"{path}: {problem}; refusing to replace it (choose another output or move it away)")
-    if resume:
-        return path
-    if not overwrite:
-        raise OutputError(f"{path}: already holds {KIND_WORDS.get(kind, kind)}; pass --overwrite (overwrite=True in Python) "
-                          "to replace it")
-    return path
-
-
-def remove_ours(folder: Path, marker: str = PARTIAL_MARKER) -> None:
-    """Delete ``folder`` (already recognised as ours), writing ``marker`` into it first and
-    deleting the marker last, so a folder killed half-way is still recognisable as ours."""
-    folder = Path(folder)
-    if not folder.exists():
-        return
-    (folder / marker).touch()
-    for entry in folder.iterdir():
-        if entry.name == marker:
-            continue
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry)
-        else:
-            entry.unlink()
-    (folder / marker).unlink()
-    folder.rmdir()
-
-
-_RENAME_EXCHANGE = 2  # linux/fs.h
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
-    if not sys.platform.startswith("linux"):
-        return False
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    fn = getattr(libc, "renameat2", None)
-    if fn is None:
-        return False
-    at_fdcwd = -100
-    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE) == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
-        return False
-    raise OSError(err, os.strerror(err), str(a))
-
-
-def _old_name(out: Path) -> Path:
-    """Where the fallback replacement parks the old release for a moment (a name no user picks,
-    so that :func:`recover_release` never touches a user's own ``<name>.old`` backup)."""
-    return out.with_name(f".{out.name}.replaced-by-acciturn")
-
-
-def recover_release(out: "str | os.PathLike") -> None:
-    """Finish a replacement killed between its two renames (where no atomic exchange exists):
-    the old release is renamed back when ``out`` is missing, and leftovers that are ours go."""
-    out = Path(out)
-    old = _old_name(out)
-    if old.exists() and _partial_problem(old) is None:
-        if not out.exists():
-            os.replace(old, out)
-        else:
-            remove_ours(old)
-
-
-def replace_release(tmp: Path, out: Path) -> Path:
-    """Move the finished release ``tmp`` to ``out``, replacing a release there. Atomic where
-    the OS can exchange two directories (Linux): ``out`` is always a whole release, old or new.
-    Elsewhere the old release is renamed to ``.<name>.replaced-by-acciturn`` first (put back by
-    :func:`recover_release` if killed in between)."""
-    (tmp / PARTIAL_MARKER).unlink(missing_ok=True)
-    if not out.exists():
-        os.replace(tmp, out)
-        return out
-    if _exchange(tmp, out):
-        remove_ours(tmp)  # now the old release
-        return out
-    old = _old_name(out)
-    os.replace(out, old)
-    os.replace(tmp, out)
-    remove_ours(old)
-    return out
 
 
 def _matrix(x: Optional[np.ndarray]) -> Optional[List[List[float]]]:
@@ -577,17 +298,17 @@ def write_release(
                 record = _sample_record(v, frame)
                 key = record["key"]
                 validate("sample", record, f"clip {v.video_id} frame {frame.frame_index}")
-                loc = {"jpg": shards.add(f"{key}.jpg", frame.jpeg)}
+                loc = {"jpg": shards.add(f"{key}.{MEMBER_SUFFIX['jpg']}", frame.jpeg)}
                 loc["json"] = shards.add(f"{key}.json", canonical_json(record))
                 if frame.mask_png is not None:
-                    loc["mask"] = shards.add(f"{key}.mask.png", frame.mask_png)
+                    loc["mask"] = shards.add(f"{key}.{MEMBER_SUFFIX['mask']}", frame.mask_png)
                 row = {k: record[k] for k in ("key", "video_id", "frame_index", "split", "category")}
                 row["shard"] = shards.name
                 start = loc["jpg"]["offset"]
                 last = loc.get("mask", loc["json"])
                 row["sample_offset"], row["sample_size"] = start, last["offset"] + last["size"] - start
                 row["sample_sha256"] = shards.span_sha256(start, start + row["sample_size"])
-                for member in ("jpg", "json", "mask"):
+                for member in MEMBER_SUFFIX:
                     m = loc.get(member)
                     row[f"{member}_offset"] = None if m is None else m["offset"]
                     row[f"{member}_size"] = None if m is None else m["size"]

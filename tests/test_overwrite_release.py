@@ -13,8 +13,8 @@ from PIL import Image
 import acciturn_data
 from acciturn_data.testing import make_release
 from acciturn_data.verify import verify_release
-from acciturn_data.writer import (PARTIAL_MARKER, FrameSample, OutputError, VideoEntry, check_output, recover_release,
-                                  write_release)
+from acciturn_data.outputs import PARTIAL_MARKER, OutputError, check_output, recover_release
+from acciturn_data.writer import FrameSample, VideoEntry, write_release
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -131,7 +131,7 @@ def test_writer_refuses_a_reflected_delta_R(tmp_path):
 _CHILD = r"""
 import os, shutil, signal, sys
 from pathlib import Path
-import acciturn_data.writer as w
+import acciturn_data.outputs as w
 from acciturn_data.testing import make_release
 
 kill_at, out, no_exchange = int(sys.argv[1]), Path(sys.argv[2]), sys.argv[3] == "1"
@@ -188,7 +188,7 @@ def test_killed_replacement_leaves_the_old_or_the_new_release(tmp_path, no_excha
 
 @pytest.mark.parametrize("no_exchange", [False, True], ids=["exchange", "two-renames"])
 def test_a_users_own_old_backup_is_never_touched(tmp_path, monkeypatch, no_exchange):
-    import acciturn_data.writer as writer
+    import acciturn_data.outputs as writer
 
     if no_exchange:
         monkeypatch.setattr(writer, "_exchange", lambda a, b: False)

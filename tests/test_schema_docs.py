@@ -8,7 +8,7 @@ import pyarrow as pa
 import pytest
 
 from acciturn_data.schema import load_schema, schema_path
-from acciturn_data.writer import INDEX_SCHEMA, MATRIX, VIDEO_SCHEMA
+from acciturn_data.format import INDEX_SCHEMA, MATRIX, VIDEO_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
 
