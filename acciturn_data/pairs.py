@@ -1,6 +1,6 @@
 """Frame pairs (i, j) of the same clip for stage-1 (relative pose) training.
 
-Eligibility of a pair within a clip:
+Eligibility of a pair within a clip (:class:`PairOptions`):
 
 * ``min_gap <= |k_i - k_j| <= max_gap`` where ``k`` is the frame's position among the clip's
   samples (sorted by ``frame_index``), and
@@ -16,13 +16,78 @@ an epoch got so a resumed run continues with the next pair.
 
 from __future__ import annotations
 
-from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
 from . import so3
+from .errors import ConfigError
 from .hashing import seed_from_text
-from .partition import part_number, split_part
+from .partition import group_positions, part_number, split_part
+
+
+@dataclass(frozen=True)
+class PairOptions:
+    """Which pairs of a clip are eligible and how many an epoch draws per clip.
+
+    ``min_gap``/``max_gap``: bounds on the distance of the two frames' positions in the clip
+    (``max_gap=None``: no upper bound); ``min_angle_deg``/``max_angle_deg``: bounds on their
+    relative rotation angle in degrees; ``pairs_per_video``: pairs per clip and epoch
+    (``None``: the sampler's default, see :class:`PairSampler` and :func:`stream_pairs`).
+    ``TrainConfig.pairs`` is one of these; in a JSON config it is the object of these keys.
+    """
+
+    min_gap: int = 1
+    max_gap: Optional[int] = None
+    min_angle_deg: float = 0.0
+    max_angle_deg: float = 180.0
+    pairs_per_video: Optional[int] = None
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "pairs") -> "PairOptions":
+        """Options from a JSON object; an unknown key or a value of the wrong type raises
+        :class:`~acciturn_data.errors.ConfigError` (a ``ValueError``) naming ``where`` and the key (missing keys keep their defaults)."""
+        if isinstance(data, PairOptions):
+            return data
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{where}: expected a JSON object of {', '.join(cls.keys())}, got {type(data).__name__}")
+        bad = sorted(set(data) - set(cls.keys()))
+        if bad:
+            raise ConfigError(f"{where}: unknown key(s) {bad}; keys are {', '.join(sorted(cls.keys()))}")
+        for key, value in data.items():
+            integer = key in ("min_gap", "max_gap", "pairs_per_video")
+            ok = (value is None and key in ("max_gap", "pairs_per_video")) or (
+                not isinstance(value, bool) and isinstance(value, int if integer else (int, float)))
+            if not ok:
+                raise ConfigError(f"{where}: {key}={value!r}: expected {'an integer' if integer else 'a number'}"
+                                 + (" or null" if key in ("max_gap", "pairs_per_video") else ""))
+        return cls(**data)
+
+    @classmethod
+    def keys(cls) -> Tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    def to_dict(self) -> Dict[str, Any]:
+        """The JSON object of these options (every key, in field order)."""
+        return dataclasses.asdict(self)
+
+    def eligibility(self) -> Tuple[int, Optional[int], float, float]:
+        """``(min_gap, max_gap, min_angle_deg, max_angle_deg)``, the arguments of :func:`eligible_pairs`."""
+        return self.min_gap, self.max_gap, self.min_angle_deg, self.max_angle_deg
+
+
+def _options(options: Optional[PairOptions], **keywords: Any) -> PairOptions:
+    """``options`` or the options of the keyword form; the two are not mixed (a keyword that
+    differs from its default next to ``options`` raises :class:`TypeError`)."""
+    if options is None:
+        return PairOptions(**keywords)
+    default = PairOptions()
+    mixed = sorted(k for k, v in keywords.items() if v != getattr(default, k))
+    if mixed:
+        raise TypeError(f"give either options= or the keyword(s) {', '.join(mixed)}, not both")
+    return PairOptions.from_dict(options)
 
 
 def eligible_pairs(
@@ -58,7 +123,9 @@ def draw_pairs(candidates: np.ndarray, n: int, rng: np.random.Generator) -> np.n
 class PairSampler:
     """Seeded pairs of dataset positions for a map-style dataset (see module docstring).
 
-    Iterating yields ``(i, j)`` positions into the dataset the sampler was built from.
+    Iterating yields ``(i, j)`` positions into the dataset the sampler was built from. The pair
+    settings come as ``options=PairOptions(...)`` or as the same-named keywords (not both);
+    ``pairs_per_video=None`` draws the mean number of frames per clip from every clip.
     """
 
     def __init__(
@@ -66,6 +133,7 @@ class PairSampler:
         video_ids: Sequence[str],
         R_sfm: np.ndarray,
         *,
+        options: Optional[PairOptions] = None,
         pairs_per_video: Optional[int] = None,
         balance: bool = True,
         min_gap: int = 1,
@@ -76,22 +144,23 @@ class PairSampler:
         rank: Optional[int] = None,
         world_size: Optional[int] = None,
     ) -> None:
+        opts = _options(options, pairs_per_video=pairs_per_video, min_gap=min_gap, max_gap=max_gap,
+                        min_angle_deg=min_angle_deg, max_angle_deg=max_angle_deg)
         vids = np.asarray(list(video_ids))
         R_sfm = np.asarray(R_sfm, dtype=np.float64).reshape(-1, 3, 3)
         if len(vids) != len(R_sfm):
             raise ValueError(f"{len(vids)} video ids but {len(R_sfm)} rotations")
+        self.options = opts
         self.seed, self.epoch, self.balance = seed, 0, balance
         self.rank, self.world_size = rank, world_size
         self._skip = 0
         self._yielded = 0
-        self._groups: List[Tuple[np.ndarray, np.ndarray]] = []  # (dataset positions, eligible local pairs)
-        for vid in dict.fromkeys(vids.tolist()):
-            pos = np.flatnonzero(vids == vid)
-            cand = eligible_pairs(R_sfm[pos], min_gap, max_gap, min_angle_deg, max_angle_deg)
-            self._groups.append((pos, cand))
+        # (dataset positions, eligible local pairs) per clip, clips in order of first appearance
+        self._groups: List[Tuple[np.ndarray, np.ndarray]] = [
+            (pos, eligible_pairs(R_sfm[pos], *opts.eligibility())) for pos in group_positions(vids).values()]
         sizes = [len(p) for p, _ in self._groups]
         default = int(round(np.mean(sizes))) if sizes else 0
-        self.pairs_per_video = pairs_per_video if pairs_per_video is not None else default
+        self.pairs_per_video = opts.pairs_per_video if opts.pairs_per_video is not None else default
 
     @classmethod
     def from_dataset(cls, dataset: Any, **kwargs: Any) -> "PairSampler":
@@ -140,6 +209,7 @@ class PairSampler:
 def stream_pairs(
     samples: Iterable[Dict[str, Any]],
     *,
+    options: Optional[PairOptions] = None,
     pairs_per_video: Optional[int] = None,
     min_gap: int = 1,
     max_gap: Optional[int] = None,
@@ -153,8 +223,11 @@ def stream_pairs(
     Use inside a streaming worker over ``load(..., partition="video").stream()`` (clips are
     then never split between workers). Pairs of a clip are drawn when the clip ends, seeded by
     ``(seed, epoch, video_id)``, so the result does not depend on which worker reads the clip.
-    ``pairs_per_video`` defaults to the clip's number of frames.
+    The pair settings come as ``options=PairOptions(...)`` or as keywords (not both);
+    ``pairs_per_video=None`` draws as many pairs as the clip has frames.
     """
+    opts = _options(options, pairs_per_video=pairs_per_video, min_gap=min_gap, max_gap=max_gap,
+                    min_angle_deg=min_angle_deg, max_angle_deg=max_angle_deg)
     group: List[Dict[str, Any]] = []
 
     def flush() -> Iterator[Tuple[Dict[str, Any], Dict[str, Any]]]:
@@ -162,10 +235,10 @@ def stream_pairs(
             return
         group.sort(key=lambda s: s["frame_index"])
         R = np.stack([s["R_sfm"] for s in group])
-        cand = eligible_pairs(R, min_gap, max_gap, min_angle_deg, max_angle_deg)
+        cand = eligible_pairs(R, *opts.eligibility())
         vid_seed = seed_from_text(group[0]["video_id"])
         rng = np.random.default_rng([seed, epoch, vid_seed])
-        n = pairs_per_video if pairs_per_video is not None else len(group)
+        n = opts.pairs_per_video if opts.pairs_per_video is not None else len(group)
         for a, b in draw_pairs(cand, n, rng).tolist():
             yield group[a], group[b]
 

@@ -91,3 +91,37 @@ def test_stream_pairs_inside_workers_match_single_process(release):
 
     single, multi = run(0), run(2)
     assert single == multi and len(single) == len(acciturn_data.load(split=None, source=release))
+
+
+def test_pair_options_equal_the_keyword_form(ds, release):
+    from acciturn_data.pairs import PairOptions
+
+    kw = dict(min_gap=2, max_gap=5, min_angle_deg=10.0, max_angle_deg=120.0, pairs_per_video=7)
+    opts = PairOptions(**kw)
+    a = PairSampler.from_dataset(ds, seed=2, **kw)
+    b = PairSampler.from_dataset(ds, seed=2, options=opts)
+    for epoch in (0, 3):
+        a.set_epoch(epoch)
+        b.set_epoch(epoch)
+        np.testing.assert_array_equal(a.epoch_pairs(), b.epoch_pairs())
+    assert len(a.epoch_pairs()) == 7 * len(set(ds.video_ids))
+    stream = acciturn_data.load(split=None, source=release, partition="video")
+    keys = lambda it: [(x["key"], y["key"]) for x, y in it]  # noqa: E731
+    assert keys(stream_pairs(iter(stream), seed=1, **kw)) == keys(stream_pairs(iter(stream), seed=1, options=opts))
+    with pytest.raises(TypeError, match="min_gap"):
+        PairSampler.from_dataset(ds, options=opts, min_gap=3)
+
+
+def test_pair_options_from_json_checks_keys_and_types():
+    from acciturn_data.errors import ConfigError
+    from acciturn_data.pairs import PairOptions
+
+    assert PairOptions.from_dict({"pairs_per_video": 4}) == PairOptions(pairs_per_video=4)
+    assert PairOptions.from_dict(PairOptions().to_dict()) == PairOptions()
+    assert list(PairOptions().to_dict()) == ["min_gap", "max_gap", "min_angle_deg", "max_angle_deg", "pairs_per_video"]
+    with pytest.raises(ConfigError, match=r"pairs: unknown key\(s\) \['gap'\]"):
+        PairOptions.from_dict({"gap": 1})
+    with pytest.raises(ConfigError, match=r"pairs: min_gap='2': expected an integer"):
+        PairOptions.from_dict({"min_gap": "2"})
+    with pytest.raises(ConfigError, match=r"max_angle_deg=None: expected a number$"):
+        PairOptions.from_dict({"max_angle_deg": None})
