@@ -10,16 +10,17 @@ from typing import Any
 __version__ = "0.1.0"
 
 from .errors import AcciturnError, AcciturnWarning, ReleaseError  # noqa: E402
-from .loader import AcciTurnDataset, IndexSampler, Release, load, open_release  # noqa: E402
+from .dataset import AcciTurnDataset, IndexSampler, load  # noqa: E402
+from .release import Release, Selection, open_release  # noqa: E402
 
 
 def __getattr__(name: str) -> Any:
     if name == "download":
-        from .remote import download
+        from .downloads import download
 
         return download
     raise AttributeError(f"module 'acciturn_data' has no attribute {name!r}")
 
 
 __all__ = ["__version__", "load", "download", "open_release", "Release", "ReleaseError", "AcciTurnDataset",
-           "IndexSampler", "AcciturnError", "AcciturnWarning"]
+           "IndexSampler", "Selection", "AcciturnError", "AcciturnWarning"]

@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any, Dict, Optional
 
 from .format import MANIFEST, UnsafePathError, join_inside
-from .loader import Release, ReleaseError, open_release
+from .errors import ReleaseError
+from .release import Release, open_release
 from .outputs import check_output, remove_ours
 
 PAPER = {

@@ -50,8 +50,7 @@ from typing import Any, Callable, Deque, Dict, Iterable, List, Optional, Sequenc
 from filelock import FileLock
 
 from .format import MANIFEST, UnsafePathError, check_rel_path
-from .remote import (ChecksumError, DownloadError, _backoff_s, _retries, _transient, cache_dir, is_offline,
-                     transfer_deadline_s)
+from .transfer import ChecksumError, DownloadError, Retry, cache_dir, is_offline, transfer_deadline_s
 from .atomic import read_json_dict, write_atomic
 
 DOWNLOAD_RECORD = "download.json"
@@ -304,9 +303,8 @@ class _Runs:
     def fetch(self, run: Run) -> bool:
         """True when every span of ``run`` is in the file."""
         pending: Deque[Span] = deque(run.spans)
-        retries, backoff = _retries(), _backoff_s()
         for mirror, reader in self.readers:
-            attempt, second_chance = 0, False
+            retry, second_chance = Retry(), False
             while pending and mirror not in self.no_range:
                 start, end = pending[0].offset, max(s.end for s in pending)
                 sink = _RunSink(self.fd, pending, self.name)
@@ -325,10 +323,8 @@ class _Runs:
                     second_chance = True
                 except Exception as exc:  # noqa: BLE001 - classified below
                     self._note(f"{mirror}: {type(exc).__name__}: {exc}")
-                    if not _transient(exc) or attempt >= retries:
+                    if not retry.again(exc):
                         break
-                    time.sleep(backoff * 2**attempt)
-                    attempt += 1
             if not pending:
                 return True
         return False

@@ -39,110 +39,24 @@ from __future__ import annotations
 import hashlib
 import http.client
 import os
-import secrets
 import shutil
 import time
 import urllib.error
 import urllib.request
 import warnings
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 from filelock import FileLock
 from tqdm import tqdm
 
-from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, check_rel_path, join_inside
-from .loader import ReleaseError, open_release
-from .atomic import read_json_dict, write_atomic
+from .format import MANIFEST, UnsafePathError, check_rel_path
+from .atomic import write_atomic
+from .ranged import RangeNotSupported, find_partial, spans_by_shard
+from .transfer import (CHUNK, ChecksumError, DeadlineError, DownloadError, Retry, TooLargeError,  # noqa: F401
+                       TransferLimitError, backoff_s as _backoff_s, blob_ok as _blob_ok, blob_path, cache_dir,
+                       is_offline, max_manifest_bytes, retries as _retries, transfer_deadline_s)
 from .hashing import file_hash
-from .outputs import PARTIAL_MARKER, check_output, recover_release, release_problem, remove_ours, replace_release
-
-CHUNK = 1 << 20
-_TRUE = {"1", "true", "yes", "on"}
-
-
-def _env_number(name: str, default: float) -> float:
-    return float(os.environ.get(name, default))
-
-
-def _retries() -> int:
-    """Retries per mirror on transient errors (``$ACCITURN_RETRIES``, default 4)."""
-    return int(os.environ.get("ACCITURN_RETRIES", 4))
-
-
-def _backoff_s() -> float:
-    """First back-off delay in seconds, doubled per retry (``$ACCITURN_BACKOFF``, default 0.5)."""
-    return _env_number("ACCITURN_BACKOFF", 0.5)
-
-
-def transfer_deadline_s(size: Optional[int]) -> float:
-    """Total seconds one transfer of ``size`` bytes may take: ``$ACCITURN_DEADLINE`` (default
-    60) plus ``size / $ACCITURN_MIN_RATE`` (bytes/s, default 50000)."""
-    return _env_number("ACCITURN_DEADLINE", 60.0) + (size or 0) / _env_number("ACCITURN_MIN_RATE", 50_000.0)
-
-
-def max_manifest_bytes() -> int:
-    """Largest ``manifest.json`` accepted from a mirror (``$ACCITURN_MAX_MANIFEST_BYTES``, default 16 MiB)."""
-    return int(os.environ.get("ACCITURN_MAX_MANIFEST_BYTES", 16 << 20))
-
-
-class DownloadError(ReleaseError):
-    """A file could not be fetched from any mirror."""
-
-
-class ChecksumError(DownloadError):
-    """A fetched file does not match the sha256 in the manifest."""
-
-
-class TransferLimitError(DownloadError):
-    """A transfer ran past its deadline or sent more bytes than allowed (the mirror is left)."""
-
-
-class DeadlineError(TransferLimitError):
-    """A transfer ran past its total deadline (the partial file is kept, to be resumed)."""
-
-
-class TooLargeError(TransferLimitError):
-    """A server announced or sent more bytes than the file may have (the partial file is deleted)."""
-
-
-def cache_dir() -> Path:
-    """``$ACCITURN_CACHE``, else the platform's user cache directory for acciturn-data."""
-    env = os.environ.get("ACCITURN_CACHE")
-    if env:
-        return Path(env).expanduser()
-    import platformdirs
-
-    return Path(platformdirs.user_cache_dir("acciturn-data"))
-
-
-def is_offline() -> bool:
-    """True when ``ACCITURN_OFFLINE`` or ``HF_HUB_OFFLINE`` is set to a true value."""
-    return any(os.environ.get(k, "").strip().lower() in _TRUE for k in ("ACCITURN_OFFLINE", "HF_HUB_OFFLINE"))
-
-
-def blob_path(sha256: str) -> Path:
-    """Where the cache keeps the file whose content hash is ``sha256``."""
-    return cache_dir() / "blobs" / sha256[:2] / sha256
-
-
-def _blob_ok(path: Path, size: Optional[int]) -> bool:
-    """The cached blob exists and has the size the manifest lists (a cheap check; the bytes
-    themselves are checked when read)."""
-    try:
-        return path.is_file() and (size is None or path.stat().st_size == size)
-    except OSError:
-        return False
-
-
-def _transient(exc: BaseException) -> bool:
-    if isinstance(exc, TransferLimitError):
-        return False
-    if isinstance(exc, urllib.error.HTTPError):
-        return exc.code >= 500 or exc.code in (408, 429)
-    return isinstance(exc, (urllib.error.URLError, http.client.HTTPException, ConnectionError, TimeoutError, OSError))
-
 
 def _transfer(url: str, have: int, sink: Callable[[bytes], None], *, limit: Optional[int], deadline: float,
               timeout: float, on_restart: Callable[[], None], end: Optional[int] = None) -> bool:
@@ -206,7 +120,6 @@ def _transfer(url: str, have: int, sink: Callable[[bytes], None], *, limit: Opti
 def _check_range(url: str, status: int, content_range: Optional[str], start: int, end: int) -> None:
     """Raise :class:`~acciturn_data.ranged.RangeNotSupported` unless the answer is a 206 for
     bytes ``[start, end)`` (a partial answer ending early is allowed: it is resumed)."""
-    from .ranged import RangeNotSupported
 
     if status != 206:
         raise RangeNotSupported(f"{url}: asked for bytes {start}-{end - 1}, the server answered {status} "
@@ -274,8 +187,6 @@ def fetch_urls(
     more than ``size`` bytes is left for the next. ``timeout_s`` bounds each socket operation.
     ``progress=None`` shows a bar only on a terminal.
     """
-    retries = _retries() if retries is None else retries
-    backoff_s = _backoff_s() if backoff_s is None else backoff_s
     final = blob_path(sha256)
     if _blob_ok(final, size):
         return final
@@ -296,7 +207,7 @@ def fetch_urls(
         errors: List[str] = []
         mismatches = 0
         for url in urls:
-            attempt, fresh_retry = 0, False
+            retry, fresh_retry = Retry(retries, backoff_s), False
             while True:
                 have = partial.stat().st_size if partial.exists() else 0
                 bar = tqdm(total=size, initial=have, unit="B", unit_scale=True, desc=name or sha256[:12],
@@ -305,10 +216,8 @@ def fetch_urls(
                     h = _http_get(url, partial, bar, timeout_s, size)
                 except Exception as exc:  # noqa: BLE001 - classified below
                     errors.append(f"{url}: {type(exc).__name__}: {exc}")
-                    if not _transient(exc) or attempt >= retries:
+                    if not retry.again(exc):
                         break
-                    time.sleep(backoff_s * 2**attempt)
-                    attempt += 1
                     continue
                 finally:
                     bar.close()
@@ -354,7 +263,6 @@ class RemoteFiles:
     def select(self, rows: Any) -> None:
         """Fetch only the samples in ``rows`` (rows of the index) from now on: each shard that
         holds some becomes a partial shard with those samples' byte spans."""
-        from .ranged import spans_by_shard
 
         self._wanted = spans_by_shard(rows)
 
@@ -368,7 +276,6 @@ class RemoteFiles:
             return blob_path(sha256)
         spans = self._wanted.get(rel)
         if spans:
-            from .ranged import find_partial
 
             return find_partial(sha256, size, spans)
         return None
@@ -464,7 +371,8 @@ class RemoteFiles:
             return path.read_bytes()
         errors = []
         for base in self.bases:
-            for attempt in range(_retries() + 1):
+            retry = Retry()
+            while True:
                 chunks: List[bytes] = []
                 try:
                     _transfer(f"{base}/{rel}", 0, chunks.append, limit=limit,
@@ -473,9 +381,8 @@ class RemoteFiles:
                     return b"".join(chunks)
                 except Exception as exc:  # noqa: BLE001
                     errors.append(f"{base}/{rel}: {type(exc).__name__}: {exc}")
-                    if not _transient(exc) or attempt == _retries():
+                    if not retry.again(exc):
                         break
-                    time.sleep(_backoff_s() * 2**attempt)
         raise DownloadError(f"{self.describe()}: cannot fetch {rel}:\n  " + "\n  ".join(errors))
 
     def _hf_download(self, rel: str, dest: Optional[Path] = None) -> str:
@@ -566,198 +473,3 @@ class RemoteFiles:
             raise DownloadError(f"{final}: the cached copy of {where} is corrupt and cannot be replaced ({exc})") from None
         self.fetch(rel, sha256, size)
         return True
-
-
-# -- download: a local release folder that links into the cache ------------------------------
-
-def _view_problem(folder: Path) -> Optional[str]:
-    """None when ``folder`` is a release folder written by :func:`download` (our manifest and
-    only symbolic links to the files it lists); otherwise why not."""
-    from .ranged import DOWNLOAD_RECORD
-
-    problem = release_problem(folder, (DOWNLOAD_RECORD,))
-    if problem:
-        return problem
-    manifest = read_json_dict(folder / MANIFEST) or {}
-    own = [e["path"] for e in manifest.get("files", []) if isinstance(e, dict) and isinstance(e.get("path"), str)
-           and os.path.lexists(folder / e["path"]) and not (folder / e["path"]).is_symlink()]
-    if own:
-        return f"holds a release with files of its own (e.g. {own[0]}), not a folder written by acciturn download"
-    return None
-
-
-@contextmanager
-def _folder_lock(folder: Path) -> Iterator[None]:
-    """Exclusive lock on ``folder`` (an existing directory) between processes, taken on the
-    directory itself so nothing is written for it (``flock``; a lock file in the cache where
-    ``flock`` is unavailable)."""
-    try:
-        import fcntl
-    except ImportError:  # not POSIX
-        key = hashlib.sha256(str(folder.resolve()).encode()).hexdigest()[:32]
-        (cache_dir() / "locks").mkdir(parents=True, exist_ok=True)
-        with FileLock(str(cache_dir() / "locks" / f"folder-{key}.lock")):
-            yield
-        return
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
-
-
-def _link_target(link: Path) -> Optional[Path]:
-    try:
-        return Path(os.readlink(link)) if link.is_symlink() else None
-    except OSError:
-        return None
-
-
-def _view_links(out: Path, manifest: Dict) -> Dict[str, Path]:
-    """The files of ``manifest`` that the view ``out`` links, and their targets."""
-    links = {}
-    for entry in manifest.get("files", []):
-        try:
-            target = _link_target(join_inside(out, entry["path"], f"{out / MANIFEST}", target_name=entry["sha256"]))
-        except (UnsafePathError, KeyError, TypeError):
-            continue
-        if target is not None:
-            links[entry["path"]] = target
-    return links
-
-
-def _up_to_date(out: Path, raw: bytes, manifest: Dict, blobs: Dict[str, Path]) -> bool:
-    """``out`` is our view of this exact manifest, links every file in ``blobs`` to its blob and
-    its download record says what it links."""
-    from .ranged import DOWNLOAD_RECORD, download_record
-
-    try:
-        if (out / MANIFEST).read_bytes() != raw or _view_problem(out):
-            return False
-        if not all(_link_target(out / rel) == Path(os.path.abspath(blob)) for rel, blob in blobs.items()):
-            return False
-        return (out / DOWNLOAD_RECORD).read_bytes() == download_record(_view_links(out, manifest))
-    except OSError:
-        return False
-
-
-def download(
-    source: Union[str, Sequence[str], None] = None,
-    split: Union[None, str, Sequence[str]] = None,
-    max_cali_err: Optional[float] = None,
-    version: Optional[str] = None,
-    *,
-    categories: Optional[Sequence[str]] = None,
-    video_ids: Optional[Sequence[str]] = None,
-    dest: Optional["str | os.PathLike"] = None,
-    whole_shards: bool = False,
-) -> Path:
-    """Fetch the manifest and index of a release, then only the samples the filter selects.
-
-    Returns a local release directory (default ``<cache>/releases/<name>/<version>``) whose
-    files are symbolic links into the cache; ``load(source=<that directory>, ...)`` with the
-    same or a narrower filter then reads it without the network. A shard of which the filter
-    selects a small part becomes a partial shard holding only the selected samples, fetched with
-    Range requests (see :mod:`acciturn_data.ranged`); ``whole_shards=True`` fetches every shard
-    that holds a selected sample whole. The folder's ``download.json`` records which shards it
-    holds whole and which in part; ``acciturn verify`` checks what it holds. Cached blobs and
-    partial shards are re-hashed and fetched again when corrupt.
-
-    ``dest`` may be missing, an empty folder, or a folder an earlier ``download`` wrote; anything
-    else is refused (nothing in it is touched). An earlier download is updated atomically: the new
-    folder (with the shards of the earlier one that this release still lists) is assembled next
-    to it and swapped in, so readers see either the old or the new release, never a mix, and
-    concurrent downloads into the same folder are serialised.
-    """
-    release = open_release(source, version=version)
-    rows = release.select(split=split, max_cali_err=max_cali_err, categories=categories, video_ids=video_ids)
-    shards = sorted(set(rows.column("shard").to_pylist()))
-    out = Path(dest) if dest is not None else cache_dir() / "releases" / release.name / release.version
-    local_source = None if source is None or isinstance(source, (list, tuple)) or "://" in os.fspath(source) else source
-    inputs = [p for p in (local_source, cache_dir() / "blobs") if p is not None]
-    check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)
-    remote = isinstance(release.files, RemoteFiles)
-    if remote and not whole_shards:
-        release.files.select(_with_earlier(out, release, rows))
-
-    blobs: Dict[str, Path] = {}
-    for rel in tqdm([INDEX, VIDEOS] + shards, desc=f"{release.name} {release.version}", unit="file", disable=None):
-        entry = release.file_entry(rel)
-        cached = remote and release.files.local_copy(rel, entry["sha256"], entry["size"]) is not None
-        blob = release.fetch(rel)
-        if cached and release.repair(rel):  # a blob cached earlier is re-hashed; corrupt ones are fetched again
-            blob = release.fetch(rel)
-        blobs[rel] = blob
-    if _up_to_date(out, release.manifest_raw, release.manifest, blobs):
-        return out  # nothing to write (works on a read-only folder)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with _folder_lock(out.parent):
-            return _commit(out, release, blobs, inputs)
-    except PermissionError as exc:
-        raise DownloadError(f"{out}: cannot write the release folder ({exc})") from None
-
-
-def _with_earlier(out: Path, release, rows: Any) -> Any:
-    """``rows`` and the rows of the samples that an earlier download into ``out`` holds in
-    partial shards that are still part of this release (so an update keeps them; their bytes
-    are copied from the cache, not fetched again)."""
-    from .ranged import held_spans
-
-    if not out.is_dir() or _view_problem(out):
-        return rows
-    shas = {e["path"]: e["sha256"] for e in release.manifest["files"]}
-    keys = set()
-    for rel, target in _view_links(out, read_json_dict(out / MANIFEST) or {}).items():
-        held = held_spans(target) if target.name == shas.get(rel) else None
-        if held:
-            keys.update(s.key for s in held)
-    if not keys:
-        return rows
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    index = release.index
-    keys.update(rows["key"].to_pylist())
-    return index.filter(pc.is_in(index["key"], pa.array(sorted(keys), pa.string())))
-
-
-def _commit(out: Path, release, blobs: Dict[str, Path], inputs: List) -> Path:
-    """Assemble the view next to ``out`` and swap it in (caller holds the folder lock)."""
-    recover_release(out)
-    for stale in out.parent.glob(f".{out.name}.download-*"):  # left by a killed download (we hold the lock)
-        if (stale / PARTIAL_MARKER).is_file():
-            remove_ours(stale)
-    check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)  # again, under the lock
-    tmp = out.parent / f".{out.name}.download-{os.getpid()}-{secrets.token_hex(4)}"
-    tmp.mkdir()
-    (tmp / PARTIAL_MARKER).touch()
-    try:
-        links = {rel: Path(os.path.abspath(blob)) for rel, blob in blobs.items()}
-        old = read_json_dict(out / MANIFEST) if out.is_dir() else None
-        if old is not None:  # keep the earlier download's shards that this release lists unchanged
-            old_sha = {e.get("path"): e.get("sha256") for e in old.get("files", []) if isinstance(e, dict)}
-            for entry in release.manifest["files"]:
-                rel = entry["path"]
-                if rel in links or old_sha.get(rel) != entry["sha256"]:
-                    continue
-                try:
-                    target = _link_target(join_inside(out, rel, f"{out / MANIFEST}", target_name=entry["sha256"]))
-                except UnsafePathError:
-                    continue
-                if target is not None and target.name == entry["sha256"] and _blob_ok(target, entry["size"]):
-                    links[rel] = target
-        where = f"{release.files.describe()}/{MANIFEST}"
-        for rel, target in links.items():
-            link = join_inside(tmp, rel, where)
-            link.parent.mkdir(parents=True, exist_ok=True)
-            os.symlink(target, link)
-        from .ranged import DOWNLOAD_RECORD, download_record
-
-        write_atomic(tmp / DOWNLOAD_RECORD, download_record(links))
-        write_atomic(tmp / MANIFEST, release.manifest_raw)
-        return replace_release(tmp, out)
-    except BaseException:
-        remove_ours(tmp)
-        raise

@@ -96,7 +96,7 @@ def torchvision_state_dict(weights: Any, weights_path: Optional["str | Path"] = 
     Files are read with ``weights_only=True`` (tensors only, nothing unpickled beyond them).
     """
     from .errors import MissingDataError, OfflineError
-    from .remote import is_offline
+    from .transfer import is_offline
 
     if weights_path is not None:
         path = Path(weights_path)

@@ -20,7 +20,9 @@ from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
 
 from .format import INDEX, MANIFEST, MEMBER_SUFFIX, STAGING_FILES, VIDEOS, UnsafePathError, check_rel_path
-from .loader import LocalFiles, Release, ReleaseError, index_faults, open_release
+from .errors import ReleaseError
+from .release import Release, index_faults, open_release
+from .sources import LocalFiles
 from .ranged import view_holdings
 from .schema import schema_errors
 from .hashing import sha256_bytes, sha256_file

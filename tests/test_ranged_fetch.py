@@ -16,9 +16,10 @@ from acciturn_data import ReleaseError
 from acciturn_data.loader import AcciTurnDataset
 from acciturn_data.ranged import (DOWNLOAD_RECORD, RangeFallbackWarning, Span, held_spans, plan_runs, ranged_bytes,
                                   view_holdings, wants_whole)
-from acciturn_data.remote import ChecksumError, DownloadError, blob_path, download
+from acciturn_data.downloads import download
+from acciturn_data.remote import ChecksumError, DownloadError, blob_path
 from acciturn_data.testing import make_release
-from acciturn_data.testing_http import FileServer
+from http_server import FileServer
 from acciturn_data.verify import verify_release
 
 

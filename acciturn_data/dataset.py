@@ -1,0 +1,587 @@
+"""The dataset over selected samples: ``load(source, split, max_cali_err, ...)`` →
+:class:`AcciTurnDataset`, map-style and streaming, and :class:`IndexSampler`.
+
+Filters are resolved on ``index.parquet`` before any shard is touched
+(:mod:`acciturn_data.release`); only the shards that hold selected samples are opened (or
+downloaded, for remote sources). Map-style access (``ds[i]``) reads one sample's members by
+their byte ranges; streaming (``iter(ds)``) reads each run of consecutive selected samples with
+one read. Every sample's bytes are checked against its sha256 in the index and every record
+against the sample schema, and errors name the shard and sample. Only JPEG, PNG and JSON
+members listed in the index are ever decoded.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import pyarrow as pa
+from PIL import Image, UnidentifiedImageError
+
+from .errors import ReleaseError, SelectionError
+from .format import INDEX, MEMBER_SUFFIX, SPLITS
+from .hashing import sha256_bytes
+from .partition import part_number
+from .release import Release, Selection, open_release
+from .schema import fast_schema_errors
+from .sources import Source
+
+__all__ = ["AcciTurnDataset", "IndexSampler", "load"]
+
+
+def _matrix_or_none(x: Any) -> Optional[np.ndarray]:
+    return None if x is None else np.asarray(x, dtype=np.float64)
+
+
+class AcciTurnDataset:
+    """Selected samples of a release; map-style (``ds[i]``, ``len(ds)``) and streaming (``iter``).
+
+    A sample is a dict: ``image`` (PIL RGB crop), ``mask`` (PIL "L" or None unless
+    ``decode_mask``), ``R_sfm``, ``R_cali``, ``R_gt``, ``K`` (3×3 float64 or None),
+    ``azimuth_deg``/``elevation_deg``/``inplane_deg``/``cali_err_deg`` (float or None),
+    ``video_id``, ``frame_index``, ``key``, ``category``, ``split``, ``bbox_xyxy``.
+    ``transform`` (if given) is applied to each sample dict.
+
+    Streaming partitions one epoch's sample order into contiguous parts, one per (rank, worker),
+    so every sample is seen exactly once per epoch across ranks and DataLoader workers. With
+    ``shuffle`` the clip order is drawn from ``(seed, epoch)`` and samples are mixed in a
+    buffer of ``shuffle_buffer`` drawn from ``(seed, epoch, part)``; call :meth:`set_epoch`.
+    """
+
+    def __init__(
+        self,
+        release: Release,
+        rows: pa.Table,
+        *,
+        shuffle: bool = False,
+        seed: int = 0,
+        shuffle_buffer: int = 1000,
+        decode_mask: bool = False,
+        transform: Optional[Callable[[Dict[str, Any]], Any]] = None,
+        validate_records: bool = True,
+        rank: Optional[int] = None,
+        world_size: Optional[int] = None,
+        partition: str = "sample",
+        format: Optional[str] = None,
+        image_size: int = 224,
+        selection: Optional[Dict[str, Any]] = None,
+    ) -> None:
+        if partition not in ("sample", "video"):
+            raise ValueError(f"partition must be 'sample' or 'video', not {partition!r}")
+        if format not in (None, "torch"):
+            raise ValueError(f"format must be None or 'torch', not {format!r}")
+        self.partition = partition
+        self.format, self.image_size = format, int(image_size)
+        self.selection: Dict[str, Any] = dict(selection or {})
+        self.release = release
+        self.rows = rows
+        self.shuffle, self.seed, self.shuffle_buffer = shuffle, seed, shuffle_buffer
+        self.decode_mask, self.transform, self.validate_records = decode_mask, transform, validate_records
+        self.rank, self.world_size = rank, world_size
+        self._epoch = _SharedEpoch()
+        cols = rows.to_pydict()
+        self.keys: List[str] = cols["key"]
+        self.video_ids: List[str] = cols["video_id"]
+        self.frame_indices = np.asarray(cols["frame_index"], dtype=np.int64)
+        self._shard: List[str] = cols["shard"]
+        self._span = (cols["sample_offset"], cols["sample_size"], cols["sample_sha256"])
+        self._loc = {m: (cols[f"{m}_offset"], cols[f"{m}_size"]) for m in MEMBER_SUFFIX}
+        self.shards = sorted(set(self._shard))
+        self._checked = bytearray(len(self.keys))  # records already validated in this process
+        self._paths: Dict[str, Path] = {}
+        self._handles: Dict[Tuple[int, str], int] = {}
+        self._repaired: set = set()
+
+    # -- basics ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @property
+    def epoch(self) -> int:
+        """The epoch that seeds streaming shuffles (see :meth:`set_epoch`)."""
+        return self._epoch.get()
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the epoch that seeds streaming shuffles (call before each epoch).
+
+        The epoch is shared with every :meth:`stream` view of this dataset and with DataLoader
+        workers, persistent ones included, so the next pass over an existing view (or loader)
+        uses the new order."""
+        self._epoch.set(int(epoch))
+
+    def __repr__(self) -> str:
+        filters = {k: v for k, v in self.selection.items() if v is not None and k != "split"}
+        return (f"AcciTurnDataset(source={self.release.files.describe()!r}, release='{self.release.name} "
+                f"{self.release.version}', split={self.selection.get('split')!r}, filters={filters}, "
+                f"samples={len(self)}, clips={len(set(self.video_ids))}"
+                + (f", format={self.format!r}" if self.format else "") + ")")
+
+    @property
+    def features(self) -> Dict[str, str]:
+        """What each field of a sample holds: type, shape, units and frame."""
+        if self.format == "torch":
+            return dict(FEATURES, **TORCH_FEATURES, image=TORCH_FEATURES["image"].format(size=self.image_size))
+        return dict(FEATURES)
+
+    def to_pandas(self) -> Any:
+        """The selected rows of ``index.parquet`` as a ``pandas.DataFrame`` (needs pandas)."""
+        return self.rows.to_pandas()
+
+    def subset(self, positions: Sequence[int]) -> "AcciTurnDataset":
+        """A dataset over the samples at ``positions`` (in that order), with the same options."""
+        idx = np.asarray(positions, dtype=np.int64).reshape(-1)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"positions out of range for {len(self)} samples")
+        return AcciTurnDataset(self.release, self.rows.take(pa.array(idx)), shuffle=self.shuffle, seed=self.seed,
+                               shuffle_buffer=self.shuffle_buffer, decode_mask=self.decode_mask, transform=self.transform,
+                               validate_records=self.validate_records, rank=self.rank, world_size=self.world_size,
+                               partition=self.partition, format=self.format, image_size=self.image_size,
+                               selection=self.selection)
+
+    def position(self, key: str) -> int:
+        """Position of the sample whose key is ``key`` (``KeyError`` when it is not selected)."""
+        lookup = self.__dict__.get("_positions")
+        if lookup is None:
+            lookup = self._positions = {k: i for i, k in enumerate(self.keys)}
+        if key not in lookup:
+            raise KeyError(f"no sample {key!r} in this selection of {len(self)} samples"
+                           + (f" (keys look like {self.keys[0]!r})" if self.keys else ""))
+        return lookup[key]
+
+    def __getstate__(self) -> Dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_handles"] = {}
+        return state
+
+    def R_sfm(self) -> np.ndarray:
+        """All selected samples' SfM rotations, ``(N, 3, 3)``, from the index (no shard reads)."""
+        return np.asarray(self.rows["R_sfm"].to_pylist(), dtype=np.float64).reshape(-1, 3, 3)
+
+    def prefetch(self) -> None:
+        """Make every needed shard local (downloads them for remote sources)."""
+        for shard in self.shards:
+            self._path(shard)
+
+    # -- reading ----------------------------------------------------------------------------
+    def _path(self, shard: str) -> Path:
+        path = self._paths.get(shard)
+        if path is None:
+            path = self._paths[shard] = self.release.fetch(shard)
+        return path
+
+    def _fd(self, shard: str) -> int:
+        key = (os.getpid(), shard)
+        fd = self._handles.get(key)
+        if fd is None:
+            fd = self._handles[key] = os.open(self._path(shard), os.O_RDONLY)
+        return fd
+
+    def _forget(self, shard: str) -> None:
+        """Drop the cached path and open descriptor of ``shard`` (after it was fetched again)."""
+        self._paths.pop(shard, None)
+        fd = self._handles.pop((os.getpid(), shard), None)
+        if fd is not None:
+            os.close(fd)
+
+    def _read(self, shard: str, offset: int, size: int) -> bytes:
+        data = os.pread(self._fd(shard), size, offset)
+        if len(data) != size:
+            raise ReleaseError(
+                f"{self._path(shard)}: truncated: wanted {size} bytes at offset {offset}, got {len(data)}"
+            )
+        return data
+
+    def _sample_bytes(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> memoryview:
+        """The sample's byte span (its members and the tar headers between them), checked
+        against ``sample_sha256``; ``buf`` is an already-read region starting at ``base``."""
+        lo, size = self._span[0][i], self._span[1][i]
+        shard = self._shard[i]
+        data = memoryview(buf)[lo - base : lo - base + size] if buf is not None else memoryview(self._read(shard, lo, size))
+        if len(data) != size:
+            raise ReleaseError(f"{self._path(shard)}: truncated in sample {self.keys[i]}")
+        if sha256_bytes(data) != self._span[2][i]:
+            if buf is not None:  # part of a longer read: read the sample again on its own
+                return self._sample_bytes(i)
+            if shard not in self._repaired and self.release.repair(shard):
+                self._repaired.add(shard)  # the cached blob was corrupt and has been fetched again
+                self._forget(shard)
+                return self._sample_bytes(i)
+            raise ReleaseError(
+                f"{self._path(shard)}: sample {self.keys[i]} (bytes {lo}-{lo + size}: "
+                f"{', '.join(self._member_names(i))}) does not match its sha256 in {INDEX} (corrupt shard)"
+            )
+        return data
+
+    def _member_names(self, i: int) -> List[str]:
+        return [f"{self.keys[i]}.{suffix}" for m, suffix in MEMBER_SUFFIX.items() if self._loc[m][0][i] is not None]
+
+    def raw(self, i: int) -> Dict[str, bytes]:
+        """Undecoded, checksum-verified members of sample ``i``: ``{"jpg": ..., "json": ..., "mask.png": ...}``."""
+        data = self._sample_bytes(i)
+        out = {suffix: self._member(i, m, data) for m, suffix in MEMBER_SUFFIX.items()}
+        return {k: v for k, v in out.items() if v is not None}
+
+    def _member(self, i: int, member: str, data: memoryview) -> Optional[bytes]:
+        off, size = self._loc[member][0][i], self._loc[member][1][i]
+        if off is None:
+            return None
+        start = off - self._span[0][i]
+        return bytes(data[start : start + size])
+
+    def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
+        shard, key = self._shard[i], self.keys[i]
+        data = self._sample_bytes(i, buf, base)
+        raw = self._member(i, "json", data)
+        try:
+            record = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.json is not JSON ({exc})") from None
+        if self.validate_records and not self._checked[i]:
+            errors = fast_schema_errors("sample", record)
+            if errors:
+                raise ReleaseError(f"{self._path(shard)}: member {key}.json violates the sample schema: " + "; ".join(errors))
+            # the span's sha256 is checked on every read, so these exact bytes need no second check
+            self._checked[i] = 1
+        if record["key"] != key:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.json holds the record of {record['key']}")
+        # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
+        try:
+            image = Image.open(io.BytesIO(self._member(i, "jpg", data)), formats=("JPEG",))
+        except UnidentifiedImageError:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.jpg is not a JPEG image") from None
+        image = image.convert("RGB") if image.mode != "RGB" else image
+        image.load()
+        mask = None
+        if self.decode_mask:
+            mask_bytes = self._member(i, "mask", data)
+            if mask_bytes is not None:
+                mask = Image.open(io.BytesIO(mask_bytes), formats=("PNG",)).convert("L")
+        sample = {
+            "key": key,
+            "video_id": record["video_id"],
+            "frame_index": record["frame_index"],
+            "category": record["category"],
+            "split": record["split"],
+            "image": image,
+            "mask": mask,
+            "R_sfm": np.asarray(record["R_sfm"], dtype=np.float64),
+            "R_cali": _matrix_or_none(record["R_cali"]),
+            "R_gt": _matrix_or_none(record["R_gt"]),
+            "K": _matrix_or_none(record["K"]),
+            "azimuth_deg": record["azimuth_deg"],
+            "elevation_deg": record["elevation_deg"],
+            "inplane_deg": record["inplane_deg"],
+            "cali_err_deg": record["cali_err_deg"],
+            "bbox_xyxy": record["bbox_xyxy"],
+        }
+        if self.transform is not None:
+            sample = self.transform(sample)
+        if self.format == "torch":
+            from .torch import to_torch
+
+            sample = to_torch(sample, self.image_size)
+        return sample
+
+    def __getitem__(self, i: Union[int, slice, str]) -> Any:
+        """``ds[i]``: sample ``i``; ``ds[a:b]``: a dataset over those samples; ``ds["key"]``:
+        the sample with that key."""
+        if isinstance(i, slice):
+            return self.subset(range(len(self))[i])
+        if isinstance(i, str):
+            return self._decode(self.position(i))
+        n = len(self)
+        i = int(i)
+        if not -n <= i < n:
+            raise IndexError(f"sample {i} out of range for {n} samples")
+        return self._decode(i % n)  # one ranged read covers all members of the sample
+
+    # -- streaming --------------------------------------------------------------------------
+    def epoch_order(self) -> np.ndarray:
+        """This epoch's sample order (positions into the selection), clips kept contiguous."""
+        n = len(self)
+        if not self.shuffle or n == 0:
+            return np.arange(n)
+        rng = np.random.default_rng([self.seed, self.epoch])
+        vids = np.asarray(self.video_ids)
+        starts = np.flatnonzero(np.r_[True, vids[1:] != vids[:-1]])
+        bounds = np.r_[starts, n]
+        order = rng.permutation(len(starts))
+        return np.concatenate([np.arange(bounds[k], bounds[k + 1]) for k in order])
+
+    def part(self) -> Tuple[np.ndarray, int]:
+        """Positions this process reads this epoch, and the part's number (rank × workers + worker)."""
+        number, parts = part_number(self.rank, self.world_size)
+        order = self.epoch_order()
+        if self.partition == "sample":
+            return np.array_split(order, parts)[number], number
+        # whole clips per part: a clip goes to the part in which its first sample falls
+        vids = np.asarray(self.video_ids)[order]
+        first = np.flatnonzero(np.r_[True, vids[1:] != vids[:-1]]) if len(order) else np.zeros(0, int)
+        owner = np.repeat((first * parts) // max(len(order), 1), np.diff(np.r_[first, len(order)]))
+        return order[owner == number], number
+
+    def _runs(self, positions: np.ndarray, max_bytes: int = 256 << 10) -> Iterator[Tuple[str, int, int, List[int]]]:
+        """Group positions into runs served by one read each: (shard, start, end, positions)."""
+        run: List[int] = []
+        shard, start, end = "", 0, 0
+        offsets, sizes = self._span[0], self._span[1]
+        for i in positions.tolist():
+            lo, hi = offsets[i], offsets[i] + sizes[i]
+            if run and self._shard[i] == shard and end <= lo < end + 4096 and hi - start <= max_bytes:
+                run.append(i)
+                end = hi
+                continue
+            if run:
+                yield shard, start, end, run
+            run, shard, start, end = [i], self._shard[i], lo, hi
+        if run:
+            yield shard, start, end, run
+
+    def __iter__(self) -> Iterator[Any]:
+        positions, number = self.part()
+        rng = np.random.default_rng([self.seed, self.epoch, number]) if self.shuffle else None
+        buffer: List[Any] = []
+        for shard, start, end, run in self._runs(positions):
+            buf = self._read(shard, start, end - start)
+            for i in run:
+                sample = self._decode(i, buf, start)
+                if rng is None or self.shuffle_buffer <= 1:
+                    yield sample
+                    continue
+                buffer.append(sample)
+                if len(buffer) >= self.shuffle_buffer:
+                    j = int(rng.integers(len(buffer)))
+                    buffer[j], buffer[-1] = buffer[-1], buffer[j]
+                    yield buffer.pop()
+        if rng is not None:
+            rng.shuffle(buffer)
+        yield from buffer
+
+    def stream(self) -> "AcciTurnDataset":
+        """This dataset as a ``torch.utils.data.IterableDataset`` when torch is imported.
+
+        A DataLoader given the dataset itself uses map-style access; give it ``ds.stream()``
+        to stream shards instead. Without torch this returns the dataset unchanged.
+        """
+        data = sys.modules.get("torch.utils.data")
+        if data is None:
+            return self
+        cls = _TORCH_STREAM_CLASSES.get(id(data))
+        if cls is None:
+            cls = type("AcciTurnStream", (AcciTurnDataset, data.IterableDataset), {"__reduce__": _reduce_stream})
+            _TORCH_STREAM_CLASSES[id(data)] = cls
+        view = cls.__new__(cls)
+        view.__dict__.update(self.__getstate__())
+        return view
+
+
+_TORCH_STREAM_CLASSES: Dict[int, type] = {}
+
+
+class _SharedEpoch:
+    """An epoch number in shared memory: a dataset, its stream views and the DataLoader workers
+    started from them (forked or spawned, persistent or not) all read the same value."""
+
+    def __init__(self, epoch: int = 0) -> None:
+        import multiprocessing
+
+        self._value = multiprocessing.RawValue("q", int(epoch))
+
+    def get(self) -> int:
+        return int(self._value.value)
+
+    def set(self, epoch: int) -> None:
+        self._value.value = int(epoch)
+
+    def __getstate__(self) -> Dict[str, Any]:
+        from multiprocessing import context
+
+        if context.get_spawning_popen() is not None:  # a worker being started: share the memory
+            return {"shared": self._value}
+        return {"epoch": self.get()}  # any other pickle (a copy, a file) carries the number
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        if "shared" in state:
+            self._value = state["shared"]
+        else:
+            self.__init__(state["epoch"])
+
+
+FEATURES: Dict[str, str] = {
+    "key": "str: <video_id>__<frame_index:06d>, unique in the release",
+    "video_id": "str: the clip",
+    "frame_index": "int: frame number in the source clip",
+    "category": "str: object category (e.g. car)",
+    "split": "str: train | val | test",
+    "image": "PIL.Image RGB: the object crop",
+    "mask": "PIL.Image L or None: object mask of the crop (255 = object), only with decode_mask=True",
+    "R_sfm": "float64 (3, 3): SfM rotation, camera-from-object, OpenCV axes, in the clip's own SfM frame",
+    "R_cali": "float64 (3, 3) or None: calibrated rotation R_sfm @ delta_R (calibrated releases)",
+    "R_gt": "float64 (3, 3) or None: ground-truth rotation (synthetic clips only)",
+    "K": "float64 (3, 3) or None: intrinsics of the crop, pixels",
+    "azimuth_deg": "float or None: azimuth of R_cali, degrees",
+    "elevation_deg": "float or None: elevation of R_cali, degrees",
+    "inplane_deg": "float or None: in-plane rotation of R_cali, degrees",
+    "cali_err_deg": "float or None: the clip's calibration error, degrees",
+    "bbox_xyxy": "4 floats: the crop's box in the source frame, pixels (x1, y1, x2, y2)",
+}
+TORCH_FEATURES: Dict[str, str] = {
+    "image": "torch.float32 (3, {size}, {size}): the crop letterboxed (longer side to {size}, zero-padded), values in [0, 1]",
+    "mask": "torch.bool (image_size, image_size), letterboxed like the image; absent without decode_mask=True",
+    "R_sfm": "torch.float64 (3, 3)",
+    "R_cali": "torch.float64 (3, 3); NaN when absent",
+    "R_gt": "torch.float64 (3, 3); NaN when absent",
+    "K": "torch.float64 (3, 3); NaN when absent (not adjusted to the letterbox)",
+    "azimuth_deg": "float; NaN when absent",
+    "elevation_deg": "float; NaN when absent",
+    "inplane_deg": "float; NaN when absent",
+    "cali_err_deg": "float; NaN when absent",
+    "bbox_xyxy": "torch.float64 (4,)",
+}
+
+
+def _reduce_stream(view: AcciTurnDataset) -> Tuple[Callable[..., Any], Tuple[Dict[str, Any]]]:
+    return _rebuild_stream, (view.__getstate__(),)
+
+
+def _rebuild_stream(state: Dict[str, Any]) -> AcciTurnDataset:
+    plain = AcciTurnDataset.__new__(AcciTurnDataset)
+    plain.__dict__.update(state)
+    return plain.stream()
+
+
+class IndexSampler:
+    """Map-style sampler: each rank gets a disjoint, contiguous share of a seeded permutation.
+
+    Unlike ``torch.utils.data.DistributedSampler`` nothing is padded or dropped, so every
+    sample is seen exactly once per epoch across ranks (shares differ in size by at most one).
+    ``shuffle`` defaults to False, as in :func:`load` (pass ``shuffle=True`` for training).
+    """
+
+    def __init__(self, n: int, rank: int = 0, world_size: int = 1, shuffle: bool = False, seed: int = 0) -> None:
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} not in [0, {world_size})")
+        self.n, self.rank, self.world_size, self.shuffle, self.seed = n, rank, world_size, shuffle, seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def indices(self) -> np.ndarray:
+        order = np.random.default_rng([self.seed, self.epoch]).permutation(self.n) if self.shuffle else np.arange(self.n)
+        return np.array_split(order, self.world_size)[self.rank]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices().tolist())
+
+    def __len__(self) -> int:
+        return len(self.indices())
+
+
+_UNSET: Any = object()
+
+
+def _is_split(value: Any) -> bool:
+    if value is None or (isinstance(value, str) and value in SPLITS):
+        return True
+    return isinstance(value, (list, tuple)) and all(isinstance(v, str) and v in SPLITS for v in value)
+
+
+def _positional(args: Tuple[Any, ...], split: Any, max_cali_err: Any, source: Source) -> Tuple[Any, Any, Source]:
+    """Sort ``load``'s positional arguments: ``(source[, split[, max_cali_err]])`` or, when the
+    first one is a split name (or ``None``) or ``source=`` is given, the older order
+    ``(split[, max_cali_err[, source]])``."""
+    if len(args) > 3:
+        raise TypeError(f"load() takes at most 3 positional arguments ({len(args)} given)")
+    if not args:
+        return ("train" if split is _UNSET else split), max_cali_err, source
+    first = args[0]
+    legacy = _is_split(first) or source is not None  # with source=..., the first one is the split
+    names = ("split", "max_cali_err", "source") if legacy else ("source", "split", "max_cali_err")
+    given = {"split": split, "max_cali_err": max_cali_err, "source": source}
+    defaults = {"split": _UNSET, "max_cali_err": None, "source": None}
+    for name, value in zip(names, args):
+        if given[name] is not defaults[name]:
+            raise TypeError(f"load() got multiple values for {name!r}")
+        given[name] = value
+    if not legacy and isinstance(first, str) and "://" not in first and not Path(first).expanduser().exists() \
+            and "/" not in first and os.sep not in first:
+        raise SelectionError(f"unknown split {first!r}; splits are {list(SPLITS)} (and no release folder {first!r} "
+                             "exists either: give the release as load(PATH) or source=PATH)")
+    split = "train" if given["split"] is _UNSET else given["split"]
+    return split, given["max_cali_err"], given["source"]
+
+
+def load(
+    *args: Any,
+    split: Union[None, str, Sequence[str]] = _UNSET,
+    max_cali_err: Optional[float] = None,
+    source: Source = None,
+    version: Optional[str] = None,
+    categories: Optional[Sequence[str]] = None,
+    video_ids: Optional[Sequence[str]] = None,
+    shuffle: bool = False,
+    seed: int = 0,
+    shuffle_buffer: int = 1000,
+    decode_mask: bool = False,
+    transform: Optional[Callable[[Dict[str, Any]], Any]] = None,
+    validate_records: bool = True,
+    rank: Optional[int] = None,
+    world_size: Optional[int] = None,
+    partition: str = "sample",
+    format: Optional[str] = None,
+    image_size: int = 224,
+    selection: Optional[Selection] = None,
+) -> AcciTurnDataset:
+    """Select samples of a release and return a dataset over them:
+    ``load(source, split="train", max_cali_err=None, *, ...)``.
+
+    ``source`` is a release directory, an ``http(s)://`` mirror base URL (or a list of
+    mirrors) or ``hf://datasets/OWNER/NAME[@REVISION]``; ``None`` reads ``ACCITURN_SOURCE``.
+    Positional arguments are ``(source, split, max_cali_err)``; when the first one is a split
+    name (or ``None``) they are read in the older order ``(split, max_cali_err, source)``, so
+    ``load("path/to/release", split="test")`` and ``load("test", source=PATH)`` both work.
+    Remote files are cached by
+    content hash (see :mod:`acciturn_data.remote`).
+    ``split`` is ``"train"``, ``"val"``, ``"test"``, a list of them, or ``None`` for all.
+    ``max_cali_err`` (degrees) keeps clips with ``cali_err_deg <= max_cali_err`` and needs a
+    calibrated release. Unknown filter values raise :class:`~acciturn_data.errors.SelectionError`;
+    an empty selection warns (:class:`~acciturn_data.errors.EmptySelectionWarning`). Only shards
+    holding selected samples are ever opened or fetched.
+    ``shuffle`` (default False, as for :class:`IndexSampler`) shuffles the streaming order.
+    ``selection`` (a :class:`~acciturn_data.release.Selection`) may stand for ``split``,
+    ``max_cali_err``, ``categories`` and ``video_ids`` together.
+    ``format="torch"`` returns samples that ``torch.utils.data.default_collate`` can batch (see
+    :func:`acciturn_data.torch.to_torch`; the image letterboxed to ``image_size``), applied after
+    ``transform``.
+    """
+    split, max_cali_err, source = _positional(args, split, max_cali_err, source)
+    if selection is None:
+        selection = Selection(split, max_cali_err, categories, video_ids)
+    elif (split, max_cali_err, categories, video_ids) != ("train", None, None, None):
+        raise TypeError("load(): give either selection= or split/max_cali_err/categories/video_ids, not both")
+    release = open_release(source, version=version)
+    rows = release.select(selection)
+    if hasattr(release.files, "select"):  # remote sources fetch only the selected samples
+        release.files.select(rows)
+    return AcciTurnDataset(
+        release,
+        rows,
+        shuffle=shuffle,
+        seed=seed,
+        shuffle_buffer=shuffle_buffer,
+        decode_mask=decode_mask,
+        transform=transform,
+        validate_records=validate_records,
+        rank=rank,
+        world_size=world_size,
+        partition=partition,
+        format=format,
+        image_size=image_size,
+        selection=selection.as_dict(),
+    )

@@ -1,0 +1,226 @@
+"""``download()``: a local release folder holding only what a selection needs, linked into the
+content-addressed cache of :mod:`acciturn_data.remote`.
+
+The folder's files are symbolic links to cached blobs (whole shards) or to partial shards
+(only the selected samples, fetched by Range; :mod:`acciturn_data.ranged`), beside the
+release's own manifest and tables and a ``download.json`` record. An update is assembled next
+to the old folder and swapped in atomically (:mod:`acciturn_data.outputs`).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Union
+
+from filelock import FileLock
+from tqdm import tqdm
+
+from .atomic import read_json_dict, write_atomic
+from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, join_inside
+from .hashing import sha256_bytes
+from .outputs import PARTIAL_MARKER, check_output, recover_release, release_problem, remove_ours, replace_release
+from .release import Selection, open_release
+from .ranged import DOWNLOAD_RECORD, download_record, held_spans
+from .remote import RemoteFiles
+from .transfer import DownloadError, blob_ok, cache_dir
+
+__all__ = ["download"]
+
+
+def _view_problem(folder: Path) -> Optional[str]:
+    """None when ``folder`` is a release folder written by :func:`download` (our manifest and
+    only symbolic links to the files it lists); otherwise why not."""
+
+    problem = release_problem(folder, (DOWNLOAD_RECORD,))
+    if problem:
+        return problem
+    manifest = read_json_dict(folder / MANIFEST) or {}
+    own = [e["path"] for e in manifest.get("files", []) if isinstance(e, dict) and isinstance(e.get("path"), str)
+           and os.path.lexists(folder / e["path"]) and not (folder / e["path"]).is_symlink()]
+    if own:
+        return f"holds a release with files of its own (e.g. {own[0]}), not a folder written by acciturn download"
+    return None
+
+
+@contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """Exclusive lock on ``folder`` (an existing directory) between processes, taken on the
+    directory itself so nothing is written for it (``flock``; a lock file in the cache where
+    ``flock`` is unavailable)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        key = sha256_bytes(str(folder.resolve()).encode())[:32]
+        (cache_dir() / "locks").mkdir(parents=True, exist_ok=True)
+        with FileLock(str(cache_dir() / "locks" / f"folder-{key}.lock")):
+            yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _link_target(link: Path) -> Optional[Path]:
+    try:
+        return Path(os.readlink(link)) if link.is_symlink() else None
+    except OSError:
+        return None
+
+
+def _view_links(out: Path, manifest: Dict) -> Dict[str, Path]:
+    """The files of ``manifest`` that the view ``out`` links, and their targets."""
+    links = {}
+    for entry in manifest.get("files", []):
+        try:
+            target = _link_target(join_inside(out, entry["path"], f"{out / MANIFEST}", target_name=entry["sha256"]))
+        except (UnsafePathError, KeyError, TypeError):
+            continue
+        if target is not None:
+            links[entry["path"]] = target
+    return links
+
+
+def _up_to_date(out: Path, raw: bytes, manifest: Dict, blobs: Dict[str, Path]) -> bool:
+    """``out`` is our view of this exact manifest, links every file in ``blobs`` to its blob and
+    its download record says what it links."""
+
+    try:
+        if (out / MANIFEST).read_bytes() != raw or _view_problem(out):
+            return False
+        if not all(_link_target(out / rel) == Path(os.path.abspath(blob)) for rel, blob in blobs.items()):
+            return False
+        return (out / DOWNLOAD_RECORD).read_bytes() == download_record(_view_links(out, manifest))
+    except OSError:
+        return False
+
+
+def download(
+    source: Union[str, Sequence[str], None] = None,
+    split: Union[None, str, Sequence[str]] = None,
+    max_cali_err: Optional[float] = None,
+    version: Optional[str] = None,
+    *,
+    categories: Optional[Sequence[str]] = None,
+    video_ids: Optional[Sequence[str]] = None,
+    dest: Optional["str | os.PathLike"] = None,
+    whole_shards: bool = False,
+    selection: Optional[Selection] = None,
+) -> Path:
+    """Fetch the manifest and index of a release, then only the samples the filter selects.
+
+    Returns a local release directory (default ``<cache>/releases/<name>/<version>``) whose
+    files are symbolic links into the cache; ``load(source=<that directory>, ...)`` with the
+    same or a narrower filter then reads it without the network. A shard of which the filter
+    selects a small part becomes a partial shard holding only the selected samples, fetched with
+    Range requests (see :mod:`acciturn_data.ranged`); ``whole_shards=True`` fetches every shard
+    that holds a selected sample whole. The folder's ``download.json`` records which shards it
+    holds whole and which in part; ``acciturn verify`` checks what it holds. Cached blobs and
+    partial shards are re-hashed and fetched again when corrupt.
+
+    ``dest`` may be missing, an empty folder, or a folder an earlier ``download`` wrote; anything
+    else is refused (nothing in it is touched). An earlier download is updated atomically: the new
+    folder (with the shards of the earlier one that this release still lists) is assembled next
+    to it and swapped in, so readers see either the old or the new release, never a mix, and
+    concurrent downloads into the same folder are serialised. The filters are those of
+    :class:`~acciturn_data.release.Selection` (``selection=`` stands for all four); here
+    ``split=None`` (all splits) is the default.
+    """
+    if selection is None:
+        selection = Selection(split, max_cali_err, categories, video_ids)
+    elif (split, max_cali_err, categories, video_ids) != (None, None, None, None):
+        raise TypeError("download(): give either selection= or split/max_cali_err/categories/video_ids, not both")
+    release = open_release(source, version=version)
+    rows = release.select(selection)
+    shards = sorted(set(rows.column("shard").to_pylist()))
+    out = Path(dest) if dest is not None else cache_dir() / "releases" / release.name / release.version
+    local_source = None if source is None or isinstance(source, (list, tuple)) or "://" in os.fspath(source) else source
+    inputs = [p for p in (local_source, cache_dir() / "blobs") if p is not None]
+    check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)
+    remote = isinstance(release.files, RemoteFiles)
+    if remote and not whole_shards:
+        release.files.select(_with_earlier(out, release, rows))
+
+    blobs: Dict[str, Path] = {}
+    for rel in tqdm([INDEX, VIDEOS] + shards, desc=f"{release.name} {release.version}", unit="file", disable=None):
+        entry = release.file_entry(rel)
+        cached = remote and release.files.local_copy(rel, entry["sha256"], entry["size"]) is not None
+        blob = release.fetch(rel)
+        if cached and release.repair(rel):  # a blob cached earlier is re-hashed; corrupt ones are fetched again
+            blob = release.fetch(rel)
+        blobs[rel] = blob
+    if _up_to_date(out, release.manifest_raw, release.manifest, blobs):
+        return out  # nothing to write (works on a read-only folder)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with _folder_lock(out.parent):
+            return _commit(out, release, blobs, inputs)
+    except PermissionError as exc:
+        raise DownloadError(f"{out}: cannot write the release folder ({exc})") from None
+
+
+def _with_earlier(out: Path, release, rows: Any) -> Any:
+    """``rows`` and the rows of the samples that an earlier download into ``out`` holds in
+    partial shards that are still part of this release (so an update keeps them; their bytes
+    are copied from the cache, not fetched again)."""
+
+    if not out.is_dir() or _view_problem(out):
+        return rows
+    shas = {e["path"]: e["sha256"] for e in release.manifest["files"]}
+    keys = set()
+    for rel, target in _view_links(out, read_json_dict(out / MANIFEST) or {}).items():
+        held = held_spans(target) if target.name == shas.get(rel) else None
+        if held:
+            keys.update(s.key for s in held)
+    if not keys:
+        return rows
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    index = release.index
+    keys.update(rows["key"].to_pylist())
+    return index.filter(pc.is_in(index["key"], pa.array(sorted(keys), pa.string())))
+
+
+def _commit(out: Path, release, blobs: Dict[str, Path], inputs: List) -> Path:
+    """Assemble the view next to ``out`` and swap it in (caller holds the folder lock)."""
+    recover_release(out)
+    for stale in out.parent.glob(f".{out.name}.download-*"):  # left by a killed download (we hold the lock)
+        if (stale / PARTIAL_MARKER).is_file():
+            remove_ours(stale)
+    check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)  # again, under the lock
+    tmp = out.parent / f".{out.name}.download-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp.mkdir()
+    (tmp / PARTIAL_MARKER).touch()
+    try:
+        links = {rel: Path(os.path.abspath(blob)) for rel, blob in blobs.items()}
+        old = read_json_dict(out / MANIFEST) if out.is_dir() else None
+        if old is not None:  # keep the earlier download's shards that this release lists unchanged
+            old_sha = {e.get("path"): e.get("sha256") for e in old.get("files", []) if isinstance(e, dict)}
+            for entry in release.manifest["files"]:
+                rel = entry["path"]
+                if rel in links or old_sha.get(rel) != entry["sha256"]:
+                    continue
+                try:
+                    target = _link_target(join_inside(out, rel, f"{out / MANIFEST}", target_name=entry["sha256"]))
+                except UnsafePathError:
+                    continue
+                if target is not None and target.name == entry["sha256"] and blob_ok(target, entry["size"]):
+                    links[rel] = target
+        where = f"{release.files.describe()}/{MANIFEST}"
+        for rel, target in links.items():
+            link = join_inside(tmp, rel, where)
+            link.parent.mkdir(parents=True, exist_ok=True)
+            os.symlink(target, link)
+
+        write_atomic(tmp / DOWNLOAD_RECORD, download_record(links))
+        write_atomic(tmp / MANIFEST, release.manifest_raw)
+        return replace_release(tmp, out)
+    except BaseException:
+        remove_ours(tmp)
+        raise
