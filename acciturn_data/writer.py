@@ -17,7 +17,7 @@ import os
 import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import pyarrow as pa
@@ -222,6 +222,91 @@ def _video_record(video: VideoEntry) -> Dict[str, Any]:
     }
 
 
+def _checked_entries(videos: Iterable[VideoEntry]) -> Tuple[List[VideoEntry], bool]:
+    """The clips in release order ``(split, video_id)`` after checking ids, splits and that
+    calibration is all or nothing; and whether the release is calibrated."""
+    entries = sorted(videos, key=lambda v: (SPLITS.index(v.split) if v.split in SPLITS else 99, v.video_id))
+    seen = set()
+    for v in entries:
+        check_id(v.video_id)
+        if v.split not in SPLITS:
+            raise ValueError(f"clip {v.video_id}: split {v.split!r} is not one of {SPLITS}")
+        if v.video_id in seen:
+            raise ValueError(f"clip {v.video_id}: appears twice")
+        seen.add(v.video_id)
+    ok = [v for v in entries if v.status == "ok"]
+    cal_flags = {(v.delta_R is not None) and (v.cali_err_deg is not None) for v in ok}
+    if len(cal_flags) > 1:
+        raise ValueError("some clips carry calibration (delta_R, cali_err_deg) and others do not")
+    return entries, cal_flags == {True}
+
+
+def _write_sample(shards: _ShardSet, video: VideoEntry, frame: FrameSample) -> Dict[str, Any]:
+    """Append one frame's members to the split's shards; return its ``index.parquet`` row."""
+    record = _sample_record(video, frame)
+    key = record["key"]
+    validate("sample", record, f"clip {video.video_id} frame {frame.frame_index}")
+    loc = {"jpg": shards.add(f"{key}.{MEMBER_SUFFIX['jpg']}", frame.jpeg)}
+    loc["json"] = shards.add(f"{key}.{MEMBER_SUFFIX['json']}", canonical_json(record))
+    if frame.mask_png is not None:
+        loc["mask"] = shards.add(f"{key}.{MEMBER_SUFFIX['mask']}", frame.mask_png)
+    row = {k: record[k] for k in ("key", "video_id", "frame_index", "split", "category")}
+    row["shard"] = shards.name
+    start = loc["jpg"]["offset"]
+    last = loc.get("mask", loc["json"])
+    row["sample_offset"], row["sample_size"] = start, last["offset"] + last["size"] - start
+    row["sample_sha256"] = shards.span_sha256(start, start + row["sample_size"])
+    for member in MEMBER_SUFFIX:
+        m = loc.get(member)
+        row[f"{member}_offset"] = None if m is None else m["offset"]
+        row[f"{member}_size"] = None if m is None else m["size"]
+    for col in ("R_sfm", "R_cali", "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg"):
+        row[col] = record[col]
+    return row
+
+
+def _write_shards(tmp: Path, entries: List[VideoEntry], shard_sets: Dict[str, _ShardSet], shard_target_bytes: int
+                  ) -> Tuple[List[Dict[str, Any]], List[Dict[str, Any]], Dict[str, Dict[str, int]]]:
+    """Every ok clip's frames into its split's shards (``shard_sets`` is filled as shards open,
+    so the caller can close them on failure). Returns the index rows, the video rows (all
+    clips) and per split the counts of clips, samples and shards."""
+    rows: List[Dict[str, Any]] = []
+    video_rows: List[Dict[str, Any]] = []
+    split_counts: Dict[str, Dict[str, int]] = {}
+    for v in entries:
+        vrec = _video_record(v)
+        validate("video", vrec, f"clip {v.video_id}")
+        video_rows.append(vrec)
+        if v.status != "ok":
+            continue
+        if not v.frames:
+            raise ValueError(f"clip {v.video_id}: status ok but no frames")
+        shards = shard_sets.setdefault(v.split, _ShardSet(tmp, v.split, shard_target_bytes))
+        shards.start_video()
+        counts = split_counts.setdefault(v.split, {"videos": 0, "samples": 0, "shards": 0})
+        counts["videos"] += 1
+        frames = sorted(v.frames, key=lambda f: f.frame_index)
+        if len({f.frame_index for f in frames}) != len(frames):
+            raise ValueError(f"clip {v.video_id}: duplicate frame_index")
+        for frame in frames:
+            rows.append(_write_sample(shards, v, frame))
+            counts["samples"] += 1
+    for split, shards in shard_sets.items():
+        shards.close()
+        split_counts[split]["shards"] = len(shards.names)
+    return rows, video_rows, split_counts
+
+
+def _file_entries(tmp: Path) -> List[Dict[str, Any]]:
+    """The manifest's ``files``: every file written so far, with size, sha256 and role."""
+    files = []
+    for path in sorted(p for p in tmp.rglob("*") if p.is_file() and p.name != PARTIAL_MARKER):
+        rel = path.relative_to(tmp).as_posix()
+        role = "shard" if rel.endswith(".tar") else {INDEX: "index", VIDEOS: "videos"}.get(rel, "other")
+        files.append({"path": rel, "size": path.stat().st_size, "sha256": sha256_file(path), "role": role})
+    return files
+
+
 def write_release(
     out_dir: os.PathLike,
     videos: Iterable[VideoEntry],
@@ -248,86 +333,25 @@ def write_release(
     library wrote with no file its manifest does not list (:func:`check_output`); anything else
     raises :class:`OutputError`. A replaced release is swapped atomically where the OS allows it
     (:func:`replace_release`).
+
+    Steps: check the clips → shards → the two tables → the manifest (last) in
+    ``<out>.partial`` → swap into ``out``.
     """
     out = Path(out_dir)
     recover_release(out)
     check_output(out, "release", overwrite=overwrite)
     tmp = out.with_name(out.name + ".partial")
     check_output(tmp, "partial", overwrite=True)
-    entries = sorted(videos, key=lambda v: (SPLITS.index(v.split) if v.split in SPLITS else 99, v.video_id))
-    seen = set()
-    for v in entries:
-        check_id(v.video_id)
-        if v.split not in SPLITS:
-            raise ValueError(f"clip {v.video_id}: split {v.split!r} is not one of {SPLITS}")
-        if v.video_id in seen:
-            raise ValueError(f"clip {v.video_id}: appears twice")
-        seen.add(v.video_id)
-    ok = [v for v in entries if v.status == "ok"]
-    cal_flags = {(v.delta_R is not None) and (v.cali_err_deg is not None) for v in ok}
-    if len(cal_flags) > 1:
-        raise ValueError("some clips carry calibration (delta_R, cali_err_deg) and others do not")
-    calibrated = cal_flags == {True}
-
+    entries, calibrated = _checked_entries(videos)
     if tmp.exists():
         remove_ours(tmp)
     tmp.mkdir(parents=True)
     (tmp / PARTIAL_MARKER).touch()
-
-    rows: List[Dict[str, Any]] = []
-    video_rows: List[Dict[str, Any]] = []
     shard_sets: Dict[str, _ShardSet] = {}
-    split_counts: Dict[str, Dict[str, int]] = {}
     try:
-        for v in entries:
-            vrec = _video_record(v)
-            validate("video", vrec, f"clip {v.video_id}")
-            video_rows.append(vrec)
-            if v.status != "ok":
-                continue
-            if not v.frames:
-                raise ValueError(f"clip {v.video_id}: status ok but no frames")
-            shards = shard_sets.setdefault(v.split, _ShardSet(tmp, v.split, shard_target_bytes))
-            shards.start_video()
-            counts = split_counts.setdefault(v.split, {"videos": 0, "samples": 0, "shards": 0})
-            counts["videos"] += 1
-            frames = sorted(v.frames, key=lambda f: f.frame_index)
-            if len({f.frame_index for f in frames}) != len(frames):
-                raise ValueError(f"clip {v.video_id}: duplicate frame_index")
-            for frame in frames:
-                record = _sample_record(v, frame)
-                key = record["key"]
-                validate("sample", record, f"clip {v.video_id} frame {frame.frame_index}")
-                loc = {"jpg": shards.add(f"{key}.{MEMBER_SUFFIX['jpg']}", frame.jpeg)}
-                loc["json"] = shards.add(f"{key}.json", canonical_json(record))
-                if frame.mask_png is not None:
-                    loc["mask"] = shards.add(f"{key}.{MEMBER_SUFFIX['mask']}", frame.mask_png)
-                row = {k: record[k] for k in ("key", "video_id", "frame_index", "split", "category")}
-                row["shard"] = shards.name
-                start = loc["jpg"]["offset"]
-                last = loc.get("mask", loc["json"])
-                row["sample_offset"], row["sample_size"] = start, last["offset"] + last["size"] - start
-                row["sample_sha256"] = shards.span_sha256(start, start + row["sample_size"])
-                for member in MEMBER_SUFFIX:
-                    m = loc.get(member)
-                    row[f"{member}_offset"] = None if m is None else m["offset"]
-                    row[f"{member}_size"] = None if m is None else m["size"]
-                for col in ("R_sfm", "R_cali", "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg"):
-                    row[col] = record[col]
-                rows.append(row)
-                counts["samples"] += 1
-        for split, shards in shard_sets.items():
-            shards.close()
-            split_counts[split]["shards"] = len(shards.names)
-
+        rows, video_rows, split_counts = _write_shards(tmp, entries, shard_sets, shard_target_bytes)
         pq.write_table(pa.Table.from_pylist(rows, schema=INDEX_SCHEMA), tmp / INDEX)
         pq.write_table(pa.Table.from_pylist(video_rows, schema=VIDEO_SCHEMA), tmp / VIDEOS)
-
-        files = []
-        for path in sorted(p for p in tmp.rglob("*") if p.is_file() and p.name != PARTIAL_MARKER):
-            rel = path.relative_to(tmp).as_posix()
-            role = "shard" if rel.endswith(".tar") else {INDEX: "index", VIDEOS: "videos"}.get(rel, "other")
-            files.append({"path": rel, "size": path.stat().st_size, "sha256": sha256_file(path), "role": role})
         manifest = {
             "format": "acciturn-data",
             "name": name,
@@ -337,9 +361,9 @@ def write_release(
             "calibrated": calibrated,
             "stage1_checkpoint_sha256": stage1_checkpoint_sha256,
             "parent": parent,
-            "categories": sorted({v.category for v in ok}),
+            "categories": sorted({v.category for v in entries if v.status == "ok"}),
             "splits": {s: split_counts[s] for s in SPLITS if s in split_counts},
-            "files": files,
+            "files": _file_entries(tmp),
             "build": {"config": build_config, "config_sha256": sha256_bytes(canonical_json(build_config))},
             "license": license,
         }
