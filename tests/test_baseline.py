@@ -175,8 +175,8 @@ def test_killed_run_resumes_to_identical_weights(calibrated, tmp_path):
 
 def test_rank_shares_are_disjoint_and_equal(calibrated):
     import acciturn_data
-    from acciturn_data.baseline.train import rank_share
     from acciturn_data.pairs import PairSampler
+    from acciturn_data.partition import equal_share as rank_share
 
     pairs = PairSampler.from_dataset(acciturn_data.load(source=str(calibrated)), seed=0).epoch_pairs()
     shares = [rank_share(pairs, r, 3) for r in range(3)]

@@ -108,3 +108,21 @@ def test_non_checkpoint_files_are_one_line(cli, release, run, tmp_path):
         assert rc == 2 and len(err.splitlines()) == 1 and str(bad) in err, err
     rc, _, err = cli("predict", "--checkpoint", run, "--images", tmp_path / "images", "--out", tmp_path / "p.jsonl")
     assert f"the run's checkpoint is {run / 'model.pt'}" in err
+
+
+def test_config_pairs_are_pair_options_recorded_as_before(cli, release, tmp_path):
+    from dataclasses import asdict
+
+    from acciturn_data.baseline.train import run_differences, run_record
+    from acciturn_data.pairs import PairOptions
+
+    cfg = TrainConfig.checked({"pairs": {"pairs_per_video": 3}})
+    assert cfg.pairs == PairOptions(pairs_per_video=3) == TrainConfig(pairs={"pairs_per_video": 3}).pairs
+    full = {"min_gap": 1, "max_gap": None, "min_angle_deg": 0.0, "max_angle_deg": 180.0, "pairs_per_video": 3}
+    assert asdict(cfg)["pairs"] == full  # config.json keeps the JSON object of the runs written before
+    now = run_record("stage1", str(release), cfg)
+    assert now["pairs"] == full
+    assert run_differences(dict(now, pairs={"pairs_per_video": 3}), now) == []  # a run recorded with some keys only
+    assert run_differences(dict(now, pairs=dict(full, min_gap=2)), now) == [f"pairs: {dict(full, min_gap=2)!r} -> {full!r}"]
+    rc, _, err = cli("train", "stage1", "--release", release, "--out", tmp_path / "run", "--set", 'pairs={"gap": 1}')
+    assert rc == 2 and len(err.splitlines()) == 1 and "pairs: unknown key(s) ['gap']" in err, err

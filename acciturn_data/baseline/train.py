@@ -17,6 +17,10 @@ An epoch is ``steps_per_epoch`` optimiser steps when that is set (the epoch's it
 repeated in order when they are fewer than ``steps_per_epoch × batch_size``), otherwise one pass
 over the items (a last partial batch is dropped, unless it is the only one).
 
+What differs between the stages is a :class:`Stage` (:class:`Stage1`, :class:`Stage2`), chosen
+once per run; :func:`train` binds the run folder, restores or starts the model (:class:`_Run`)
+and runs the epochs from where it stands.
+
 Multi-process: start with ``torchrun``; each rank reads its own share of the epoch and
 gradients are averaged by DDP (gloo on CPU, nccl on GPU).
 """
@@ -42,7 +46,7 @@ from tqdm import tqdm
 from .. import load
 from ..errors import CheckpointError, ConfigError, RunMismatchError, SelectionError
 from ..loader import IndexSampler, open_release
-from ..pairs import PairSampler
+from ..pairs import PairOptions, PairSampler
 from ..atomic import read_json_dict, write_atomic, write_atomic_with
 from ..hashing import sha256_bytes
 from ..partition import equal_share
@@ -75,8 +79,11 @@ class TrainConfig:
     checkpoint_every: int = 200
     flip: bool = True  # stage 2 augmentation
     max_inplane_deg: float = 15.0  # stage 2 augmentation
-    pairs: Dict[str, Any] = field(default_factory=lambda: {"min_gap": 1, "max_gap": None, "min_angle_deg": 0.0,
-                                                            "max_angle_deg": 180.0, "pairs_per_video": None})
+    pairs: PairOptions = field(default_factory=PairOptions)  # stage 1; a JSON object of its keys in configs
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.pairs, PairOptions):  # the JSON form: missing keys keep their defaults
+            self.pairs = PairOptions.from_dict(self.pairs)
 
     @classmethod
     def from_file(cls, path: Optional[str], overrides: Optional[Dict[str, Any]] = None) -> "TrainConfig":
@@ -110,16 +117,11 @@ class TrainConfig:
             raise ConfigError(f"{where}: unknown config key(s) {unknown}; keys are {', '.join(sorted(known))}")
         hints = typing.get_type_hints(cls)
         for key, value in data.items():
-            problem = _type_problem(hints[key], value)
+            problem = _type_problem(dict if key == "pairs" else hints[key], value)
             if problem:
                 raise ConfigError(f"{where}: {key}={value!r}: {problem}")
-        pairs = data.get("pairs")
-        if pairs is not None:
-            allowed = set(cls().pairs)
-            bad = sorted(set(pairs) - allowed)
-            if bad:
-                raise ConfigError(f"{where}: pairs: unknown key(s) {bad}; keys are {', '.join(sorted(allowed))}")
-            data = dict(data, pairs=dict(cls().pairs, **pairs))
+        if "pairs" in data:
+            data = dict(data, pairs=PairOptions.from_dict(data["pairs"], where=f"{where}: pairs"))
         cfg = cls(**data)
         for key in ("epochs", "batch_size", "image_size"):
             if getattr(cfg, key) < 1:
@@ -199,6 +201,109 @@ class _EulerItems(torch.utils.data.Dataset):
         return to_tensor(image, self.cfg.image_size), torch.from_numpy(idx[0]), torch.from_numpy(off[0]).float()
 
 
+class Stage:
+    """What differs between the two stages, chosen once per run (:func:`get_stage`): the samples
+    trained on, the order of an epoch, its items, the loss of a batch and how network outputs
+    become camera-from-object rotations ``(B, 3, 3)``."""
+
+    name: str = ""
+
+    def samples(self, release: str, cfg: TrainConfig) -> Any:
+        """The dataset trained on; :class:`~acciturn_data.errors.SelectionError` when empty."""
+        raise NotImplementedError
+
+    def sampler(self, ds: Any, cfg: TrainConfig) -> Any:
+        """The seeded sampler whose ``epoch`` order all ranks share."""
+        raise NotImplementedError
+
+    def epoch_order(self, sampler: Any, epoch: int) -> np.ndarray:
+        """Everything of ``epoch`` in order, across ranks (pairs or dataset positions)."""
+        sampler.set_epoch(epoch)
+        return sampler.indices()
+
+    def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
+        raise NotImplementedError
+
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+        """The batch's loss and its number of images."""
+        raise NotImplementedError
+
+    def rotations(self, output: Any) -> np.ndarray:
+        raise NotImplementedError
+
+    @staticmethod
+    def _nonempty(ds: Any, release: str, selection: str) -> Any:
+        if len(ds) == 0:
+            raise SelectionError(f"{release}: no training samples for {selection}")
+        return ds
+
+
+class Stage1(Stage):
+    """Relative pose: seeded same-clip pairs (``cfg.pairs``), the relative-rotation loss on the
+    6D outputs; rotations are in the network's own frame."""
+
+    name = "stage1"
+
+    def samples(self, release: str, cfg: TrainConfig) -> Any:
+        return self._nonempty(load(split=cfg.split, source=release), release, f"split={cfg.split!r}")
+
+    def sampler(self, ds: Any, cfg: TrainConfig) -> PairSampler:
+        return PairSampler.from_dataset(ds, options=cfg.pairs, seed=cfg.seed, rank=0, world_size=1)
+
+    def epoch_order(self, sampler: PairSampler, epoch: int) -> np.ndarray:
+        sampler.set_epoch(epoch)
+        return sampler.epoch_pairs()
+
+    def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
+        return _PairBatches(ds, share, cfg.image_size)
+
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+        xi, xj, Ri, Rj = data
+        R_hat = rotation_from_6d(net(torch.cat([xi, xj])).double())
+        return relative_loss(R_hat[: len(xi)], R_hat[len(xi):], Ri.double(), Rj.double()), 2 * len(xi)
+
+    def rotations(self, output: Any) -> np.ndarray:
+        return rotation_from_6d(output.double()).numpy()
+
+
+class Stage2(Stage):
+    """Absolute pose: clips with ``cali_err_deg <= cfg.max_cali_err``, shuffled and augmented
+    crops, the bin + offset loss; rotations from the decoded Euler angles (degrees)."""
+
+    name = "stage2"
+
+    def samples(self, release: str, cfg: TrainConfig) -> Any:
+        ds = load(split=cfg.split, max_cali_err=cfg.max_cali_err, source=release)
+        return self._nonempty(ds, release, f"split={cfg.split!r}, max_cali_err={cfg.max_cali_err}")
+
+    def sampler(self, ds: Any, cfg: TrainConfig) -> IndexSampler:
+        return IndexSampler(len(ds), rank=0, world_size=1, shuffle=True, seed=cfg.seed)
+
+    def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
+        return _EulerItems(ds, share, cfg, epoch)
+
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+        x, idx, off = data
+        return bin_loss(net(x), idx, off), len(x)
+
+    def rotations(self, output: Any) -> np.ndarray:
+        from .. import so3
+        from .losses import decode_angles
+
+        ang = decode_angles(output).double().numpy()
+        return so3.euler_to_matrix(ang[:, 0], ang[:, 1], ang[:, 2], degrees=True)
+
+
+STAGES: Dict[str, Stage] = {"stage1": Stage1(), "stage2": Stage2()}
+
+
+def get_stage(name: str) -> Stage:
+    """The :class:`Stage` called ``name`` (``stage1`` | ``stage2``)."""
+    if name not in STAGES:
+        raise ConfigError(f"stage must be stage1 or stage2, not {name!r}")
+    return STAGES[name]
+
+
 def _atomic_save(obj: Dict[str, Any], path: Path) -> None:
     write_atomic_with(path, lambda f: torch.save(obj, f))
 
@@ -208,6 +313,7 @@ RESUMABLE_CHANGES = ("num_workers", "checkpoint_every")
 RUN_CONFIG = "config.json"
 FINAL = "model.pt"
 LAST = "last.pt"
+METRICS = "metrics.csv"
 
 
 def run_record(stage: str, release: str, cfg: TrainConfig) -> Dict[str, Any]:
@@ -233,9 +339,20 @@ def run_differences(recorded: Dict[str, Any], now: Dict[str, Any]) -> List[str]:
             continue
         if f.name not in recorded:
             out.append(f"{f.name}: (not recorded) -> {now[f.name]!r}")
-        elif recorded[f.name] != now[f.name]:
+        elif _recorded_value(f.name, recorded[f.name]) != now[f.name]:
             out.append(f"{f.name}: {recorded[f.name]!r} -> {now[f.name]!r}")
     return out
+
+
+def _recorded_value(key: str, value: Any) -> Any:
+    """A recorded config value as :func:`run_record` writes it now: a ``pairs`` object recorded
+    with some keys only is completed with the defaults."""
+    if key == "pairs" and isinstance(value, dict):
+        try:
+            return PairOptions.from_dict(value).to_dict()
+        except ConfigError:
+            return value
+    return value
 
 
 def _bind_run(out: Path, record: Dict[str, Any], resume: bool, release: str, rank: int) -> bool:
@@ -256,6 +373,112 @@ def _bind_run(out: Path, record: Dict[str, Any], resume: bool, release: str, ran
     return True
 
 
+@dataclass
+class _Progress:
+    """Where a run stands: the next epoch and step in it, and the optimiser steps done so far."""
+
+    epoch: int = 0
+    step: int = 0
+    global_step: int = 0
+
+
+class _Run:
+    """The model, optimiser and progress of one run, and the checkpoints it writes (rank 0 only)."""
+
+    def __init__(self, out: Path, stage: Stage, cfg: TrainConfig, record: Dict[str, Any], rank: int) -> None:
+        self.out, self.stage, self.cfg, self.rank = out, stage, cfg, rank
+        self.identity = {k: record[k] for k in ("release_name", "release_version", "release_manifest_sha256")}
+        torch.manual_seed(cfg.seed)
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        cuda = torch.cuda.is_available()
+        self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if cuda else torch.device("cpu")
+        self.model = build_model(stage.name, cfg.backbone, cfg.init, cfg.weights_path).to(self.device)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.progress = _Progress()
+
+    def restore(self) -> None:
+        """Continue from ``last.pt`` (a damaged file or weights of another model are refused)."""
+        last = self.out / LAST
+        try:
+            state = torch.load(last, map_location="cpu", weights_only=True)
+            self.model.load_state_dict(state["model"])
+            self.opt.load_state_dict(state["optimizer"])
+            self.progress = _Progress(state["epoch"], state["step"], state["global_step"])
+        except Exception as exc:
+            first = (str(exc).strip().splitlines() or [""])[0][:160]
+            raise CheckpointError(f"{last}: cannot resume from it ({type(exc).__name__}: {first}); "
+                                  "choose another --out to train anew") from None
+
+    def save_resume_state(self, epoch: int, step: int) -> None:
+        """``last.pt``: what resuming at ``(epoch, step)`` needs."""
+        if self.rank == 0:
+            _atomic_save({"model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "epoch": epoch,
+                          "step": step, "global_step": self.progress.global_step, "stage": self.stage.name,
+                          "config": asdict(self.cfg), **self.identity}, self.out / LAST)
+
+    def save_final(self) -> Path:
+        """``model.pt`` (weights, no optimiser); the resume state is then removed."""
+        final, last = self.out / FINAL, self.out / LAST
+        if self.rank == 0:
+            _atomic_save({"model": self.model.state_dict(), "stage": self.stage.name, "config": asdict(self.cfg),
+                          "epoch": self.cfg.epochs, "global_step": self.progress.global_step, **self.identity}, final)
+            if last.exists():
+                last.unlink()
+        return final
+
+
+class _RunLog:
+    """``metrics.csv`` (appended to on resume) and TensorBoard events when installed; rank 0 only."""
+
+    def __init__(self, out: Path, stage: str, rank: int) -> None:
+        self.stage, self.file, self.csv, self.tb = stage, None, None, None
+        if rank != 0:
+            return
+        path = out / METRICS
+        new_file = not path.exists()
+        self.file = open(path, "a", newline="")
+        self.csv = csv.writer(self.file)
+        if new_file:
+            self.csv.writerow(["epoch", "step", "global_step", "loss", "images_per_s"])
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tb"))
+        except Exception:  # tensorboard not installed: CSV only
+            self.tb = None
+
+    def step(self, epoch: int, step: int, global_step: int, loss: float, rate: float) -> None:
+        if self.csv:
+            self.csv.writerow([epoch, step, global_step, f"{loss:.6f}", f"{rate:.1f}"])
+            self.file.flush()
+        if self.tb:
+            self.tb.add_scalar(f"{self.stage}/loss", loss, global_step)
+
+    def close(self) -> None:
+        if self.file:
+            self.file.close()
+        if self.tb:
+            self.tb.close()
+
+
+def epoch_steps(n_items: int, cfg: TrainConfig) -> Tuple[int, int]:
+    """``(steps, end)`` of an epoch of ``n_items`` items: ``steps_per_epoch`` steps when set (the
+    items repeat in order up to ``end = steps × batch_size``), else full batches over the items
+    (one partial batch when there are fewer items than a batch)."""
+    batch = cfg.batch_size
+    if cfg.steps_per_epoch and n_items:
+        return cfg.steps_per_epoch, cfg.steps_per_epoch * batch
+    n_steps = n_items // batch if n_items >= batch else (1 if n_items else 0)
+    return n_steps, min(n_steps * batch, n_items)
+
+
+def _epoch_loader(items: torch.utils.data.Dataset, first: int, end: int, cfg: TrainConfig) -> torch.utils.data.DataLoader:
+    """Batches of ``items`` from step ``first`` on (positions past the end wrap around)."""
+    batch_ids = [k % len(items) for k in range(first * cfg.batch_size, end)]
+    return torch.utils.data.DataLoader(items, batch_size=cfg.batch_size, sampler=batch_ids, num_workers=cfg.num_workers,
+                                       drop_last=False, persistent_workers=False)
+
+
 def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, resume: bool = False,
           stop_after_steps: Optional[int] = None) -> Path:
     """Train ``stage`` (``stage1`` | ``stage2``) on ``release`` into the run folder ``out``;
@@ -263,138 +486,66 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, resu
     continued only with ``resume`` and only when its stage, release and config match (see the
     module docstring); a complete one is then returned as it is. ``stop_after_steps`` ends the
     process's work after that many optimiser steps (used to test resuming)."""
-    if stage not in ("stage1", "stage2"):
-        raise ConfigError(f"stage must be stage1 or stage2, not {stage!r}")
+    steps = get_stage(stage)
     rank, world = _dist()
     out = Path(out)
     record = run_record(stage, release, cfg)
     continuing = _bind_run(out, record, resume, release, rank)  # only rank 0 writes into the run folder
-    final = out / FINAL
-    if continuing and final.is_file():
-        return final
-    if stage == "stage1":
-        ds = load(split=cfg.split, source=release)
-        sampler = PairSampler.from_dataset(ds, seed=cfg.seed, rank=0, world_size=1,
-                                           **{k: v for k, v in cfg.pairs.items() if v is not None})
-    else:
-        ds = load(split=cfg.split, max_cali_err=cfg.max_cali_err, source=release)
-        sampler = IndexSampler(len(ds), rank=0, world_size=1, shuffle=True, seed=cfg.seed)
-    if len(ds) == 0:
-        raise SelectionError(f"{release}: no training samples for split={cfg.split!r}"
-                             + (f", max_cali_err={cfg.max_cali_err}" if stage == "stage2" else ""))
-
+    if continuing and (out / FINAL).is_file():
+        return out / FINAL
+    ds = steps.samples(release, cfg)
+    sampler = steps.sampler(ds, cfg)
     out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0))) if torch.cuda.is_available() else torch.device("cpu")
-    model = build_model(stage, cfg.backbone, cfg.init, cfg.weights_path).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start_epoch, start_step, global_step = 0, 0, 0
-    last = out / LAST
-    if continuing and last.exists():
-        try:
-            state = torch.load(last, map_location="cpu", weights_only=True)
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["optimizer"])
-            start_epoch, start_step, global_step = state["epoch"], state["step"], state["global_step"]
-        except Exception as exc:  # a damaged file or weights of another model
-            first = (str(exc).strip().splitlines() or [""])[0][:160]
-            raise CheckpointError(f"{last}: cannot resume from it ({type(exc).__name__}: {first}); "
-                                  "choose another --out to train anew") from None
+    run = _Run(out, steps, cfg, record, rank)
+    if continuing and (out / LAST).exists():
+        run.restore()
     elif rank == 0:
         write_atomic(out / RUN_CONFIG, json.dumps(record, indent=2))
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
-
-    def epoch_items(epoch: int) -> torch.utils.data.Dataset:
-        sampler.set_epoch(epoch)
-        if stage == "stage1":
-            everything = sampler.epoch_pairs()
-        else:
-            everything = sampler.indices()
-        share = equal_share(everything, rank, world)
-        return _PairBatches(ds, share, cfg.image_size) if stage == "stage1" else _EulerItems(ds, share, cfg, epoch)
-
-    metrics_path = out / "metrics.csv"
-    new_file = not metrics_path.exists()
-    metrics = open(metrics_path, "a", newline="") if rank == 0 else None
-    writer = csv.writer(metrics) if metrics else None
-    if writer and new_file:
-        writer.writerow(["epoch", "step", "global_step", "loss", "images_per_s"])
-    tb = None
-    if rank == 0:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            tb = SummaryWriter(str(out / "tb"))
-        except Exception:  # tensorboard not installed: CSV only
-            tb = None
-
-    identity = {k: record[k] for k in ("release_name", "release_version", "release_manifest_sha256")}
-
-    def save(epoch: int, step: int) -> None:
-        if rank == 0:
-            _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch, "step": step,
-                          "global_step": global_step, "stage": stage, "config": asdict(cfg), **identity}, last)
-
-    done_steps = 0
-    for epoch in range(start_epoch, cfg.epochs):
-        items = epoch_items(epoch)
-        batch = cfg.batch_size
-        if cfg.steps_per_epoch and len(items):
-            n_steps, end = cfg.steps_per_epoch, cfg.steps_per_epoch * batch  # items repeat when fewer
-        else:
-            n_steps = len(items) // batch if len(items) >= batch else (1 if len(items) else 0)
-            end = min(n_steps * batch, len(items))
-        first = start_step if epoch == start_epoch else 0
-        if first >= n_steps:
-            continue
-        batch_ids = [k % len(items) for k in range(first * batch, end)]
-        loader = torch.utils.data.DataLoader(items, batch_size=batch, sampler=batch_ids, num_workers=cfg.num_workers,
-                                             drop_last=False, persistent_workers=False)
-        net.train()
-        bar = tqdm(loader, total=n_steps - first, desc=f"{stage} epoch {epoch}", disable=rank != 0 or None)
-        for step, data in enumerate(bar, start=first):
-            t0 = time.perf_counter()
-            data = [d.to(device) for d in data]
-            if stage == "stage1":
-                xi, xj, Ri, Rj = data
-                R_hat = rotation_from_6d(net(torch.cat([xi, xj])).double())
-                loss = relative_loss(R_hat[: len(xi)], R_hat[len(xi):], Ri.double(), Rj.double())
-                n_images = 2 * len(xi)
-            else:
-                x, idx, off = data
-                loss = bin_loss(net(x), idx, off)
-                n_images = len(x)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            global_step += 1
-            done_steps += 1
-            rate = n_images * world / (time.perf_counter() - t0)
-            if writer:
-                writer.writerow([epoch, step + 1, global_step, f"{loss.item():.6f}", f"{rate:.1f}"])
-                metrics.flush()
-            if tb:
-                tb.add_scalar(f"{stage}/loss", loss.item(), global_step)
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-            if step + 1 < n_steps and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0:
-                save(epoch, step + 1)
-            if stop_after_steps is not None and done_steps >= stop_after_steps:
-                return last
-        if epoch + 1 < cfg.epochs:
-            save(epoch + 1, 0)
-    if metrics:
-        metrics.close()
-    if tb:
-        tb.close()
-    if rank == 0:  # the final weights, then the resume state is no longer needed
-        _atomic_save({"model": model.state_dict(), "stage": stage, "config": asdict(cfg), "epoch": cfg.epochs,
-                      "global_step": global_step, **identity}, final)
-        if last.exists():
-            last.unlink()
+    net = torch.nn.parallel.DistributedDataParallel(run.model) if world > 1 else run.model
+    log = _RunLog(out, stage, rank)
+    try:
+        done = _train_epochs(run, net, log, ds, sampler, rank, world, stop_after_steps)
+    finally:
+        log.close()
+    if not done:
+        return out / LAST
+    final = run.save_final()
     if world > 1:
         dist.barrier()
     return final
+
+
+def _train_epochs(run: _Run, net: torch.nn.Module, log: _RunLog, ds: Any, sampler: Any, rank: int, world: int,
+                  stop_after_steps: Optional[int]) -> bool:
+    """The epochs from where ``run`` stands; False when ``stop_after_steps`` ended the work early."""
+    cfg, stage, p = run.cfg, run.stage, run.progress
+    start_epoch, start_step, done_steps = p.epoch, p.step, 0
+    for epoch in range(start_epoch, cfg.epochs):
+        items = stage.items(ds, equal_share(stage.epoch_order(sampler, epoch), rank, world), cfg, epoch)
+        n_steps, end = epoch_steps(len(items), cfg)
+        first = start_step if epoch == start_epoch else 0
+        if first >= n_steps:
+            continue
+        net.train()
+        bar = tqdm(_epoch_loader(items, first, end, cfg), total=n_steps - first, desc=f"{stage.name} epoch {epoch}",
+                   disable=rank != 0 or None)
+        for step, data in enumerate(bar, start=first):
+            t0 = time.perf_counter()
+            loss, n_images = stage.loss(net, [d.to(run.device) for d in data])
+            run.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            run.opt.step()
+            p.global_step += 1
+            done_steps += 1
+            log.step(epoch, step + 1, p.global_step, loss.item(), n_images * world / (time.perf_counter() - t0))
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+            if step + 1 < n_steps and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0:
+                run.save_resume_state(epoch, step + 1)
+            if stop_after_steps is not None and done_steps >= stop_after_steps:
+                return False
+        if epoch + 1 < cfg.epochs:
+            run.save_resume_state(epoch + 1, 0)
+    return True
 
 
 def load_checkpoint(path: "str | Path") -> Tuple[torch.nn.Module, Dict[str, Any]]:
@@ -439,17 +590,10 @@ def load_checkpoint(path: "str | Path") -> Tuple[torch.nn.Module, Dict[str, Any]
 def predict_images(model: torch.nn.Module, stage: str, images: List[Any], size: int, batch_size: int = 64) -> np.ndarray:
     """Camera-from-object rotations ``(N, 3, 3)`` for PIL images (stage 1: the network's own
     frame; stage 2: from the decoded Euler angles)."""
-    from .. import so3
-    from .losses import decode_angles
-
+    steps = get_stage(stage)
     out = []
     with torch.no_grad():
         for start in range(0, len(images), batch_size):
             x = torch.stack([to_tensor(im, size) for im in images[start : start + batch_size]])
-            y = model(x)
-            if stage == "stage1":
-                out.append(rotation_from_6d(y.double()).numpy())
-            else:
-                ang = decode_angles(y).double().numpy()
-                out.append(so3.euler_to_matrix(ang[:, 0], ang[:, 1], ang[:, 2], degrees=True))
+            out.append(steps.rotations(model(x)))
     return np.concatenate(out) if out else np.zeros((0, 3, 3))
