@@ -34,6 +34,8 @@ from scipy.spatial.transform import Rotation
 from acciturn_data import so3
 from acciturn_data.writer import VideoEntry
 
+from .qa import sign_aligned
+
 KINDS = ("flip", "scale", "noise")
 _KEYS = {"share", "kinds", "seed", "splits"}
 
@@ -66,11 +68,9 @@ def turn_axis(R: np.ndarray) -> np.ndarray:
     axis of ``R_0ᵀ R_i`` averaged over frames weighted by angle (sign aligned to the largest)."""
     rel = np.einsum("ji,njk->nik", R[0], R)  # R_0ᵀ R_i
     rv = Rotation.from_matrix(rel).as_rotvec()
-    ref = rv[np.argmax(np.linalg.norm(rv, axis=1))]
-    if np.linalg.norm(ref) < 1e-9:
+    if np.linalg.norm(rv, axis=1).max() < 1e-9:  # no turn: any axis
         return np.array([0.0, 0.0, 1.0])
-    rv = np.where((rv @ ref)[:, None] < 0, -rv, rv)
-    axis = rv.sum(0)
+    axis = sign_aligned(rv).sum(0)
     return axis / np.linalg.norm(axis)
 
 

@@ -73,11 +73,26 @@ class QAOptions:
     min_given_focal_error_gain: float = 0.01  # ... counted only with at least this drop of the reprojection error
 
 
+def per_frame_turn_deg(R: np.ndarray) -> float:
+    """The clip's turn per frame: the median angle (degrees) of the steps ``R_k R_{k-1}ᵀ`` between
+    consecutive rotations ``(K, 3, 3)``; 0 for fewer than two rotations."""
+    steps = so3.angle_of(so3.relative(R[1:], R[:-1]))
+    return float(np.median(steps)) if len(steps) else 0.0
+
+
+def sign_aligned(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` ``(N, 3)`` (rotation vectors or unit axes) with their signs flipped to agree
+    with the longest row: ``v_i · sign(v_i · v_max)``; a row orthogonal to it becomes zero. An
+    axis and its negative describe the same turn; aligned, they can be averaged."""
+    ref = v[np.argmax(np.linalg.norm(v, axis=1))]
+    return v * np.sign(v @ ref)[:, None]
+
+
 def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, float]:
     """Step angles and axis consistency of consecutive rotations ``(K, 3, 3)``."""
     rel = so3.relative(R[1:], R[:-1])  # camera k-1 to camera k
     steps = so3.angle_of(rel)
-    med = float(np.median(steps)) if len(steps) else 0.0
+    med = per_frame_turn_deg(R)
     outliers = 0.0
     if len(steps) >= 3:
         dev = []
@@ -90,9 +105,7 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, fl
     ok = norms > 1e-6
     consistency = 1.0
     if ok.sum() >= 2:
-        u = axes[ok] / norms[ok, None]
-        ref = u[np.argmax(norms[ok])]
-        u = u * np.sign(u @ ref)[:, None]
+        u = sign_aligned(axes[ok]) / norms[ok, None]  # unit axes, aligned to the largest step's
         consistency = float(np.linalg.norm(u.mean(0)))
     half_ratio = 1.0
     if len(steps) >= 6:

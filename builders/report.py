@@ -12,6 +12,9 @@ from typing import Any, Dict, List
 import numpy as np
 
 from acciturn_data import so3
+from acciturn_data.partition import group_positions
+
+from .qa import sign_aligned
 
 
 def turntable_angles(R: np.ndarray) -> tuple:
@@ -27,8 +30,7 @@ def turntable_angles(R: np.ndarray) -> tuple:
     if len(R) < 2:
         return np.zeros(len(R)), np.zeros(len(R))
     v = Rotation.from_matrix(np.swapaxes(R[:-1], 1, 2) @ R[1:]).as_rotvec()
-    ref = v[np.argmax(np.linalg.norm(v, axis=1))]
-    axis = (v * np.sign(v @ ref)[:, None]).sum(0)
+    axis = sign_aligned(v).sum(0)
     axis = axis / (np.linalg.norm(axis) or 1.0)
     e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
@@ -92,11 +94,11 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
                      f"{sfm_s:.1f} | {r['reason'] or ''} |")
     ds = acciturn_data.load(split=None, source=release)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    vids = np.asarray(ds.video_ids)
+    clip_positions = group_positions(ds.video_ids)
     R_sfm = ds.R_sfm()
-    for vid in dict.fromkeys(ds.video_ids):
-        az, el = turntable_angles(R_sfm[vids == vid])
-        frames = np.asarray(ds.frame_indices)[vids == vid]
+    for vid, pos in clip_positions.items():
+        az, el = turntable_angles(R_sfm[pos])
+        frames = np.asarray(ds.frame_indices)[pos]
         axes[0].plot(frames, az, ".-", ms=2, label=f"{vid} (elev. {np.median(el):.0f}°)")
     axes[0].set_xlabel("frame index")
     axes[0].set_ylabel("camera azimuth about the clip's turn axis (deg)")
@@ -108,8 +110,8 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
         axes[1].hist(az, bins=24, range=(-180, 180))
         axes[1].set_xlabel("calibrated azimuth (deg)")
     else:
-        ang = [float(so3.angle_of(so3.relative(R_sfm[i], R_sfm[np.flatnonzero(vids == v)[0]])))
-               for i, v in enumerate(vids)]
+        ang = np.concatenate([np.zeros(0)] + [so3.angle_of(so3.relative(R_sfm[pos], R_sfm[pos[0]]))
+                                              for pos in clip_positions.values()])
         axes[1].hist(ang, bins=18, range=(0, 180))
         axes[1].set_xlabel("rotation from the clip's first frame (deg)")
     axes[1].set_title("pose coverage")

@@ -38,16 +38,17 @@ import json
 import math
 import multiprocessing as mp
 import os
+import time
 import traceback
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-from acciturn_data import so3
-
 from .intrinsics import PLAUSIBLE_FOV_DEG, RESTART_FOVS_DEG, SourceCamera, focal_from_fov, fov_from_focal
+from .qa import per_frame_turn_deg
 
 CropToSource = Tuple[float, float, float]  # (s, x0, y0): x_src = x_crop / s + x0, y_src = y_crop / s + y0
 
@@ -104,6 +105,18 @@ class SfmResult:
 # the clip's one camera in the database
 
 
+@contextmanager
+def _database(db_path: Path) -> Iterator[Any]:
+    """The clip's COLMAP database, open for the ``with`` block and closed after it."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        yield db
+    finally:
+        db.close()
+
+
 def _camera_model(camera: SourceCamera) -> Tuple[str, List[float]]:
     cx, cy = camera.principal_point
     if camera.given:
@@ -126,27 +139,19 @@ def _colmap_camera(camera: SourceCamera, focal_px: Optional[float] = None):
 
 def _set_focal(db_path: Path, camera: SourceCamera, focal_px: float) -> None:
     """Reset the clip's camera in the database to start mapping from ``focal_px``."""
-    import pycolmap
-
-    db = pycolmap.Database.open(str(db_path))
-    try:
+    with _database(db_path) as db:
         (cam,) = db.read_all_cameras()
         fresh = _colmap_camera(camera, focal_px)
         cam.model, cam.width, cam.height, cam.params = fresh.model, fresh.width, fresh.height, fresh.params
         cam.has_prior_focal_length = fresh.has_prior_focal_length
         db.update_camera(cam)
-    finally:
-        db.close()
 
 
 def _keypoints_to_source(db_path: Path, to_source: Optional[Dict[str, CropToSource]]) -> None:
     """Map every image's keypoints (and SIFT affine shapes) from crop to source-frame pixels."""
     if not to_source:
         return
-    import pycolmap
-
-    db = pycolmap.Database.open(str(db_path))
-    try:
+    with _database(db_path) as db:
         for image in db.read_all_images():
             s, x0, y0 = to_source[image.name]
             kp = np.array(db.read_keypoints(image.image_id), dtype=np.float64)
@@ -158,8 +163,6 @@ def _keypoints_to_source(db_path: Path, to_source: Optional[Dict[str, CropToSour
             if kp.shape[1] == 4:  # (x, y, scale, orientation): the orientation does not scale
                 kp[:, 3] *= s
             db.update_keypoints(image.image_id, kp.astype(np.float32))
-    finally:
-        db.close()
 
 
 def _sift_features(db_path: Path, image_dir: Path, names: List[str], camera: SourceCamera, opts: SfmOptions,
@@ -199,9 +202,8 @@ def _learned_features(db_path: Path, image_dir: Path, names: List[str], camera: 
     torch.set_num_threads(max(opts.num_threads, 1))
     extractor = ALIKED(model_name=opts.aliked_model, max_num_keypoints=opts.max_keypoints_learned).eval()
     matcher = LightGlue(features="aliked").eval()
-    db = pycolmap.Database.open(str(db_path))
     feats, ids = {}, {}
-    try:
+    with _database(db_path) as db:
         cam_id = db.write_camera(_colmap_camera(camera))
         sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cam_id)
         rig = pycolmap.Rig()
@@ -232,20 +234,15 @@ def _learned_features(db_path: Path, image_dir: Path, names: List[str], camera: 
                 kp = kp / s + np.array([x0, y0])
             db.write_keypoints(image_id, kp.astype(np.float32))
             feats[name], ids[name] = f, image_id
-    finally:
-        db.close()
 
     def match(pairs: List[tuple]) -> None:
-        db = pycolmap.Database.open(str(db_path))
-        try:
+        with _database(db_path) as db:
             for a, b in pairs:
                 with torch.no_grad():
                     m = matcher({"image0": feats[a], "image1": feats[b]})
                 matches = m["matches"][0].numpy().astype(np.uint32)
                 if len(matches):
                     db.write_matches(ids[a], ids[b], matches)
-        finally:
-            db.close()
 
     return match
 
@@ -366,15 +363,9 @@ def _restart(db_path: Path, image_dir: Path, out: Path, camera: SourceCamera, op
 
 
 def _ordered_rotations(model) -> np.ndarray:
-    images = sorted((im for im in model.images.values() if im.has_pose), key=lambda im: im.name)
-    return np.asarray([np.asarray(im.cam_from_world().rotation.matrix()) for im in images])
-
-
-def per_frame_turn_deg(R: np.ndarray) -> float:
-    """Median angle (degrees) between consecutive rotations ``(K, 3, 3)``: the clip's turn per frame."""
-    if len(R) < 2:
-        return 0.0
-    return float(np.median(so3.angle_of(so3.relative(R[1:], R[:-1]))))
+    """The registered images' cam_from_world rotations ``(K, 3, 3)``, ordered by image name."""
+    R = _registered_rotations(model)
+    return np.asarray([R[name] for name in sorted(R)], dtype=np.float64)
 
 
 def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
@@ -457,124 +448,192 @@ def run_sfm(image_dir: Path, names: List[str], camera: SourceCamera, work: Path,
     then registers fewer than ``fallback_share`` of a clip of at most ``exhaustive_max_frames``
     frames, the clip is matched exhaustively and mapped again, and the model registering more
     frames wins (the sequential one on ties: it has fewer wrong matches across symmetric sides).
+    An unknown focal that needs it is then mapped again from other priors (:func:`_restart`).
     """
-    import time
-
     from PIL import Image  # noqa: F401  (Pillow before pycolmap)
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
+    sigma, work_camera, work_to_source = _work_frame(camera, to_source)
+    db_path = _fresh_database(work)
+    timings: Dict[str, float] = {}
+    t0 = time.perf_counter()
+    match = _extract_features(db_path, image_dir, names, work_camera, opts, mask_dir, work_to_source, work)
+    timings["features_s"] = time.perf_counter() - t0
+    tried = _map_sequential_then_exhaustive(db_path, image_dir, names, work_camera, opts, work, match, timings)
+    chosen = max(tried, key=lambda m: (m.registered, m.kind == "sequential"))
+    best = chosen.model
+    attempts = [_attempt(best, work_camera.focal_prior_px, work_camera.focal_source)]
+    if _needs_restart(best, work_camera, opts, len(names)):
+        t1 = time.perf_counter()
+        if chosen.kind != tried[-1].kind:  # the database holds the other matching: redo the winner's
+            _clear_matches(db_path)
+            match(chosen.kind)
+        best, more = _restart(db_path, image_dir, work / f"sparse-{chosen.kind}-restarts", work_camera, opts, best)
+        attempts += more
+        timings["mapping_restarts_s"] = time.perf_counter() - t1
+    label = f"sequential-{opts.overlap}" if chosen.kind == "sequential" else "exhaustive (sequential registered too few)"
+    cam_record = _camera_record(camera, sigma, _attempts_in_source_frame(attempts, sigma))
+    if best is None:
+        return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
+                         verified_pairs=chosen.verified, timings_s=timings, camera=cam_record)
+    t2 = time.perf_counter()
+    cam_record.update(_refined_camera(best, camera, opts, sigma))
+    timings["camera_checks_s"] = time.perf_counter() - t2
+    R = _registered_rotations(best)
+    return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
+                     mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
+                     verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record)
+
+
+# ---------------------------------------------------------------------------------------------
+# the steps of run_sfm
+
+
+class _Mapping(NamedTuple):
+    """One matching's mapping: ``kind`` (sequential | exhaustive), its largest model (or None),
+    that model's registered frames and the database's verified pairs after the matching."""
+
+    kind: str
+    registered: int
+    model: Any
+    verified: int
+
+
+Matcher = Callable[[str], None]  # match(kind) writes the database's matches for sequential | exhaustive
+
+
+def _work_frame(camera: SourceCamera, to_source: Optional[Dict[str, CropToSource]]
+                ) -> Tuple[float, SourceCamera, Optional[Dict[str, CropToSource]]]:
+    """``(sigma, camera, to_source)`` in the work frame: ``sigma = min(1, median crop scale)``
+    (1 without crops), the camera scaled by it and the crop maps into work-frame pixels."""
     sigma = min(1.0, float(np.median([v[0] for v in to_source.values()]))) if to_source else 1.0
-    source = camera
-    camera = camera.scaled(sigma)
     if to_source:
         to_source = {k: (sc / sigma, x0 * sigma, y0 * sigma) for k, (sc, x0, y0) in to_source.items()}
+    return sigma, camera.scaled(sigma), to_source
+
+
+def _fresh_database(work: Path) -> Path:
+    """``<work>/database.db``, with any earlier database (and its SQLite side files) removed."""
     work.mkdir(parents=True, exist_ok=True)
     db_path = work / "database.db"
     for p in [db_path, work / "database.db-shm", work / "database.db-wal"]:
         p.unlink(missing_ok=True)
-    t: Dict[str, float] = {}
-    t0 = time.perf_counter()
+    return db_path
+
+
+def _clear_matches(db_path: Path) -> None:
+    with _database(db_path) as db:
+        db.clear_matches()
+        db.clear_two_view_geometries()
+
+
+def _sift_match(db_path: Path, kind: str, opts: SfmOptions) -> None:
+    """COLMAP's SIFT matching, exhaustive or each frame with the next ``opts.overlap``."""
+    import pycolmap
+
     matching_options = pycolmap.FeatureMatchingOptions()
     matching_options.num_threads = opts.num_threads
     matching_options.use_gpu = False
+    if kind == "exhaustive":
+        pycolmap.match_exhaustive(db_path, matching_options=matching_options, device=pycolmap.Device.cpu)
+        return
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = opts.overlap
+    pairing.quadratic_overlap = False
+    pycolmap.match_sequential(db_path, matching_options=matching_options, pairing_options=pairing,
+                              device=pycolmap.Device.cpu)
+
+
+def _extract_features(db_path: Path, image_dir: Path, names: List[str], camera: SourceCamera, opts: SfmOptions,
+                      mask_dir: Optional[Path], to_source: Optional[Dict[str, CropToSource]], work: Path) -> Matcher:
+    """Write the clip's camera and keypoints (work-frame pixels) into the database; returns the
+    matcher of the chosen features."""
+    import pycolmap
+
     if opts.features == "sift":
         _sift_features(db_path, image_dir, names, camera, opts, mask_dir, to_source)
-
-        def match(kind: str) -> None:
-            if kind == "exhaustive":
-                pycolmap.match_exhaustive(db_path, matching_options=matching_options, device=pycolmap.Device.cpu)
-            else:
-                pairing = pycolmap.SequentialPairingOptions()
-                pairing.overlap = opts.overlap
-                pairing.quadratic_overlap = False
-                pycolmap.match_sequential(db_path, matching_options=matching_options, pairing_options=pairing,
-                                          device=pycolmap.Device.cpu)
-    elif opts.features == "aliked+lightglue":
+        return lambda kind: _sift_match(db_path, kind, opts)
+    if opts.features == "aliked+lightglue":
         learned = _learned_features(db_path, image_dir, names, camera, opts, mask_dir, to_source)
 
         def match(kind: str) -> None:
             pairs = _pairs(names, kind, opts.overlap)
             learned(pairs)
             pycolmap.verify_matches(db_path, _pairs_file(work, pairs), options=pycolmap.TwoViewGeometryOptions())
-    else:
-        raise ValueError(f"unknown features {opts.features!r}: use sift or aliked+lightglue")
-    t["features_s"] = time.perf_counter() - t0
 
-    def clear_matches() -> None:
-        db = pycolmap.Database.open(str(db_path))
-        try:
-            db.clear_matches()
-            db.clear_two_view_geometries()
-        finally:
-            db.close()
+        return match
+    raise ValueError(f"unknown features {opts.features!r}: use sift or aliked+lightglue")
 
-    tried = []
+
+def _map_sequential_then_exhaustive(db_path: Path, image_dir: Path, names: List[str], camera: SourceCamera,
+                                    opts: SfmOptions, work: Path, match: Matcher,
+                                    timings: Dict[str, float]) -> List[_Mapping]:
+    """Match and map sequentially, then exhaustively when the clip is short enough and the
+    sequential model registered fewer than ``fallback_share`` of its frames; the mappings tried,
+    in order (the database holds the last one's matches)."""
+    tried: List[_Mapping] = []
     for kind in ("sequential", "exhaustive"):
         if kind == "exhaustive":
-            if len(names) > opts.exhaustive_max_frames or (tried and tried[0][1] >= opts.fallback_share * len(names)):
+            if len(names) > opts.exhaustive_max_frames or (tried and tried[0].registered >= opts.fallback_share * len(names)):
                 break
-            clear_matches()
-        t1 = time.perf_counter()
+            _clear_matches(db_path)
+        t0 = time.perf_counter()
         match(kind)
-        t[f"matching_{kind}_s"] = time.perf_counter() - t1
+        timings[f"matching_{kind}_s"] = time.perf_counter() - t0
         verified = _verified_pairs(db_path)
-        t2 = time.perf_counter()
+        t1 = time.perf_counter()
         model = _map_once(db_path, image_dir, work / f"sparse-{kind}", opts, not camera.given, camera.distortion)
-        t[f"mapping_{kind}_s"] = time.perf_counter() - t2
-        tried.append((kind, model.num_reg_images() if model is not None else 0, model, verified))
-    kind, registered, best, verified = max(tried, key=lambda x: (x[1], x[0] == "sequential"))
-    attempts = [_attempt(best, camera.focal_prior_px, camera.focal_source)]
-    if _needs_restart(best, camera, opts, len(names)):
-        t4 = time.perf_counter()
-        if kind != tried[-1][0]:  # the database holds the other matching: redo the winner's
-            clear_matches()
-            match(kind)
-        best, more = _restart(db_path, image_dir, work / f"sparse-{kind}-restarts", camera, opts, best)
-        attempts += more
-        t["mapping_restarts_s"] = time.perf_counter() - t4
-    label = f"sequential-{opts.overlap}" if kind == "sequential" else "exhaustive (sequential registered too few)"
-    for a in attempts:  # work frame → source frame
+        timings[f"mapping_{kind}_s"] = time.perf_counter() - t1
+        tried.append(_Mapping(kind, model.num_reg_images() if model is not None else 0, model, verified))
+    return tried
+
+
+def _attempts_in_source_frame(attempts: List[Dict[str, Any]], sigma: float) -> List[Dict[str, Any]]:
+    """The attempts' focal lengths from work-frame to source-frame pixels (in place)."""
+    for a in attempts:
         a["start_focal_px"] /= sigma
         if a["focal_px"] is not None:
             a["focal_px"] /= sigma
-    cam_record: Dict[str, Any] = {"given": source.given, "focal_prior_px": source.focal_prior_px,
-                                  "focal_source": source.focal_source, "width": source.width, "height": source.height,
-                                  "model": _camera_model(source)[0], "work_scale": sigma, "attempts": attempts}
-    if best is None:
-        return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
-                         verified_pairs=verified, timings_s=t, camera=cam_record)
-    t3 = time.perf_counter()
-    (cam,) = best.cameras.values()
+    return attempts
+
+
+def _camera_record(source: SourceCamera, sigma: float, attempts: List[Dict[str, Any]]) -> Dict[str, Any]:
+    """What :attr:`SfmResult.camera` records before a model exists (source-frame pixels)."""
+    return {"given": source.given, "focal_prior_px": source.focal_prior_px, "focal_source": source.focal_source,
+            "width": source.width, "height": source.height, "model": _camera_model(source)[0], "work_scale": sigma,
+            "attempts": attempts}
+
+
+def _refined_camera(model, source: SourceCamera, opts: SfmOptions, sigma: float) -> Dict[str, Any]:
+    """The model's camera in source-frame pixels (``focal_refined_px``, ``K``, ``extra_params``)
+    and its :func:`camera_checks`."""
+    (cam,) = model.cameras.values()
     K_source = np.diag([1 / sigma, 1 / sigma, 1.0]) @ np.asarray(cam.calibration_matrix())
-    cam_record.update(focal_refined_px=_focal(best) / sigma, K=K_source.tolist(),
-                      extra_params=[float(cam.params[i]) for i in cam.extra_params_idxs()],
-                      checks=camera_checks(best, source, opts, sigma))
-    t["camera_checks_s"] = time.perf_counter() - t3
+    return {"focal_refined_px": _focal(model) / sigma, "K": K_source.tolist(),
+            "extra_params": [float(cam.params[i]) for i in cam.extra_params_idxs()],
+            "checks": camera_checks(model, source, opts, sigma)}
+
+
+def _registered_rotations(model) -> Dict[str, List[List[float]]]:
+    """Image name → cam_from_world rotation (3×3 nested lists) of every registered image."""
     R = {}
-    for image in best.images.values():
+    for image in model.images.values():
         if image.has_pose:
             R[image.name] = np.asarray(image.cam_from_world().rotation.matrix()).tolist()
-    return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
-                     mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
-                     verified_pairs=verified, R=R, timings_s=t, camera=cam_record)
+    return R
 
 
 def _verified_pairs(db_path: Path) -> int:
     """Pairs with at least 15 geometrically verified inliers (``num_verified_image_pairs`` counts all)."""
-    import pycolmap
-
-    db = pycolmap.Database.open(str(db_path))
-    try:
+    with _database(db_path) as db:
         _, geoms = db.read_two_view_geometries()
         return sum(1 for g in geoms if len(g.inlier_matches) >= 15)
-    finally:
-        db.close()
 
 
 def _child(image_dir: str, names: List[str], camera: dict, work: str, opts: dict, mask_dir: Optional[str],
            to_source: Optional[Dict[str, list]], parent_pid: int) -> None:
-    from acciturn_data.writer import write_atomic
+    from acciturn_data.atomic import write_atomic
 
     from .process import die_with_parent
 
