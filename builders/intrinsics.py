@@ -39,8 +39,11 @@ FULL_FRAME_WIDTH_MM = 36.0  # a 35 mm-equivalent focal length is relative to thi
 
 
 def focal_from_fov(width: float, fov_deg: float) -> float:
-    """Focal length (pixels) of a pinhole camera ``width`` pixels wide with horizontal FOV ``fov_deg``."""
-    return float(width) / 2.0 / math.tan(math.radians(fov_deg) / 2.0)
+    """Focal length (pixels) of a pinhole camera ``width`` pixels wide with horizontal FOV ``fov_deg``.
+
+    Every K from a field of view (priors, restarts, renders) comes from here; it uses numpy's
+    tangent (``math.tan`` differs from it in the last bit for a few angles)."""
+    return float(float(width) / 2.0 / np.tan(np.radians(fov_deg) / 2.0))
 
 
 def fov_from_focal(width: float, focal_px: float) -> float:

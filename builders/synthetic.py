@@ -40,6 +40,7 @@ import numpy as np
 from PIL import Image, ImageFilter
 
 from . import procedural
+from .intrinsics import intrinsics_from_fov
 
 MESHES: Dict[str, Dict] = {
     # mesh file in pybullet_data, half-extents after normalisation (mesh axes), and the base
@@ -149,8 +150,8 @@ def _texture_image(spec: str, size: int = 512) -> Image.Image:
 
 
 def intrinsics(size: int, fov_deg: float) -> np.ndarray:
-    f = size / 2 / np.tan(np.radians(fov_deg) / 2)
-    return np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    """K of a square ``size``-pixel render with horizontal FOV ``fov_deg`` (:func:`intrinsics_from_fov`)."""
+    return intrinsics_from_fov(size, size, fov_deg)
 
 
 def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
