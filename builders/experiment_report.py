@@ -13,7 +13,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from acciturn_data.writer import write_atomic
+from acciturn_data.atomic import write_atomic
 
 TARGETS = {"stage2_acc_at_30": 0.85, "stage2_median_deg": 12.0, "stage2_minus_stage1_acc_points": 10.0,
            "cali_err_auroc": 0.95, "filter_gain_acc_points": 5.0}
@@ -100,11 +100,11 @@ def _markdown(r: Dict[str, Any]) -> str:
              "| model | max_cali_err | train clips | val Acc@30° | val median | held-out Acc@30° | held-out median | train s |",
              "|---|---|---|---|---|---|---|---|"]
     for t in r["models"]:
-        lines.append(f"| {t['model']} | {t['max_cali_err'] or '–'} | {t['train_clips'] if t['train_clips'] is not None else 'all'} "
-                     f"| {_pct(t['val_acc_at_30'])} | {_deg(t['val_median_deg'])} | {_pct(t['heldout_acc_at_30'])} "
-                     f"| {_deg(t['heldout_median_deg'])} | {t['train_s']:.0f} |" if t["train_s"] is not None else
-                     f"| {t['model']} | {t['max_cali_err'] or '–'} | | {_pct(t['val_acc_at_30'])} | {_deg(t['val_median_deg'])} "
-                     f"| {_pct(t['heldout_acc_at_30'])} | {_deg(t['heldout_median_deg'])} | |")
+        trained = t["train_s"] is not None  # a model trained in this run: its clips and seconds are known
+        train_clips = ("all" if t["train_clips"] is None else t["train_clips"]) if trained else None
+        cells = [t["model"], t["max_cali_err"] or "–", train_clips, _pct(t["val_acc_at_30"]), _deg(t["val_median_deg"]),
+                 _pct(t["heldout_acc_at_30"]), _deg(t["heldout_median_deg"]), f"{t['train_s']:.0f}" if trained else None]
+        lines.append("|" + "|".join(" " if c is None else f" {c} " for c in cells) + "|")
     au = m["cali_err_auroc_injected"]
     choice = (f"Chosen on validation: max_cali_err = {m['chosen_max_cali_err']} (None: no filter)." if r["chosen_on_val"]
               else "No validation scores (fewer than 2 val clips passed QA): stage 2 without a filter is shown.")
@@ -129,6 +129,16 @@ def _num(x: Optional[float], digits: int = 1) -> str:
     return "–" if x is None else f"{x:.{digits}f}"
 
 
+def _save(fig: Any, out: Path, name: str) -> str:
+    """Lay ``fig`` out, write it to ``out / name`` (110 dpi) and close it; returns ``name``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
 def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chosen: Optional[float]) -> List[str]:
     import matplotlib
 
@@ -145,10 +155,7 @@ def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chos
     ax.axvline(30, color="grey", ls=":")
     ax.set(xlabel="rotation error on held-out images (°)", ylabel="share of images", xlim=(0, 180), title="error CDF")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "error_cdf.png", dpi=110)
-    plt.close(fig)
-    files.append("error_cdf.png")
+    files.append(_save(fig, out, "error_cdf.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4))
     labels = [_tag(t) for t in THRESHOLDS if f"stage2-{_tag(t)}" in results]
@@ -159,10 +166,7 @@ def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chos
         ax.axhline(100 * results["stage1"]["heldout"]["acc_at_30"], color="grey", ls=":", label="stage 1, heldout")
     ax.set(xlabel="max_cali_err (°) of the stage-2 training clips", ylabel="Acc@30° (%)", title="accuracy vs filter")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "acc_vs_max_cali_err.png", dpi=110)
-    plt.close(fig)
-    files.append("acc_vs_max_cali_err.png")
+    files.append(_save(fig, out, "acc_vs_max_cali_err.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4))
     train = [c for c in clips if c["split"] == "train" and c["cali_err_deg"] is not None]
@@ -174,10 +178,7 @@ def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chos
             ax.axvline(t, color="grey", ls=":")
     ax.set(xlabel="calibration error of a training clip (°)", ylabel="clips", title="calibration error, corrupt vs clean")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "cali_err_hist.png", dpi=110)
-    plt.close(fig)
-    files.append("cali_err_hist.png")
+    files.append(_save(fig, out, "cali_err_hist.png"))
 
     shown = [n for n in ("stage1", f"stage2-{_tag(chosen)}") if n in results]
     fig, axes = plt.subplots(1, len(shown), figsize=(4.5 * len(shown), 4), squeeze=False)
@@ -185,8 +186,5 @@ def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chos
         h = results[name]["heldout"]
         ax.scatter(h["azimuth_true"], h["azimuth_pred"], s=6)
         ax.set(xlabel="true azimuth (°)", ylabel="predicted azimuth (°)", title=name, xlim=(-180, 180), ylim=(-180, 180))
-    fig.tight_layout()
-    fig.savefig(out / "azimuth.png", dpi=110)
-    plt.close(fig)
-    files.append("azimuth.png")
+    files.append(_save(fig, out, "azimuth.png"))
     return files

@@ -29,7 +29,6 @@ the same files.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import json
 import shutil
@@ -42,7 +41,9 @@ from PIL import Image, ImageFilter
 from tqdm import tqdm
 
 from acciturn_data import so3
-from acciturn_data.writer import OutputError, write_atomic
+from acciturn_data.atomic import write_atomic
+from acciturn_data.hashing import sha256_bytes
+from acciturn_data.outputs import OutputError
 
 from . import procedural
 from .synthetic import intrinsics, render_views
@@ -86,7 +87,7 @@ def _view_rows(split: str, base: int, n_images: int, views: int, category: str, 
                 raise RuntimeError(f"{image_id}: the object is not in the image")
             bbox = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
             rows.append({"image_id": image_id, "file": f"images/{image_id}.jpg", "mask": f"images/{image_id}.mask.png",
-                         "sha256": hashlib.sha256(buf.getvalue()).hexdigest(), "bbox_xyxy": bbox, "R": R[v].tolist(),
+                         "sha256": sha256_bytes(buf.getvalue()), "bbox_xyxy": bbox, "R": R[v].tolist(),
                          "azimuth": float(a[v]), "elevation": float(e[v]), "inplane": float(t[v]), "category": category,
                          "instance": f"{category}:{inst_seed}", "distance": float(dist[v]), "K": K.tolist()})
             bar.update(1)
@@ -138,7 +139,7 @@ def write_heldout(out: "str | Path", n_test: int = 300, n_calibration: int = 100
         rows = _view_rows(split, base, n, views_per_instance, category, image_size, fov_deg, seed, tmp / "images")
         data = "".join(json.dumps(r) + "\n" for r in rows).encode()
         write_atomic(tmp / f"{split}.jsonl", data)
-        files[f"{split}.jsonl"] = hashlib.sha256(data).hexdigest()
+        files[f"{split}.jsonl"] = sha256_bytes(data)
         counts[split] = len(rows)
     meta = {"benchmark": NAME, "version": VERSION, "category": category, "counts": counts, "files": files,
             "settings": {"image_size": image_size, "fov_deg": fov_deg, "seed": seed, "views_per_instance": views_per_instance,

@@ -25,7 +25,7 @@ import numpy as np
 from PIL import Image
 
 from acciturn_data import so3
-from acciturn_data.writer import write_atomic
+from acciturn_data.atomic import write_atomic
 
 from . import segment
 from .clips import IMAGE_SUFFIXES, Clip, iter_frames
