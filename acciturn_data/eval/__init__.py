@@ -20,7 +20,7 @@ from ..errors import EvalError
 from .benchmarks import BENCHMARKS, Benchmark, Item, get_benchmark, ids_sha256
 from .formats import PredictionFormatError, RotationTable, read_rotations, write_rotations
 from .metrics import by_azimuth, global_alignment, relative_pair_errors_deg, relative_pairs, rotation_errors_deg, summarize
-from ..writer import check_output
+from ..outputs import check_output
 from .report import write_report
 
 __all__ = ["evaluate", "evaluate_model", "parse_calibrate_on", "BENCHMARKS", "get_benchmark",
@@ -84,7 +84,7 @@ def evaluate(
     relative rotations, whatever each clip's SfM frame).
     ``unit``/``convention`` are the file-level defaults for rows that do not say.
     ``out`` must be new, empty, or (with ``overwrite``) a report folder of ours, and not inside
-    or above an input (:func:`acciturn_data.writer.check_output`).
+    or above an input (:func:`acciturn_data.outputs.check_output`).
     """
     if out is not None:  # predictions.jsonl in the report folder is never rewritten by the report
         own = (Path(out) / "predictions.jsonl").resolve()

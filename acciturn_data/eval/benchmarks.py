@@ -17,7 +17,6 @@ items were scored.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from PIL import Image
 
 from .. import so3
 from ..errors import EvalError
+from ..hashing import sha256_bytes
 from .pascal3d import select_objects
 
 
@@ -45,7 +45,7 @@ class Item:
 
 def ids_sha256(ids: List[str]) -> str:
     """sha256 of the sorted ids joined by newlines."""
-    return hashlib.sha256("\n".join(sorted(ids)).encode()).hexdigest()
+    return sha256_bytes("\n".join(sorted(ids)).encode())
 
 
 def _crop(source: "Path | io.BytesIO", bbox: tuple) -> Image.Image:
@@ -87,23 +87,44 @@ class Benchmark:
         return []
 
 
-class Pascal3DCar(Benchmark):
+class _TwoSplitBenchmark(Benchmark):
+    """A benchmark scored on the items of ``scored_split`` whose calibration items are drawn
+    from ``calibration_split``; subclasses read a split's items in ``_items``."""
+
+    scored_split = "test"
+    calibration_split = "train"
+
+    def _items(self, data: str, split: str) -> List[Item]:
+        raise NotImplementedError
+
+    def _calibration_pool(self, data: str) -> str:
+        """How an error message names the calibration pool."""
+        return f"the {self.calibration_split} split"
+
+    def items(self, data: str, split: str = "test") -> List[Item]:
+        return self._items(data, self.scored_split)
+
+    def train_ids(self, data: str) -> List[str]:
+        return [it.image_id for it in self._items(data, self.calibration_split)]
+
+    def calibration_items(self, data: str, n: int, seed: int) -> List[Item]:
+        """``n`` items of the calibration split drawn with ``seed``."""
+        return _draw(self._items(data, self.calibration_split), n, seed,
+                     f"{self.name}: asked for {n} calibration items, {self._calibration_pool(data)}")
+
+
+class Pascal3DCar(_TwoSplitBenchmark):
+    """PASCAL3D+ cars: scored on val, calibrated on train items (the paper's 100 train images)."""
+
+    scored_split = "val"
+    calibration_split = "train"
+
     def __init__(self, source: str, name: str, description: str) -> None:
         self.source, self.name, self.description = source, name, description
 
     def _items(self, data: str, split: str) -> List[Item]:
         objs = select_objects(Path(data), self.source, split)
         return [Item(o.image_id, o.R, o.azimuth, None, _crop_loader(o.image_path, o.bbox)) for o in objs]
-
-    def items(self, data: str, split: str = "test") -> List[Item]:
-        return self._items(data, "val")
-
-    def train_ids(self, data: str) -> List[str]:
-        return [it.image_id for it in self._items(data, "train")]
-
-    def calibration_items(self, data: str, n: int, seed: int) -> List[Item]:
-        """``n`` train items drawn with ``seed`` (the paper's 100 PASCAL3D+ train images)."""
-        return _draw(self._items(data, "train"), n, seed, f"{self.name}: asked for {n} calibration items, the train split")
 
 
 class TurntableHeldout(Benchmark):
@@ -124,17 +145,22 @@ class TurntableHeldout(Benchmark):
         return out
 
 
-class SyntheticHeldout(Benchmark):
+class SyntheticHeldout(_TwoSplitBenchmark):
     """A folder written by ``builders.heldout``: ``benchmark.json`` (name, version, the sha256 of
-    each list), ``test.jsonl`` (scored), ``calibration.jsonl`` (the calibration split) and
-    ``images/``. Rows give ``image_id``, ``file``, ``sha256`` of the image, ``bbox_xyxy``
+    each list), ``test.jsonl`` (scored), ``calibration.jsonl`` (the calibration split; all 100
+    with the default ``train:100``) and ``images/``. Rows give ``image_id``, ``file``, ``sha256`` of the image, ``bbox_xyxy``
     (integer pixel edges) and ``R`` (camera-from-object, OpenCV axes); the lists are checked
     against their recorded sha256 and every image against its own when it is loaded."""
 
     version = 1
+    scored_split = "test"
+    calibration_split = "calibration"
 
     def __init__(self, name: str, description: str) -> None:
         self.name, self.description = name, description
+
+    def _calibration_pool(self, data: str) -> str:
+        return str(data)
 
     def _meta(self, root: Path) -> Dict:
         path = root / "benchmark.json"
@@ -160,7 +186,7 @@ class SyntheticHeldout(Benchmark):
         except OSError as exc:
             raise EvalError(f"{path}: cannot read it ({exc.strerror})") from None
         expected = meta.get("files", {}).get(name)
-        if hashlib.sha256(raw).hexdigest() != expected:
+        if sha256_bytes(raw) != expected:
             raise EvalError(f"{path}: its sha256 differs from the one in benchmark.json (the ground truth was changed)")
         items = []
         for n, line in enumerate(raw.decode("utf-8").splitlines(), 1):
@@ -178,21 +204,11 @@ class SyntheticHeldout(Benchmark):
             items.append(Item(image_id, R, az, None, _checked_crop_loader(image, sha, bbox)))
         return items
 
-    def items(self, data: str, split: str = "test") -> List[Item]:
-        return self._items(data, "test")
-
-    def train_ids(self, data: str) -> List[str]:
-        return [it.image_id for it in self._items(data, "calibration")]
-
-    def calibration_items(self, data: str, n: int, seed: int) -> List[Item]:
-        """``n`` calibration items drawn with ``seed`` (all 100 with the default ``train:100``)."""
-        return _draw(self._items(data, "calibration"), n, seed, f"{self.name}: asked for {n} calibration items, {data}")
-
 
 def _checked_crop_loader(path: Path, sha256: str, bbox: tuple) -> Callable[[], Image.Image]:
     def load() -> Image.Image:
         data = path.read_bytes()
-        if hashlib.sha256(data).hexdigest() != sha256:
+        if sha256_bytes(data) != sha256:
             raise EvalError(f"{path}: its sha256 differs from the benchmark's record")
         return _crop(io.BytesIO(data), bbox)
     return load

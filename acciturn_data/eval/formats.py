@@ -13,10 +13,9 @@ Every rotation is converted to the acciturn convention (camera-from-object, Open
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Container, Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from .. import so3
 from ..errors import AcciturnError
+from ..hashing import sha256_bytes
 from ..schema import schema_errors
 
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
@@ -156,92 +156,146 @@ def read_rotations(
     path = Path(path)
     data = path.read_bytes()
     text = data.decode("utf-8-sig", errors="replace")
-    is_csv = path.suffix.lower() == ".csv"
-    problems: List[str] = []
-    ids: List[str] = []
-    mats: List[np.ndarray] = []
-    scores: List[Optional[float]] = []
-    first_line: Dict[str, int] = {}
-    euler_abs_max, euler_rows_deg, euler_rows_implicit = 0.0, 0, 0
-    for n, row, error in (_rows_csv(text) if is_csv else _rows_jsonl(text)):
-        if error:
-            problems.append(error)
-            continue
+    table = _Collected()
+    for n, row, error in (_rows_csv(text) if path.suffix.lower() == ".csv" else _rows_jsonl(text)):
+        problem = error or table.add(n, row, default_unit, default_convention, orthonormal_tol)
+        if problem:
+            table.problems.append(problem)
+    table.problems += table.euler_unit_problems() + table.id_problems(expected_ids, required_ids)
+    if not table.ids and not table.problems:
+        table.problems.append("no rows")
+    if table.problems:
+        raise PredictionFormatError(str(path), table.problems)
+    return RotationTable(table.ids, np.stack(table.mats), table.scores, str(path), sha256_bytes(data))
+
+
+# ---------------------------------------------------------------------------------------------
+# the steps of read_rotations
+
+
+@dataclass
+class _Collected:
+    """What reading a file collects: the accepted rows' ids, rotations (acciturn convention) and
+    scores, the line each id first appears on, every problem so far, and the Euler rows in
+    degrees (how many, how many without a ``unit``, their largest absolute angle)."""
+
+    ids: List[str] = field(default_factory=list)
+    mats: List[np.ndarray] = field(default_factory=list)
+    scores: List[Optional[float]] = field(default_factory=list)
+    first_line: Dict[str, int] = field(default_factory=dict)
+    problems: List[str] = field(default_factory=list)
+    euler_rows_deg: int = 0
+    euler_rows_implicit: int = 0
+    euler_abs_max: float = 0.0
+
+    def add(self, n: int, row: Any, default_unit: str, default_convention: str, orthonormal_tol: float) -> Optional[str]:
+        """Take the row on line ``n``, or return its problem (an id with a bad rotation still
+        counts as given: a later row with it is a duplicate)."""
         image_id = row.get("image_id") if isinstance(row, dict) else None
         where = f"line {n}" + (f" (image_id {image_id})" if image_id else "")
-        if not _finite([v for k, v in row.items() if k in ("R", "quat", *EULER)] if isinstance(row, dict) else []):
-            problems.append(f"{where}: NaN, inf or missing number in the rotation")
-            continue
-        errs = schema_errors("prediction", row)
-        if errs:
-            if isinstance(row, dict) and sum(k in row for k in ("R", "quat", "azimuth")) != 1:
-                errs = ["give exactly one of R, quat, or azimuth+elevation+inplane"] + [e for e in errs if "oneOf" not in e and "valid under" not in e]
-            problems.append(f"{where}: " + "; ".join(errs))
-            continue
-        if image_id in first_line:
-            problems.append(f"{where}: duplicate image_id (first on line {first_line[image_id]})")
-            continue
-        first_line[image_id] = n
-        convention = row.get("convention", default_convention)
+        problem = _row_problem(row, where) or self._duplicate(image_id, where)
+        if problem:
+            return problem
+        self.first_line[image_id] = n
         unit = row.get("unit", default_unit)
-        if "R" in row:
-            R = np.asarray(row["R"], dtype=np.float64)
-            dev = float(np.abs(R.T @ R - np.eye(3)).max())
-            det = float(np.linalg.det(R))
-            if dev > orthonormal_tol or abs(det - 1) > orthonormal_tol:
-                problems.append(f"{where}: R is not a rotation (max |RᵀR - I| = {dev:.3g}, det = {det:.4g}; tolerance {orthonormal_tol})")
-                continue
-            R = so3.project_to_so3(R)
-        elif "quat" in row:
-            q = np.asarray(row["quat"], dtype=np.float64)
-            if np.linalg.norm(q) < 1e-6:
-                problems.append(f"{where}: zero quaternion")
-                continue
-            R = so3.matrix_from_quat(q)
-        else:
-            a, e, t = (float(row[k]) for k in EULER)
-            limit_e = 90.0 if unit == "deg" else math.pi / 2
-            limit = 360.0 if unit == "deg" else 2 * math.pi
-            bad = [f"{k} {v:g}" for k, v in (("azimuth", a), ("inplane", t)) if abs(v) > limit + 1e-6]
-            if abs(e) > limit_e + 1e-6:
-                bad.append(f"elevation {e:g}")
-            if bad:
-                hint = " (degrees given with unit rad?)" if unit == "rad" else ""
-                problems.append(f"{where}: {', '.join(bad)} out of range for unit {unit}{hint}")
-                continue
-            if unit == "deg":
-                euler_rows_deg += 1
-                euler_rows_implicit += "unit" not in row  # a row stating "unit": "deg" is taken at its word
-                euler_abs_max = max(euler_abs_max, abs(a), abs(e), abs(t))
-            R = so3.euler_to_matrix(a, e, t, degrees=unit == "deg")
-            convention = "acciturn"  # Euler angles mean the PASCAL3D+ viewpoint in both conventions
-        if convention == "pascal3d":
-            R = _FLIP_YZ @ R
-        ids.append(image_id)
-        mats.append(R)
-        scores.append(row.get("score"))
-    if euler_rows_implicit and euler_abs_max <= math.pi + 1e-9:
-        problems.append(f"all {euler_rows_deg} Euler row(s) in degrees lie within ±{math.pi:.4f}: radians given with unit deg? "
-                        '(give unit rad; rows that really are small angles in degrees may say "unit": "deg")')
-    if expected_ids is not None:
-        for k in ids:
-            if k not in expected_ids:
-                problems.append(f"line {first_line[k]} (image_id {k}): unknown image_id for this benchmark")
-    if required_ids is not None:
-        missing = [k for k in required_ids if k not in first_line]
-        if missing:
-            shown = ", ".join(missing[:20]) + (f", ... ({len(missing)} in all)" if len(missing) > 20 else "")
-            problems.append(f"missing predictions for {len(missing)} image_id(s): {shown}")
-    if not ids and not problems:
-        problems.append("no rows")
-    if problems:
-        raise PredictionFormatError(str(path), problems)
-    return RotationTable(ids, np.stack(mats), scores, str(path), hashlib.sha256(data).hexdigest())
+        R, problem = _rotation(row, where, unit, row.get("convention", default_convention), orthonormal_tol)
+        if problem:
+            return problem
+        if "R" not in row and "quat" not in row and unit == "deg":  # Euler angles in degrees
+            self.euler_rows_deg += 1
+            self.euler_rows_implicit += "unit" not in row  # a row stating "unit": "deg" is taken at its word
+            self.euler_abs_max = max(self.euler_abs_max, *(abs(float(row[k])) for k in EULER))
+        self.ids.append(image_id)
+        self.mats.append(R)
+        self.scores.append(row.get("score"))
+        return None
+
+    def _duplicate(self, image_id: Optional[str], where: str) -> Optional[str]:
+        if image_id in self.first_line:
+            return f"{where}: duplicate image_id (first on line {self.first_line[image_id]})"
+        return None
+
+    def euler_unit_problems(self) -> List[str]:
+        """Euler rows taken as degrees that all lie within ±π: probably radians."""
+        if self.euler_rows_implicit and self.euler_abs_max <= math.pi + 1e-9:
+            return [f"all {self.euler_rows_deg} Euler row(s) in degrees lie within ±{math.pi:.4f}: radians given with unit deg? "
+                    '(give unit rad; rows that really are small angles in degrees may say "unit": "deg")']
+        return []
+
+    def id_problems(self, expected_ids: Optional[Container[str]], required_ids: Optional[Iterable[str]]) -> List[str]:
+        """Accepted ids the benchmark does not know, then the required ids no row gives."""
+        problems = []
+        if expected_ids is not None:
+            for k in self.ids:
+                if k not in expected_ids:
+                    problems.append(f"line {self.first_line[k]} (image_id {k}): unknown image_id for this benchmark")
+        if required_ids is not None:
+            missing = [k for k in required_ids if k not in self.first_line]
+            if missing:
+                shown = ", ".join(missing[:20]) + (f", ... ({len(missing)} in all)" if len(missing) > 20 else "")
+                problems.append(f"missing predictions for {len(missing)} image_id(s): {shown}")
+        return problems
+
+
+def _row_problem(row: Any, where: str) -> Optional[str]:
+    """A row's non-finite numbers or schema errors (one message), or None."""
+    if not _finite([v for k, v in row.items() if k in ("R", "quat", *EULER)] if isinstance(row, dict) else []):
+        return f"{where}: NaN, inf or missing number in the rotation"
+    errs = schema_errors("prediction", row)
+    if not errs:
+        return None
+    if isinstance(row, dict) and sum(k in row for k in ("R", "quat", "azimuth")) != 1:
+        errs = ["give exactly one of R, quat, or azimuth+elevation+inplane"] + [e for e in errs if "oneOf" not in e and "valid under" not in e]
+    return f"{where}: " + "; ".join(errs)
+
+
+def _rotation(row: Dict[str, Any], where: str, unit: str, convention: str,
+              orthonormal_tol: float) -> Tuple[Optional[np.ndarray], Optional[str]]:
+    """``(R, None)``: the row's rotation in the acciturn convention, or ``(None, problem)``.
+    Euler angles mean the PASCAL3D+ viewpoint in both conventions."""
+    if "R" in row:
+        R, problem = _from_matrix(row["R"], where, orthonormal_tol)
+    elif "quat" in row:
+        R, problem = _from_quat(row["quat"], where)
+    else:
+        return _from_euler(*(float(row[k]) for k in EULER), where=where, unit=unit)
+    if R is not None and convention == "pascal3d":
+        R = _FLIP_YZ @ R
+    return R, problem
+
+
+def _from_matrix(rows: Any, where: str, orthonormal_tol: float) -> Tuple[Optional[np.ndarray], Optional[str]]:
+    R = np.asarray(rows, dtype=np.float64)
+    dev = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if dev > orthonormal_tol or abs(det - 1) > orthonormal_tol:
+        return None, f"{where}: R is not a rotation (max |RᵀR - I| = {dev:.3g}, det = {det:.4g}; tolerance {orthonormal_tol})"
+    return so3.project_to_so3(R), None
+
+
+def _from_quat(quat: Any, where: str) -> Tuple[Optional[np.ndarray], Optional[str]]:
+    q = np.asarray(quat, dtype=np.float64)
+    if np.linalg.norm(q) < 1e-6:
+        return None, f"{where}: zero quaternion"
+    return so3.matrix_from_quat(q), None
+
+
+def _from_euler(a: float, e: float, t: float, *, where: str, unit: str) -> Tuple[Optional[np.ndarray], Optional[str]]:
+    """Azimuth, elevation, in-plane angle in ``unit``, range-checked (±360° azimuth and in-plane, ±90° elevation)."""
+    limit_e = 90.0 if unit == "deg" else math.pi / 2
+    limit = 360.0 if unit == "deg" else 2 * math.pi
+    bad = [f"{k} {v:g}" for k, v in (("azimuth", a), ("inplane", t)) if abs(v) > limit + 1e-6]
+    if abs(e) > limit_e + 1e-6:
+        bad.append(f"elevation {e:g}")
+    if bad:
+        hint = " (degrees given with unit rad?)" if unit == "rad" else ""
+        return None, f"{where}: {', '.join(bad)} out of range for unit {unit}{hint}"
+    return so3.euler_to_matrix(a, e, t, degrees=unit == "deg"), None
 
 
 def write_rotations(path: "str | Path", ids: Sequence[str], R: np.ndarray) -> Path:
     """Write rotations (acciturn convention) as JSONL rows ``{"image_id", "R", "convention"}``."""
-    from ..writer import write_atomic
+    from ..atomic import write_atomic
 
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     rows = [json.dumps({"image_id": image_id, "R": M.tolist(), "convention": "acciturn"}) + "\n" for image_id, M in zip(ids, R)]

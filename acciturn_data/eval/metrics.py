@@ -11,6 +11,7 @@ from typing import Any, Dict, List, Tuple
 import numpy as np
 
 from .. import so3
+from ..partition import group_positions
 
 ACC_THRESHOLD_DEG = 30.0  # π/6
 
@@ -53,7 +54,7 @@ def summarize(errors_deg: np.ndarray, bootstrap: int = 1000, seed: int = 0) -> D
 def by_azimuth(errors_deg: np.ndarray, azimuth_deg: np.ndarray, bins: int = 12) -> List[Dict[str, Any]]:
     """Acc@30° and median per ground-truth azimuth bin over [-180°, 180°)."""
     e = np.asarray(errors_deg, dtype=np.float64)
-    a = (np.asarray(azimuth_deg, dtype=np.float64) + 180.0) % 360.0 - 180.0
+    a = so3.wrap_deg(azimuth_deg)
     edges = np.linspace(-180.0, 180.0, bins + 1)
     which = np.clip(np.digitize(a, edges) - 1, 0, bins - 1)
     rows = []
@@ -77,10 +78,8 @@ def global_alignment(R_pred: np.ndarray, R_gt: np.ndarray, refine: bool = False)
 def relative_pairs(groups: np.ndarray) -> np.ndarray:
     """Positions ``(P, 2)`` of the pairs i < j within each group, in the order of
     :func:`relative_pair_errors_deg`."""
-    groups = np.asarray(groups)
     out = []
-    for g in dict.fromkeys(groups.tolist()):
-        sel = np.flatnonzero(groups == g)
+    for sel in group_positions(np.asarray(groups)).values():
         if len(sel) > 1:
             i, j = np.triu_indices(len(sel), k=1)
             out.append(np.stack([sel[i], sel[j]], 1))
@@ -90,10 +89,8 @@ def relative_pairs(groups: np.ndarray) -> np.ndarray:
 def relative_pair_errors_deg(R_pred: np.ndarray, R_gt: np.ndarray, groups: np.ndarray) -> np.ndarray:
     """Errors of relative rotations ``R_i R_jᵀ`` over all pairs i < j within each group
     (clip), degrees. Invariant to any per-clip right-multiplied frame of either side."""
-    groups = np.asarray(groups)
     out = []
-    for g in dict.fromkeys(groups.tolist()):
-        sel = np.flatnonzero(groups == g)
+    for sel in group_positions(np.asarray(groups)).values():
         if len(sel) > 1:
             out.append(so3.pairwise_relative_errors_deg(R_pred[sel], R_gt[sel]))
     return np.concatenate(out) if out else np.zeros(0)

@@ -13,6 +13,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from ..atomic import write_atomic
 from .metrics import ACC_THRESHOLD_DEG
 
 
@@ -70,7 +71,7 @@ def write_report(out_dir: "str | Path", report: Dict[str, Any], ids: Sequence[Un
     bench = report["benchmark"]
     report["files"] = ["report.json", "report.md", "per_image.csv"] + _plots(
         out, errors, azimuth, f"{bench['name']} v{bench['version']}")
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    write_atomic(out / "report.json", json.dumps(report, indent=2) + "\n")
     m = report["metrics"]
     ci = m.get("ci95", {})
     lines = [
@@ -100,5 +101,5 @@ def write_report(out_dir: "str | Path", report: Dict[str, Any], ids: Sequence[Un
             if row["n"]:
                 lines.append(f"| [{row['azimuth_deg'][0]:.0f}, {row['azimuth_deg'][1]:.0f}) | {row['n']} | "
                              f"{100 * row['acc_at_30']:.1f}% | {row['median_deg']:.2f} |")
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    write_atomic(out / "report.md", "\n".join(lines) + "\n")
     return out
