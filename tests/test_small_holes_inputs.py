@@ -11,29 +11,19 @@ from builders.clips import read_clip_list
 from builders.segment import given_masks
 
 
-@pytest.mark.parametrize("body,message", [
-    ("clip_id,path,category\na,x,car\nb,y,car,extra\n", ":3: 1 more cell(s) than the header has columns"),
-    ("clip_id,path,category,fx\na,x,car,1.5\n\nb,y,car,wide\n", ":4: fx must be a number, not 'wide'"),
-    ("clip_id,path,category\na.b,x,car\n", ":2: invalid video id 'a.b'"),
-    ("clip_id,path,category\na,x,car\na,y,car\n", ":3: duplicate clip_id a (first at "),
-    ("clip_id,path,path\na,x,y\n", ":1: header repeats column(s) ['path']"),
-    ("clip_id,path,stride\na,x,0\n", ":2: stride and max_frames must be at least 1"),
+@pytest.mark.parametrize("suffix,body,message", [
+    (".csv", "clip_id,path,category\na,x,car\nb,y,car,extra\n", ":3: 1 more cell(s) than the header has columns"),
+    (".csv", "clip_id,path,category,fx\na,x,car,1.5\n\nb,y,car,wide\n", ":4: fx must be a number, not 'wide'"),
+    (".csv", "clip_id,path,category\na.b,x,car\n", ":2: invalid video id 'a.b'"),
+    (".csv", "clip_id,path,category\na,x,car\na,y,car\n", ":3: duplicate clip_id a (first at "),
+    (".csv", "clip_id,path,path\na,x,y\n", ":1: header repeats column(s) ['path']"),
+    (".csv", "clip_id,path,stride\na,x,0\n", ":2: stride and max_frames must be at least 1"),
+    (".jsonl", '{"clip_id": "a", "path": "x"}\n{"clip_id": "b", "path": \n', ":2: not valid JSON"),
+    (".jsonl", '{"clip_id": "a", "path": "x"}\n\n["b", "y"]\n', ":3: expected an object"),
+    (".jsonl", '{"clip_id": "a", "path": "x", "max_frames": "ten"}\n', ":1: max_frames must be an integer, not 'ten'"),
 ])
-def test_clip_list_errors_name_file_and_line(tmp_path, body, message):
-    path = tmp_path / "clips.csv"
-    path.write_text(body)
-    with pytest.raises(ValueError) as err:
-        read_clip_list(path)
-    assert str(err.value).startswith(str(path)) and message in str(err.value), str(err.value)
-
-
-@pytest.mark.parametrize("body,message", [
-    ('{"clip_id": "a", "path": "x"}\n{"clip_id": "b", "path": \n', ":2: not valid JSON"),
-    ('{"clip_id": "a", "path": "x"}\n\n["b", "y"]\n', ":3: expected an object"),
-    ('{"clip_id": "a", "path": "x", "max_frames": "ten"}\n', ":1: max_frames must be an integer, not 'ten'"),
-])
-def test_jsonl_clip_list_errors_name_file_and_line(tmp_path, body, message):
-    path = tmp_path / "clips.jsonl"
+def test_clip_list_errors_name_file_and_line(tmp_path, suffix, body, message):
+    path = tmp_path / f"clips{suffix}"
     path.write_text(body)
     with pytest.raises(ValueError) as err:
         read_clip_list(path)
