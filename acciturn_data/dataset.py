@@ -28,14 +28,11 @@ from .format import INDEX, MEMBER_SUFFIX, SPLITS
 from .hashing import sha256_bytes
 from .partition import part_number
 from .release import Release, Selection, open_release
+from .sample_fields import SampleFields
 from .schema import fast_schema_errors
 from .sources import Source
 
 __all__ = ["AcciTurnDataset", "IndexSampler", "load"]
-
-
-def _matrix_or_none(x: Any) -> Optional[np.ndarray]:
-    return None if x is None else np.asarray(x, dtype=np.float64)
 
 
 class AcciTurnDataset:
@@ -84,7 +81,8 @@ class AcciTurnDataset:
         self.decode_mask, self.transform, self.validate_records = decode_mask, transform, validate_records
         self.rank, self.world_size = rank, world_size
         self._epoch = _SharedEpoch()
-        cols = rows.to_pydict()
+        cols = rows.select(["key", "video_id", "frame_index", "shard", "sample_offset", "sample_size", "sample_sha256",
+                            *(f"{m}_{what}" for m in MEMBER_SUFFIX for what in ("offset", "size"))]).to_pydict()
         self.keys: List[str] = cols["key"]
         self.video_ids: List[str] = cols["video_id"]
         self.frame_indices = np.asarray(cols["frame_index"], dtype=np.int64)
@@ -156,11 +154,12 @@ class AcciTurnDataset:
     def __getstate__(self) -> Dict[str, Any]:
         state = dict(self.__dict__)
         state["_handles"] = {}
+        state.pop("_sample_fields", None)  # rebuilt where it is needed, not shipped to workers
         return state
 
     def R_sfm(self) -> np.ndarray:
         """All selected samples' SfM rotations, ``(N, 3, 3)``, from the index (no shard reads)."""
-        return np.asarray(self.rows["R_sfm"].to_pylist(), dtype=np.float64).reshape(-1, 3, 3)
+        return self._fields().matrices["R_sfm"][0].copy()
 
     def prefetch(self) -> None:
         """Make every needed shard local (downloads them for remote sources)."""
@@ -233,22 +232,42 @@ class AcciTurnDataset:
         start = off - self._span[0][i]
         return bytes(data[start : start + size])
 
-    def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
+    def _fields(self) -> SampleFields:
+        fields = self.__dict__.get("_sample_fields")
+        if fields is None:
+            try:
+                fields = self._sample_fields = SampleFields(self.rows)
+            except (ValueError, pa.ArrowException) as exc:
+                raise ReleaseError(f"{self.release.files.describe()}/{INDEX}: a matrix column is not 3x3 ({exc})") from None
+        return fields
+
+    def _check_record(self, i: int, raw: Optional[bytes], fields: SampleFields) -> None:
+        """First read of sample ``i`` in this process: parse its record, check it against the
+        schema (``validate_records``) and the index, and keep what only the record holds."""
         shard, key = self._shard[i], self.keys[i]
-        data = self._sample_bytes(i, buf, base)
-        raw = self._member(i, "json", data)
         try:
-            record = json.loads(raw)
+            record = json.loads(raw if raw is not None else b"")
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ReleaseError(f"{self._path(shard)}: member {key}.json is not JSON ({exc})") from None
         if self.validate_records and not self._checked[i]:
             errors = fast_schema_errors("sample", record)
             if errors:
                 raise ReleaseError(f"{self._path(shard)}: member {key}.json violates the sample schema: " + "; ".join(errors))
-            # the span's sha256 is checked on every read, so these exact bytes need no second check
             self._checked[i] = 1
-        if record["key"] != key:
-            raise ReleaseError(f"{self._path(shard)}: member {key}.json holds the record of {record['key']}")
+        if not isinstance(record, dict) or record.get("key") != key:
+            got = record.get("key") if isinstance(record, dict) else type(record).__name__
+            raise ReleaseError(f"{self._path(shard)}: member {key}.json holds the record of {got}")
+        field = fields.disagreement(i, record)
+        if field is not None:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.json and {INDEX} disagree on {field}")
+        fields.keep(i, record)
+
+    def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
+        shard, key = self._shard[i], self.keys[i]
+        data = self._sample_bytes(i, buf, base)  # sha256-checked on every read
+        fields = self._fields()
+        if not fields.parsed[i]:
+            self._check_record(i, self._member(i, "json", data), fields)
         # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
         try:
             image = Image.open(io.BytesIO(self._member(i, "jpg", data)), formats=("JPEG",))
@@ -261,24 +280,7 @@ class AcciTurnDataset:
             mask_bytes = self._member(i, "mask", data)
             if mask_bytes is not None:
                 mask = Image.open(io.BytesIO(mask_bytes), formats=("PNG",)).convert("L")
-        sample = {
-            "key": key,
-            "video_id": record["video_id"],
-            "frame_index": record["frame_index"],
-            "category": record["category"],
-            "split": record["split"],
-            "image": image,
-            "mask": mask,
-            "R_sfm": np.asarray(record["R_sfm"], dtype=np.float64),
-            "R_cali": _matrix_or_none(record["R_cali"]),
-            "R_gt": _matrix_or_none(record["R_gt"]),
-            "K": _matrix_or_none(record["K"]),
-            "azimuth_deg": record["azimuth_deg"],
-            "elevation_deg": record["elevation_deg"],
-            "inplane_deg": record["inplane_deg"],
-            "cali_err_deg": record["cali_err_deg"],
-            "bbox_xyxy": record["bbox_xyxy"],
-        }
+        sample = {"key": key, "image": image, "mask": mask, **fields.fields(i)}
         if self.transform is not None:
             sample = self.transform(sample)
         if self.format == "torch":
