@@ -101,7 +101,7 @@ def make_release(
         split = splits[v] if splits is not None else _SPLIT_CYCLE[v % len(_SPLIT_CYCLE)]
         az0, step = rng.uniform(-180, 180), rng.uniform(3, 30)
         elev = rng.uniform(-10, 40)
-        az = (az0 + step * np.arange(frames) + 180) % 360 - 180
+        az = so3.wrap_deg(az0 + step * np.arange(frames))
         R_gt = so3.euler_to_matrix(az, np.full(frames, elev), np.zeros(frames), degrees=True)
         S = so3.random_rotations(1, rng)[0]
         R_sfm = R_gt @ S
