@@ -12,6 +12,7 @@ from typing import Any, Dict, List
 import numpy as np
 
 from acciturn_data import so3
+from acciturn_data.atomic import write_atomic
 from acciturn_data.partition import group_positions
 
 from .qa import sign_aligned
@@ -73,7 +74,7 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     summary = {"release": str(release), "name": manifest["name"], "version": manifest["version"],
                "calibrated": manifest["calibrated"], "clips": rows,
                "counts": {s: sum(r["status"] == s for r in rows) for s in ("ok", "rejected", "failed")}}
-    (folder / "build_report.json").write_text(json.dumps(summary, indent=1))
+    write_atomic(folder / "build_report.json", json.dumps(summary, indent=1))
     lines = [f"# Build report: {manifest['name']} {manifest['version']}", "",
              f"clips ok {summary['counts']['ok']}, rejected {summary['counts']['rejected']}, failed {summary['counts']['failed']}; "
              f"calibrated: {manifest['calibrated']}", "",
@@ -119,5 +120,5 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     fig.savefig(folder / "poses.png", dpi=110)
     plt.close(fig)
     lines += ["", "![camera trajectories and pose coverage](poses.png)", ""]
-    (folder / "build_report.md").write_text("\n".join(lines) + "\n")
+    write_atomic(folder / "build_report.md", "\n".join(lines) + "\n")
     return folder

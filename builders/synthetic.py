@@ -39,6 +39,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from PIL import Image, ImageFilter
 
+from acciturn_data.atomic import write_atomic
+
 from . import procedural
 from .intrinsics import intrinsics_from_fov
 
@@ -343,7 +345,7 @@ def render_clip(spec: SyntheticClipSpec, out_dir: "str | Path") -> Path:
             scene.close()
     meta = {"spec": asdict(spec), "K": K.tolist(), "R_gt": R_gt, "t_gt": t_gt,
             "frames": [f"{i:06d}.jpg" for i in range(spec.frames)]}
-    (out / "meta.json").write_text(json.dumps(meta))
+    write_atomic(out / "meta.json", json.dumps(meta))  # last: a clip with meta.json is complete
     return out
 
 

@@ -1,6 +1,5 @@
 """Builders on real renders, real pycolmap reconstructions and real photographs."""
 
-import hashlib
 import json
 import signal
 import subprocess
@@ -16,6 +15,7 @@ pytest.importorskip("pycolmap")
 pytest.importorskip("pybullet")
 
 from acciturn_data import so3  # noqa: E402
+from acciturn_data.hashing import sha256_file  # noqa: E402
 from builders.build import build  # noqa: E402
 from builders.clips import Clip, iter_frames, read_clip_list  # noqa: E402
 from builders.crops import drop_reason, make_crop  # noqa: E402
@@ -27,7 +27,7 @@ from conftest import REALDATA  # noqa: E402
 
 
 def _hashes(root):
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+    return {p.relative_to(root).as_posix(): sha256_file(p)
             for p in sorted(Path(root).rglob("*")) if p.is_file()}
 
 

@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +11,7 @@ from acciturn_data import so3
 from acciturn_data.eval import PredictionFormatError, evaluate, evaluate_model, get_benchmark, write_rotations
 from acciturn_data.eval.formats import read_rotations
 from acciturn_data.eval.pascal3d import select_objects
+from acciturn_data.hashing import sha256_file
 from pascal3d_tree import make_tree
 
 
@@ -101,7 +101,7 @@ def test_calibration_recovers_fixed_rotation(tree, tmp_path):
     assert {"report.json", "report.md", "per_image.csv", "error_cdf.png", "error_vs_azimuth.png"} <= files
     saved = json.loads((tmp_path / "r" / "report.json").read_text())
     assert saved["benchmark"]["name"] == "pascal3d-car-voc" and len(saved["benchmark"]["ids_sha256"]) == 64
-    assert saved["predictions"]["sha256"] == __import__("hashlib").sha256(path.read_bytes()).hexdigest()
+    assert saved["predictions"]["sha256"] == sha256_file(path)
     assert saved["library_version"]
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from acciturn_data.writer import OutputError
+from acciturn_data.outputs import OutputError
 from builders.experiment import MARKER, STEPS, _prepare, auroc, settings_for, stale_steps
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ pytest.importorskip("skimage")
 
 from acciturn_data import so3  # noqa: E402
 from acciturn_data.eval import evaluate, get_benchmark, write_rotations  # noqa: E402
-from acciturn_data.writer import OutputError  # noqa: E402
+from acciturn_data.outputs import OutputError  # noqa: E402
 from builders import procedural  # noqa: E402
 from builders.heldout import write_heldout  # noqa: E402
 from builders.synthetic_cars import TRAIN_SEED_LIMIT, recipe, train_instance_seeds  # noqa: E402
