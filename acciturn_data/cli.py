@@ -1,8 +1,11 @@
 """The ``acciturn`` command line.
 
-Core subcommands live here; other packages add theirs through the ``acciturn.commands``
-entry-point group (each entry point is ``register(subparsers)``), which keeps ``acciturn_data``
-free of imports from the heavier packages.
+Every subcommand registers the same way: a ``register(subparsers)`` function that adds its
+parser and sets its handler (``func``). The library's own are listed in :data:`COMMANDS`; other
+packages add theirs through the ``acciturn.commands`` entry-point group (``builders`` adds
+``build``, ``calibrate`` and ``experiment``), which keeps ``acciturn_data`` free of imports
+from the heavier packages. Handlers parse and call library functions; torch and the other heavy
+imports happen inside them, so ``acciturn --help`` imports no torch.
 
 Names: ``SOURCE`` is a release (a folder, an ``http(s)://`` mirror or ``hf://datasets/OWNER/NAME``);
 commands whose subject is the release take it as the first argument (``info``, ``verify``,
@@ -18,7 +21,7 @@ import argparse
 import os
 import re
 import sys
-from importlib.metadata import entry_points
+from importlib.metadata import EntryPoint, entry_points
 from typing import Any, Dict, List, NoReturn, Optional
 
 from . import __version__
@@ -42,31 +45,35 @@ def _source(args: argparse.Namespace) -> str:
     return source
 
 
-def _cmd_info(args: argparse.Namespace) -> int:
-    import numpy as np
+def release_summary(source: str) -> str:
+    """What ``acciturn info`` prints about release ``source``: name and version, counts per
+    split, clips by status and, when calibrated, the histogram of the calibration errors."""
+    from collections import Counter
 
     from .loader import open_release
 
-    release = open_release(_source(args))
+    release = open_release(source)
     m = release.manifest
-    print(f"{m['name']} {m['version']} (schema {m['schema_version']}, written by acciturn-data {m['library_version']})")
     parent = m.get("parent")
-    print(f"calibrated: {m['calibrated']}   categories: {', '.join(m['categories']) or '-'}"
-          + (f"   parent: {parent['name']} {parent['version']}" if parent else ""))
-    print(f"{'split':<8}{'videos':>8}{'samples':>10}{'shards':>8}")
-    for split, info in m["splits"].items():
-        print(f"{split:<8}{info['videos']:>8}{info['samples']:>10}{info['shards']:>8}")
-    statuses = release.videos.column("status").to_pylist()
-    print("clips by status: " + ", ".join(f"{s}={statuses.count(s)}" for s in sorted(set(statuses))))
+    lines = [f"{m['name']} {m['version']} (schema {m['schema_version']}, written by acciturn-data {m['library_version']})",
+             f"calibrated: {m['calibrated']}   categories: {', '.join(m['categories']) or '-'}"
+             + (f"   parent: {parent['name']} {parent['version']}" if parent else ""),
+             f"{'split':<8}{'videos':>8}{'samples':>10}{'shards':>8}"]
+    lines += [f"{split:<8}{info['videos']:>8}{info['samples']:>10}{info['shards']:>8}" for split, info in m["splits"].items()]
+    statuses = Counter(release.videos.column("status").to_pylist())
+    lines.append("clips by status: " + ", ".join(f"{s}={statuses[s]}" for s in sorted(statuses)))
     if m["calibrated"]:
-        errs = np.array([e for e, s in zip(release.videos.column("cali_err_deg").to_pylist(), statuses)
-                         if s == "ok" and e is not None])
-        edges = [0, 2, 5, 7, 10, 15, 20, 25, 30, 45, 90, 180]
-        hist, _ = np.histogram(errs, bins=edges)
-        print("calibration error per clip (deg; < 10 is well calibrated, > 25 usually a front/back confusion):")
-        for lo, hi, n in zip(edges[:-1], edges[1:], hist):
-            print(f"  [{lo:>3}, {hi:>3})  {n:>5}  {'#' * int(n)}")
-        print(f"  clips with cali_err_deg <= 7: {int((errs <= 7).sum())} of {len(errs)}")
+        from .baseline.calibrate import cali_err_histogram
+
+        hist = cali_err_histogram(release)
+        lines.append("calibration error per clip (deg; < 10 is well calibrated, > 25 usually a front/back confusion):")
+        lines += [f"  [{lo:>3}, {hi:>3})  {n:>5}  {'#' * int(n)}" for lo, hi, n in zip(hist.edges[:-1], hist.edges[1:], hist.counts)]
+        lines.append(f"  clips with cali_err_deg <= 7: {hist.at_most(7)} of {len(hist.errors)}")
+    return "\n".join(lines)
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    print(release_summary(_source(args)))
     return 0
 
 
@@ -124,7 +131,7 @@ def _cmd_download(args: argparse.Namespace) -> int:
     import warnings
 
     from .loader import open_release
-    from .remote import download
+    from .downloads import download
 
     out = download(_source(args), split=args.split, max_cali_err=args.max_cali_err, version=args.version, dest=args.dest,
                    whole_shards=args.whole_shards)
@@ -159,96 +166,25 @@ def _cmd_publish(args: argparse.Namespace) -> int:
     return 0
 
 
-def parse_overrides(items: Optional[List[str]]) -> Dict[str, Any]:
-    """``["epochs=3", "lr=1e-4"]`` → ``{"epochs": 3, "lr": 0.0001}``: values are JSON, else text."""
-    import json
-
-    out: Dict[str, Any] = {}
-    for item in items or []:
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise ConfigError(f"--set {item}: expected KEY=VALUE (e.g. --set epochs=3 batch_size=16; "
-                              "values are JSON: 3, 1e-4, true, null)")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
-
-
-def _cmd_train(args: argparse.Namespace) -> int:
-    overrides = parse_overrides(args.set)  # checked before torch is imported
-    from .baseline.train import TrainConfig, train
-
-    cfg = TrainConfig.from_file(args.config or f"cpu_smoke_{args.stage}", overrides)
-    ckpt = train(args.stage, args.release, args.out, cfg, resume=args.resume)
-    print(f"{args.stage}: final weights {ckpt}")
-    return 0
-
-
-def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from .writer import check_output, sha256_file
-
-    check_output(args.out, "release", overwrite=args.overwrite, inputs=[args.release, args.checkpoint])
-    from .baseline.calibrate import calibrate_release, predict_release
-
-    preds = predict_release(args.checkpoint, args.release, split=None, require_stage="stage1")
-    out = calibrate_release(args.release, args.out, preds, version=args.version,
-                            checkpoint_sha256=sha256_file(args.checkpoint), refine=args.refine, overwrite=args.overwrite)
-    print(f"calibrated release written to {out}")
-    return _cmd_info(argparse.Namespace(source=str(out)))
-
-
-def _cmd_predict(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from .errors import MissingDataError
-    from .writer import check_output
-
-    if bool(args.images) == bool(args.release):
-        raise ConfigError("give either --images DIR or --release SOURCE")
-    if args.images and not Path(args.images).is_dir():
-        raise MissingDataError(f"{args.images}: no such folder of images")
-    check_output(args.out, "predictions", overwrite=args.overwrite,
-                 inputs=[p for p in (args.checkpoint, args.images, args.release) if p and Path(p).exists()])
-    import numpy as np
-    from PIL import Image
-
-    from .baseline.calibrate import predict_release
-    from .baseline.train import load_checkpoint, predict_images
-    from .eval.formats import write_rotations
-
-    if args.release:
-        preds = predict_release(args.checkpoint, args.release, split=args.split)
-        ids, R = list(preds), np.stack(list(preds.values())) if preds else np.zeros((0, 3, 3))
-    else:
-        files = sorted(p for p in Path(args.images).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
-        model, state = load_checkpoint(args.checkpoint)
-        R = predict_images(model, state["stage"], [Image.open(p).convert("RGB") for p in files], state["config"]["image_size"])
-        ids = [p.stem for p in files]
-    write_rotations(args.out, ids, R)
-    print(f"{len(ids)} predictions written to {args.out}")
-    return 0
-
-
 def _add_source(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("source", nargs="?", metavar="SOURCE",
                    help=f"{what}: a release folder, http(s):// mirror URL or hf://datasets/OWNER/NAME[@REV] "
                         "(default: $ACCITURN_SOURCE)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="acciturn", description="Accidental Turntables dataset tools")
-    parser.add_argument("--version", action="version", version=f"acciturn-data {__version__}",
-                        help="print the library version and exit")
-    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+def _register_info(sub: Any) -> None:
     p = sub.add_parser("info", help="version, counts per split, calibration-error histogram")
     _add_source(p, "the release")
     p.set_defaults(func=_cmd_info)
+
+
+def _register_verify(sub: Any) -> None:
     p = sub.add_parser("verify", help="check every checksum, member and record")
     _add_source(p, "the release")
     p.set_defaults(func=_cmd_verify)
+
+
+def _register_eval(sub: Any) -> None:
     p = sub.add_parser("eval", help="score pose predictions on a benchmark or a ground-truth file")
     p.add_argument("--benchmark", metavar="NAME",
                    help="pascal3d-car-voc | pascal3d-car-imagenet | turntable-heldout | synthetic-cars-heldout")
@@ -269,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="report folder (optional; without it only the summary is printed)")
     p.add_argument("--overwrite", action="store_true", help="replace a report written earlier at --out")
     p.set_defaults(func=_cmd_eval)
+
+
+def _register_download(sub: Any) -> None:
     p = sub.add_parser("download", help="fetch a release's manifest, index and the shards a filter needs")
     _add_source(p, "the remote release")
     p.add_argument("--split", default=None, choices=["train", "val", "test"], help="only this split (default: all)")
@@ -278,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dest", default=None, metavar="DIR", help="local release folder (default: in the cache)")
     p.add_argument("--whole-shards", action="store_true", help="fetch whole shards, not only the selected samples")
     p.set_defaults(func=_cmd_download)
+
+
+def _register_publish(sub: Any) -> None:
     p = sub.add_parser("publish", help="upload a release to the Hub with card, croissant.json and citation")
     p.add_argument("release", metavar="SOURCE", help="the local release folder to publish")
     p.add_argument("--repo", required=True, type=_repo_id, metavar="OWNER/NAME", help="the Hub dataset repo")
@@ -286,38 +228,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--private", action="store_true", help="create the Hub repo as private")
     p.add_argument("--overwrite", action="store_true", help="replace a staging folder written earlier")
     p.set_defaults(func=_cmd_publish)
-    p = sub.add_parser("train", help="train the reference baseline (needs torch)")
-    p.add_argument("stage", choices=["stage1", "stage2"], help="stage1: relative pose; stage2: absolute pose (bins)")
-    p.add_argument("--release", required=True, metavar="SOURCE", help="the release to train on")
-    p.add_argument("--out", required=True, metavar="DIR", help="run folder (new or empty; see --resume)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out (same stage, release and config; a complete run is left as it is)")
-    p.add_argument("--config", metavar="NAME|FILE",
-                   help="JSON file or a shipped name: paper_stage1, paper_stage2, cpu_smoke_stage1, cpu_smoke_stage2 "
-                        "(default: cpu_smoke_<stage>)")
-    p.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE",
-                   help="override config keys (JSON values), e.g. --set epochs=3 lr=1e-4 max_cali_err=null")
-    p.set_defaults(func=_cmd_train)
-    p = sub.add_parser("calibrate", help="calibrate a release with a stage-1 checkpoint (writes a new version)")
-    p.add_argument("--release", required=True, metavar="SOURCE", help="the uncalibrated release")
-    p.add_argument("--checkpoint", required=True, metavar="FILE", help="a stage-1 model.pt of acciturn train")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder of the calibrated release")
-    p.add_argument("--version", default=None,
-                   help="version of the calibrated release (default: the input's with the minor number bumped; "
-                        "never the input's own)")
-    p.add_argument("--refine", action="store_true", help="Procrustes refinement after the candidate search")
-    p.add_argument("--overwrite", action="store_true", help="replace a release written earlier at --out")
-    p.set_defaults(func=_cmd_calibrate)
-    p = sub.add_parser("predict", help="write a checkpoint's predictions in the evaluator's format")
-    p.add_argument("--checkpoint", required=True, metavar="FILE", help="a model.pt of acciturn train")
-    p.add_argument("--images", metavar="DIR", help="folder of images (ids are file stems)")
-    p.add_argument("--release", metavar="SOURCE", help="release to predict (ids are sample keys)")
-    p.add_argument("--split", default="test", choices=["train", "val", "test"], help="split of --release (default: test)")
-    p.add_argument("--out", required=True, metavar="FILE", help="predictions file (JSONL)")
-    p.add_argument("--overwrite", action="store_true", help="replace a prediction file written earlier at --out")
-    p.set_defaults(func=_cmd_predict)
-    for ep in sorted(entry_points(group="acciturn.commands"), key=lambda e: e.name):
+
+
+COMMAND_GROUP = "acciturn.commands"
+# the library's own subcommands, in the order of --help: name -> its register(subparsers), written
+# as an entry point's value; other packages' come from the COMMAND_GROUP entry points
+COMMANDS: Dict[str, str] = {
+    "info": "acciturn_data.cli:_register_info",
+    "verify": "acciturn_data.cli:_register_verify",
+    "eval": "acciturn_data.cli:_register_eval",
+    "download": "acciturn_data.cli:_register_download",
+    "publish": "acciturn_data.cli:_register_publish",
+    "train": "acciturn_data.baseline.commands:register_train",
+    "predict": "acciturn_data.baseline.commands:register_predict",
+}
+
+
+def commands() -> List[EntryPoint]:
+    """Every subcommand's registration: :data:`COMMANDS`, then the installed ``acciturn.commands``
+    entry points by name (a name of the library's own is not taken over)."""
+    own = [EntryPoint(name, value, COMMAND_GROUP) for name, value in COMMANDS.items()]
+    installed = sorted((ep for ep in entry_points(group=COMMAND_GROUP) if ep.name not in COMMANDS), key=lambda e: e.name)
+    return own + installed
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="acciturn", description="Accidental Turntables dataset tools")
+    parser.add_argument("--version", action="version", version=f"acciturn-data {__version__}",
+                        help="print the library version and exit")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for ep in commands():
         ep.load()(sub)
+        if ep.name not in sub.choices:
+            raise RuntimeError(f"{ep.group} entry point {ep.name} = {ep.value} did not add the command {ep.name!r}")
     for name, p in sub.choices.items():  # --debug after the command too, on every command
         if not any("--debug" in a.option_strings for a in p._actions):
             p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback of an error")

@@ -29,7 +29,6 @@ import argparse
 import concurrent.futures as cf
 import contextlib
 import datetime
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -40,18 +39,19 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional
 
-import numpy as np
 from tqdm import tqdm
 
 import filelock
 
 from acciturn_data.errors import AcciturnError
-from acciturn_data.writer import (FrameSample, OutputError, VideoEntry, read_json_dict, canonical_json, check_output, write_atomic,
-                                  write_release)
+from acciturn_data.atomic import canonical_json, read_json_dict, write_json_atomic
+from acciturn_data.hashing import sha256_bytes
+from acciturn_data.writer import OutputError, VideoEntry, check_output, write_release
 
 from .clips import Clip, read_clip_list
 from .pipeline import BuildConfig, process_clip
 from .process import die_with_parent
+from .records import frame_sample
 
 RECIPES_DIR = Path(__file__).resolve().parent / "recipes"
 STATE_FILE = "state.json"
@@ -99,12 +99,12 @@ def load_recipe(name_or_path: str) -> Optional[Dict[str, Any]]:
 
 def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor: str) -> None:
     pending = [c for c in clips if not (work / c.clip_id / "result.json").exists()]
-    state_path = work / "state.json"
+    state_path = work / STATE_FILE
 
     def record(result: Dict[str, Any]) -> None:
         state = json.loads(state_path.read_text())
         state["clips"][result["clip_id"]] = {"status": result["status"], "reason": result.get("reason")}
-        write_atomic(state_path, json.dumps(state, indent=1))
+        write_json_atomic(state_path, state, indent=1)
 
     bar = tqdm(total=len(clips), initial=len(clips) - len(pending), desc="clips", unit="clip", disable=None)
     if executor == "ray":
@@ -151,13 +151,9 @@ def _entries(clips: List[Clip], work: Path) -> List[VideoEntry]:
                                       sfm_registered=sfm.get("registered"), sfm_num_points3d=sfm.get("num_points3d"),
                                       sfm_mean_reproj_error_px=sfm.get("mean_reproj_error_px")))
             continue
-        frames = []
-        for f in r["frames"]:
-            stem = f"{f['frame_index']:06d}"
-            frames.append(FrameSample(frame_index=f["frame_index"], jpeg=(work / c.clip_id / "crops" / f"{stem}.jpg").read_bytes(),
-                                      mask_png=(work / c.clip_id / "crops" / f"{stem}.mask.png").read_bytes(),
-                                      R_sfm=np.asarray(f["R_sfm"]), R_gt=None if f["R_gt"] is None else np.asarray(f["R_gt"]),
-                                      K=np.asarray(f["K"]), bbox_xyxy=f["bbox_xyxy"]))
+        crops = work / c.clip_id / "crops"
+        frames = [frame_sample(f, (crops / f"{f['frame_index']:06d}.jpg").read_bytes(),
+                               (crops / f"{f['frame_index']:06d}.mask.png").read_bytes()) for f in r["frames"]]
         entries.append(VideoEntry(**common, frames=frames, sfm_registered=sfm["registered"],
                                   sfm_num_points3d=sfm["num_points3d"], sfm_mean_reproj_error_px=sfm["mean_reproj_error_px"]))
     return entries
@@ -253,8 +249,8 @@ def work_lock(work: Path) -> Iterator[None]:
         raise BuildLocked(f"{work}: another build is running in this work folder ({who}); wait for it to end "
                           "or give another --work") from None
     try:
-        write_atomic(work / HOLDER_FILE, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                                                     "started": datetime.datetime.now().isoformat(timespec="seconds")}))
+        write_json_atomic(work / HOLDER_FILE, {"pid": os.getpid(), "host": socket.gethostname(),
+                                               "started": datetime.datetime.now().isoformat(timespec="seconds")}, indent=None)
         yield
     finally:
         (work / HOLDER_FILE).unlink(missing_ok=True)
@@ -273,7 +269,7 @@ def _build_locked(recipe: Dict[str, Any], out: Path, work: Path, cfg: BuildConfi
     stage1 = stage1_config or recipe.get("stage1")
     config = {"recipe": recipe.get("name"), "build": asdict(cfg), "stage1": stage1,
               "clips": [dict(asdict(c), path=os.path.relpath(c.path, work)) for c in clips]}
-    config_sha = hashlib.sha256(canonical_json(config)).hexdigest()
+    config_sha = sha256_bytes(canonical_json(config))
     state_path = work / STATE_FILE
     state = read_json_dict(state_path)
     if state is not None and state.get("config_sha256") != config_sha:
@@ -283,8 +279,8 @@ def _build_locked(recipe: Dict[str, Any], out: Path, work: Path, cfg: BuildConfi
         _reset_work(work, state)
         state = None
     if state is None:
-        write_atomic(state_path, json.dumps({"config_sha256": config_sha, "clip_ids": [c.clip_id for c in clips],
-                                             "clips": {}}, indent=1))
+        write_json_atomic(state_path, {"config_sha256": config_sha, "clip_ids": [c.clip_id for c in clips], "clips": {}},
+                          indent=1)
     _run(clips, work, cfg, workers, executor)
     entries = _entries(clips, work)
     if recipe.get("corrupt") is not None:  # after SfM and QA; not part of the per-clip work's sha
@@ -292,7 +288,7 @@ def _build_locked(recipe: Dict[str, Any], out: Path, work: Path, cfg: BuildConfi
 
         entries, corruption = corrupt_entries(entries, recipe["corrupt"])
         config = dict(config, corruption=corruption)
-        write_atomic(work / "corruption.json", json.dumps(corruption, indent=1))
+        write_json_atomic(work / "corruption.json", corruption, indent=1)
     name, version = recipe.get("name", "acciturn"), recipe.get("version", "0.1.0")
     if stage1 and any(e.status == "ok" for e in entries):
         release = _calibrated(entries, work, out, name, version, config, stage1, recipe.get("license"), overwrite)
@@ -308,18 +304,17 @@ def _build_locked(recipe: Dict[str, Any], out: Path, work: Path, cfg: BuildConfi
 def _calibrated(entries, work: Path, out: Path, name: str, version: str, config: Dict[str, Any], stage1: Any,
                 license: Optional[str], overwrite: bool = False) -> Path:
     """Global steps: stage-1 training on the uncalibrated release, then its calibration."""
-    from acciturn_data.baseline.calibrate import calibrate_release, predict_release
     from acciturn_data.baseline.train import TrainConfig, train
-    from acciturn_data.writer import sha256_file
+
+    from .calibrate import calibrate_with_checkpoint
 
     raw = write_release(work / "release-uncalibrated", entries, name=name, version=version, build_config=config,
                         license=license, overwrite=True)
     cfg = TrainConfig.from_file(stage1 if isinstance(stage1, str) else None, stage1 if isinstance(stage1, dict) else None)
     run = work / "stage1"
     ckpt = train("stage1", str(raw), run, cfg, resume=True)  # a resumed build reuses its own stage-1 run
-    preds = predict_release(ckpt, str(raw), split=None, require_stage="stage1")
     # the calibrated release gets its own version (a minor bump of the uncalibrated parent's)
-    return calibrate_release(str(raw), out, preds, version=None, checkpoint_sha256=sha256_file(ckpt), overwrite=overwrite)
+    return calibrate_with_checkpoint(str(raw), out, ckpt, version=None, overwrite=overwrite)
 
 
 def register(sub: Any) -> None:

@@ -322,12 +322,10 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
     advance()
     ck1 = out / done["stage1"]["checkpoint"]
     if step("calibrate"):
-        from acciturn_data.baseline.calibrate import calibrate_release, predict_release
-        from acciturn_data.writer import sha256_file
+        from .calibrate import calibrate_with_checkpoint
 
         t = time.perf_counter()
-        preds = predict_release(ck1, str(release), split=None, require_stage="stage1")
-        calibrate_release(str(release), calibrated, preds, checkpoint_sha256=sha256_file(ck1), overwrite=True)
+        calibrate_with_checkpoint(str(release), calibrated, ck1, overwrite=True)
         finish("calibrate", {"s": time.perf_counter() - t})
     advance()
     import acciturn_data

@@ -7,8 +7,8 @@ import pytest
 
 import acciturn_data
 from acciturn_data import so3
-from acciturn_data.baseline.calibrate import calibrate_release
 from acciturn_data.testing import make_release, noise_rotations
+from builders.calibrate import calibrate_release
 
 
 def _clip(rng, n=60, step=6.0):
@@ -105,7 +105,7 @@ def test_calibrate_release_replaces_its_own_output_only_when_asked(tmp_path):
 
 
 def test_a_calibrated_release_never_reuses_its_parents_version(tmp_path):
-    from acciturn_data.baseline.calibrate import calibrated_version
+    from builders.calibrate import calibrated_version
     from acciturn_data.errors import ConfigError
 
     src = make_release(tmp_path / "src", videos=2, frames=4, seed=1, calibrated=False, version="0.1.0")

@@ -1,3 +1,5 @@
-"""Reference baseline (needs torch + torchvision): stage-1 relative-pose network, per-clip
-calibration of a release, stage-2 absolute-pose network (PoseContrast head), trainer and
-predictor. Nothing here is imported by the rest of acciturn_data."""
+"""Reference baseline (needs torch + torchvision): stage-1 relative-pose network, stage-2
+absolute-pose network (PoseContrast head), trainer, predictor and the ``train`` / ``predict``
+commands. Writing a calibrated release is a build step (:mod:`builders.calibrate`). Nothing
+here is imported by the rest of acciturn_data except the torch-free ``calibrate`` (the
+calibration-error histogram of ``acciturn info``) and ``commands`` (the CLI table)."""
