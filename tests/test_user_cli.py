@@ -8,7 +8,7 @@ import pytest
 import acciturn_data
 from acciturn_data.cli import build_parser, main
 from acciturn_data.testing import make_release
-from acciturn_data.testing_http import FileServer
+from http_server import FileServer
 
 OURS = ("info", "verify", "eval", "download", "publish", "train", "calibrate", "predict")
 

@@ -188,7 +188,7 @@ class FileServer:
         self.httpd.server_close()
 
 
-if __name__ == "__main__":  # serve a directory from its own process: python -m acciturn_data.testing_http DIR
+if __name__ == "__main__":  # serve a directory from its own process: python tests/http_server.py DIR
     import sys                # (GET /_stats answers with the bytes served per path, as JSON)
     import time
 
