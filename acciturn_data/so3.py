@@ -31,37 +31,34 @@ def _as_matrices(R: np.ndarray) -> np.ndarray:
     return R
 
 
-def rot_x(angle: np.ndarray) -> np.ndarray:
-    """Right-handed rotation about x by ``angle`` radians, shape ``angle.shape + (3, 3)``."""
+_PLANE = {0: (1, 2), 1: (2, 0), 2: (0, 1)}  # the plane a rotation about each axis turns: (i, j), i → j
+
+
+def _rot_about(axis: int, angle: np.ndarray) -> np.ndarray:
+    """Right-handed rotation about coordinate ``axis`` by ``angle`` radians."""
     angle = np.asarray(angle, dtype=np.float64)
     c, s = np.cos(angle), np.sin(angle)
-    one, zero = np.ones_like(c), np.zeros_like(c)
-    return np.stack(
-        [np.stack([one, zero, zero], -1), np.stack([zero, c, -s], -1), np.stack([zero, s, c], -1)],
-        -2,
-    )
+    R = np.zeros(angle.shape + (3, 3))
+    i, j = _PLANE[axis]
+    R[..., axis, axis] = 1.0
+    R[..., i, i], R[..., j, j] = c, c
+    R[..., i, j], R[..., j, i] = -s, s
+    return R
+
+
+def rot_x(angle: np.ndarray) -> np.ndarray:
+    """Right-handed rotation about x by ``angle`` radians, shape ``angle.shape + (3, 3)``."""
+    return _rot_about(0, angle)
 
 
 def rot_y(angle: np.ndarray) -> np.ndarray:
     """Right-handed rotation about y by ``angle`` radians, shape ``angle.shape + (3, 3)``."""
-    angle = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(angle), np.sin(angle)
-    one, zero = np.ones_like(c), np.zeros_like(c)
-    return np.stack(
-        [np.stack([c, zero, s], -1), np.stack([zero, one, zero], -1), np.stack([-s, zero, c], -1)],
-        -2,
-    )
+    return _rot_about(1, angle)
 
 
 def rot_z(angle: np.ndarray) -> np.ndarray:
     """Right-handed rotation about z by ``angle`` radians, shape ``angle.shape + (3, 3)``."""
-    angle = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(angle), np.sin(angle)
-    one, zero = np.ones_like(c), np.zeros_like(c)
-    return np.stack(
-        [np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)],
-        -2,
-    )
+    return _rot_about(2, angle)
 
 
 def angle_of(R: np.ndarray) -> np.ndarray:

@@ -148,3 +148,11 @@ def test_pairwise_relative_errors_are_frame_free(rng):
     S = so3.random_rotations(1, rng)[0]
     errs = so3.pairwise_relative_errors_deg(R @ S, R)
     assert errs.shape == (45,) and errs.max() < 1e-6
+
+
+def test_axis_rotations_are_right_handed():
+    c, s = np.cos(0.3), np.sin(0.3)
+    assert np.allclose(so3.rot_x(0.3), [[1, 0, 0], [0, c, -s], [0, s, c]])
+    assert np.allclose(so3.rot_y(0.3), [[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    assert np.allclose(so3.rot_z(0.3), [[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    assert so3.rot_z(np.zeros((2, 5))).shape == (2, 5, 3, 3)
