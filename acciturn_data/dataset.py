@@ -16,6 +16,7 @@ import io
 import json
 import os
 import sys
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
@@ -32,7 +33,35 @@ from .sample_fields import SampleFields
 from .schema import fast_schema_errors
 from .sources import Source
 
-__all__ = ["AcciTurnDataset", "IndexSampler", "load"]
+__all__ = ["AcciTurnDataset", "IndexSampler", "ReadOptions", "load"]
+
+
+@dataclass(frozen=True)
+class ReadOptions:
+    """How a dataset reads its samples (the keyword options of :func:`load` other than the
+    source and the filters): ``shuffle``/``seed``/``shuffle_buffer`` (streaming order),
+    ``decode_mask``, ``transform`` (applied to each sample dict), ``validate_records``,
+    ``rank``/``world_size`` (None: torch.distributed or ``$RANK``/``$WORLD_SIZE``),
+    ``partition`` (``"sample"`` or ``"video"``), ``format`` (None or ``"torch"``) and
+    ``image_size`` (the letterbox size of ``format="torch"``)."""
+
+    shuffle: bool = False
+    seed: int = 0
+    shuffle_buffer: int = 1000
+    decode_mask: bool = False
+    transform: Optional[Callable[[Dict[str, Any]], Any]] = None
+    validate_records: bool = True
+    rank: Optional[int] = None
+    world_size: Optional[int] = None
+    partition: str = "sample"
+    format: Optional[str] = None
+    image_size: int = 224
+
+    def check(self) -> None:
+        if self.partition not in ("sample", "video"):
+            raise ValueError(f"partition must be 'sample' or 'video', not {self.partition!r}")
+        if self.format not in (None, "torch"):
+            raise ValueError(f"format must be None or 'torch', not {self.format!r}")
 
 
 class AcciTurnDataset:
@@ -50,36 +79,19 @@ class AcciTurnDataset:
     buffer of ``shuffle_buffer`` drawn from ``(seed, epoch, part)``; call :meth:`set_epoch`.
     """
 
-    def __init__(
-        self,
-        release: Release,
-        rows: pa.Table,
-        *,
-        shuffle: bool = False,
-        seed: int = 0,
-        shuffle_buffer: int = 1000,
-        decode_mask: bool = False,
-        transform: Optional[Callable[[Dict[str, Any]], Any]] = None,
-        validate_records: bool = True,
-        rank: Optional[int] = None,
-        world_size: Optional[int] = None,
-        partition: str = "sample",
-        format: Optional[str] = None,
-        image_size: int = 224,
-        selection: Optional[Dict[str, Any]] = None,
-    ) -> None:
-        if partition not in ("sample", "video"):
-            raise ValueError(f"partition must be 'sample' or 'video', not {partition!r}")
-        if format not in (None, "torch"):
-            raise ValueError(f"format must be None or 'torch', not {format!r}")
-        self.partition = partition
-        self.format, self.image_size = format, int(image_size)
+    def __init__(self, release: Release, rows: pa.Table, options: Optional[ReadOptions] = None, *,
+                 selection: Optional[Dict[str, Any]] = None, **settings: Any) -> None:
+        """``options`` (or its fields as keyword ``settings``) say how samples are read."""
+        opts = options if options is not None else ReadOptions(**settings)
+        if options is not None and settings:
+            opts = replace(options, **settings)
+        opts.check()
+        for f in fields(ReadOptions):
+            setattr(self, f.name, getattr(opts, f.name))
+        self.image_size = int(self.image_size)
         self.selection: Dict[str, Any] = dict(selection or {})
         self.release = release
         self.rows = rows
-        self.shuffle, self.seed, self.shuffle_buffer = shuffle, seed, shuffle_buffer
-        self.decode_mask, self.transform, self.validate_records = decode_mask, transform, validate_records
-        self.rank, self.world_size = rank, world_size
         self._epoch = _SharedEpoch()
         cols = rows.select(["key", "video_id", "frame_index", "shard", "sample_offset", "sample_size", "sample_sha256",
                             *(f"{m}_{what}" for m in MEMBER_SUFFIX for what in ("offset", "size"))]).to_pydict()
@@ -135,11 +147,12 @@ class AcciTurnDataset:
         idx = np.asarray(positions, dtype=np.int64).reshape(-1)
         if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
             raise IndexError(f"positions out of range for {len(self)} samples")
-        return AcciTurnDataset(self.release, self.rows.take(pa.array(idx)), shuffle=self.shuffle, seed=self.seed,
-                               shuffle_buffer=self.shuffle_buffer, decode_mask=self.decode_mask, transform=self.transform,
-                               validate_records=self.validate_records, rank=self.rank, world_size=self.world_size,
-                               partition=self.partition, format=self.format, image_size=self.image_size,
-                               selection=self.selection)
+        return AcciTurnDataset(self.release, self.rows.take(pa.array(idx)), self.options, selection=self.selection)
+
+    @property
+    def options(self) -> ReadOptions:
+        """How this dataset reads its samples (see :class:`ReadOptions`)."""
+        return ReadOptions(**{f.name: getattr(self, f.name) for f in fields(ReadOptions)})
 
     def position(self, key: str) -> int:
         """Position of the sample whose key is ``key`` (``KeyError`` when it is not selected)."""
@@ -571,19 +584,6 @@ def load(
     rows = release.select(selection)
     if hasattr(release.files, "select"):  # remote sources fetch only the selected samples
         release.files.select(rows)
-    return AcciTurnDataset(
-        release,
-        rows,
-        shuffle=shuffle,
-        seed=seed,
-        shuffle_buffer=shuffle_buffer,
-        decode_mask=decode_mask,
-        transform=transform,
-        validate_records=validate_records,
-        rank=rank,
-        world_size=world_size,
-        partition=partition,
-        format=format,
-        image_size=image_size,
-        selection=selection.as_dict(),
-    )
+    options = ReadOptions(shuffle, seed, shuffle_buffer, decode_mask, transform, validate_records, rank, world_size,
+                          partition, format, image_size)
+    return AcciTurnDataset(release, rows, options, selection=selection.as_dict())

@@ -35,9 +35,13 @@ def test_index_sampler_is_exported_and_shuffle_defaults_agree(release):
 
     assert acciturn_data.IndexSampler is IndexSampler
     assert inspect.signature(IndexSampler).parameters["shuffle"].default is False
-    assert inspect.signature(acciturn_data.AcciTurnDataset).parameters["shuffle"].default is False
+    from acciturn_data.dataset import ReadOptions
+
+    assert inspect.signature(ReadOptions).parameters["shuffle"].default is False
+    assert inspect.signature(acciturn_data.load).parameters["shuffle"].default is False
     assert list(IndexSampler(5)) == [0, 1, 2, 3, 4]
     ds = acciturn_data.load(release, split=None)
+    assert ds.shuffle is False and ds.options == ReadOptions()
     assert [s["key"] for s in ds] == ds.keys  # unshuffled streaming is release order
 
 
