@@ -18,6 +18,11 @@ def sha256_bytes(data: "bytes | bytearray | memoryview") -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def new_sha256(data: bytes = b"") -> "hashlib._Hash":
+    """A sha256 hash object (fed with ``data``), for hashing bytes as they arrive."""
+    return hashlib.sha256(data)
+
+
 def file_hash(path: PathLike, chunk: int = 1 << 20) -> "hashlib._Hash":
     """sha256 hash object over a file's bytes (callers may keep feeding it, e.g. to resume)."""
     h = hashlib.sha256()

@@ -35,7 +35,6 @@ held. :func:`view_holdings` reads that record for ``acciturn verify``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -49,6 +48,7 @@ from typing import Any, Callable, Deque, Dict, Iterable, List, Optional, Sequenc
 
 from filelock import FileLock
 
+from .hashing import new_sha256, sha256_bytes
 from .format import MANIFEST, UnsafePathError, check_rel_path
 from .transfer import ChecksumError, DownloadError, Retry, cache_dir, is_offline, transfer_deadline_s
 from .atomic import read_json_dict, write_atomic
@@ -156,7 +156,7 @@ def wants_whole(spans: Sequence[Span], shard_size: int) -> bool:
 
 def set_key(shard_sha256: str, spans: Iterable[Span]) -> str:
     """The folder name of the partial shard of ``shard_sha256`` holding exactly ``spans``."""
-    h = hashlib.sha256(shard_sha256.encode())
+    h = new_sha256(shard_sha256.encode())
     for s in sorted(spans, key=lambda s: s.offset):
         h.update(f"\n{s.offset}:{s.size}:{s.sha256}".encode())
     return h.hexdigest()[:32]
@@ -216,7 +216,7 @@ def find_partial(sha256: str, size: Optional[int], spans: Sequence[Span]) -> Opt
 
 def _span_ok(fd: int, span: Span) -> bool:
     data = os.pread(fd, span.size, span.offset)
-    return len(data) == span.size and hashlib.sha256(data).hexdigest() == span.sha256
+    return len(data) == span.size and sha256_bytes(data) == span.sha256
 
 
 def bad_spans(path: "str | os.PathLike", spans: Sequence[Span]) -> List[Span]:
@@ -274,7 +274,7 @@ class _RunSink:
             if self.base + len(self.buf) < span.end:
                 return
             chunk = bytes(self.buf[: span.size])
-            actual = hashlib.sha256(chunk).hexdigest()
+            actual = sha256_bytes(chunk)
             if actual != span.sha256:
                 raise RangeCorrupt(f"{self.name}: sample {span.key} (bytes {span.offset}-{span.end}) does not match "
                                    f"its sha256 in the index: expected {span.sha256}, got {actual}")
@@ -395,7 +395,7 @@ def _copy_from_partials(fd: int, sha256: str, size: int, missing: List[Span]) ->
         try:
             for span in have:
                 data = os.pread(src, span.size, span.offset)
-                if hashlib.sha256(data).hexdigest() == span.sha256:
+                if sha256_bytes(data) == span.sha256:
                     _pwrite_all(fd, data, span.offset)
         finally:
             os.close(src)

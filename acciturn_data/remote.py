@@ -36,7 +36,6 @@ everything, and errors name what is missing.
 
 from __future__ import annotations
 
-import hashlib
 import http.client
 import os
 import shutil
@@ -56,7 +55,7 @@ from .ranged import RangeNotSupported, find_partial, spans_by_shard
 from .transfer import (CHUNK, ChecksumError, DeadlineError, DownloadError, Retry, TooLargeError,  # noqa: F401
                        TransferLimitError, backoff_s as _backoff_s, blob_ok as _blob_ok, blob_path, cache_dir,
                        is_offline, max_manifest_bytes, retries as _retries, transfer_deadline_s)
-from .hashing import file_hash
+from .hashing import file_hash, new_sha256, sha256_bytes
 
 def _transfer(url: str, have: int, sink: Callable[[bytes], None], *, limit: Optional[int], deadline: float,
               timeout: float, on_restart: Callable[[], None], end: Optional[int] = None) -> bool:
@@ -130,7 +129,7 @@ def _check_range(url: str, status: int, content_range: Optional[str], start: int
 
 
 def _http_get(url: str, partial: Path, bar: Optional[tqdm], timeout: float, size: Optional[int] = None,
-              deadline: Optional[float] = None) -> "hashlib._Hash":
+              deadline: Optional[float] = None) -> Any:
     """Fetch ``url`` into ``partial``, resuming from its current length with a Range request;
     returns the sha256 of the whole file. Raises on a cut transfer (the partial file stays), and
     :class:`TransferLimitError` past ``deadline`` (the partial file stays, to be resumed) or
@@ -139,12 +138,12 @@ def _http_get(url: str, partial: Path, bar: Optional[tqdm], timeout: float, size
     if size is not None and have > size:
         partial.unlink()
         have = 0
-    state = {"h": file_hash(partial) if have else hashlib.sha256()}
+    state = {"h": file_hash(partial) if have else new_sha256()}
     f = open(partial, "ab", buffering=0)
 
     def restart() -> None:
         f.truncate(0)
-        state["h"] = hashlib.sha256()
+        state["h"] = new_sha256()
         if bar is not None:
             bar.reset()
 
@@ -343,7 +342,7 @@ class RemoteFiles:
         return self.bases[0] if len(self.bases) == 1 else f"{self.bases[0]} (+{len(self.bases) - 1} mirrors)"
 
     def _manifest_cache(self) -> Path:
-        key = hashlib.sha256(self.describe().encode() + b"\0" + "\n".join(self.bases).encode()).hexdigest()[:32]
+        key = sha256_bytes(self.describe().encode() + b"\0" + "\n".join(self.bases).encode())[:32]
         return cache_dir() / "manifests" / key / MANIFEST
 
     def manifest_bytes(self) -> bytes:
@@ -388,7 +387,7 @@ class RemoteFiles:
     def _hf_download(self, rel: str, dest: Optional[Path] = None) -> str:
         from huggingface_hub import hf_hub_download
 
-        local_dir = dest or (cache_dir() / "partial" / "hf" / hashlib.sha256(self.describe().encode()).hexdigest()[:16])
+        local_dir = dest or (cache_dir() / "partial" / "hf" / sha256_bytes(self.describe().encode())[:16])
         try:
             return hf_hub_download(self.repo, rel, repo_type="dataset", revision=self.revision, local_dir=str(local_dir),
                                    endpoint=os.environ.get("HF_ENDPOINT") or None)
