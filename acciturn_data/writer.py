@@ -25,12 +25,11 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from . import __version__, so3
-from .atomic import canonical_json, read_json_dict, write_atomic  # noqa: F401
-from .hashing import file_hash, sha256_bytes, sha256_file  # noqa: F401  (re-exported for callers not yet moved)
-from .outputs import (OWNERS, PARTIAL_MARKER, OutputError, check_output, recover_release, remove_ours,  # noqa: F401
-                      replace_release)
-from .format import (INDEX, INDEX_SCHEMA, MANIFEST, MATRIX, MEMBER_SUFFIX, SPLITS, VIDEO_SCHEMA, VIDEOS,  # noqa: F401
-                     check_id, sample_key, shard_name)
+from .atomic import canonical_json, write_atomic
+from .hashing import sha256_bytes, sha256_file
+from .outputs import PARTIAL_MARKER, check_output, recover_release, remove_ours, replace_release
+from .format import (INDEX, INDEX_SCHEMA, MANIFEST, MEMBER_SUFFIX, SPLITS, VIDEO_SCHEMA, VIDEOS, check_id, sample_key,
+                     shard_name)
 from .schema import SCHEMA_VERSION, validate
 
 @dataclass

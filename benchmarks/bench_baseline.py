@@ -23,11 +23,12 @@ import numpy as np
 import torch
 
 import acciturn_data
-from acciturn_data.baseline.calibrate import calibrate_release, predict_release
+from acciturn_data.baseline.calibrate import predict_release
 from acciturn_data.baseline.models import build_model
 from acciturn_data.baseline.train import TrainConfig, train
-from acciturn_data.writer import sha256_file
+from acciturn_data.hashing import sha256_file
 from acciturn_data.eval import evaluate, write_rotations
+from builders.calibrate import calibrate_release
 from acciturn_data.testing import make_release
 
 

@@ -30,8 +30,11 @@ from pathlib import Path
 import numpy as np
 
 from acciturn_data import open_release
-from acciturn_data.remote import download, fetch_urls
+from acciturn_data.downloads import download
+from acciturn_data.remote import fetch_urls
 from acciturn_data.testing import make_release
+
+HTTP_SERVER = Path(__file__).resolve().parents[1] / "tests" / "http_server.py"  # the tests' real HTTP server, run as a script
 
 
 def _served(url: str) -> dict:
@@ -44,7 +47,7 @@ def _tar_bytes(before: dict, after: dict) -> int:
 
 
 def _server(root: Path):
-    proc = subprocess.Popen([sys.executable, "-m", "acciturn_data.testing_http", str(root)], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, str(HTTP_SERVER), str(root)], stdout=subprocess.PIPE, text=True)
     return proc, proc.stdout.readline().strip()
 
 

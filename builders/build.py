@@ -46,7 +46,8 @@ import filelock
 from acciturn_data.errors import AcciturnError
 from acciturn_data.atomic import canonical_json, read_json_dict, write_json_atomic
 from acciturn_data.hashing import sha256_bytes
-from acciturn_data.writer import OutputError, VideoEntry, check_output, write_release
+from acciturn_data.outputs import OutputError, check_output
+from acciturn_data.writer import VideoEntry, write_release
 
 from .clips import Clip, read_clip_list
 from .pipeline import BuildConfig, process_clip

@@ -26,7 +26,8 @@ from acciturn_data.errors import ConfigError
 from acciturn_data.eval.formats import PredictionFormatError
 from acciturn_data.hashing import sha256_bytes, sha256_file
 from acciturn_data.partition import group_positions
-from acciturn_data.writer import VideoEntry, check_output, write_release
+from acciturn_data.outputs import check_output
+from acciturn_data.writer import VideoEntry, write_release
 
 from .records import clip_fields, release_frames
 

@@ -24,7 +24,9 @@ import numpy as np
 import acciturn_data
 from acciturn_data import so3
 from acciturn_data.verify import verify_release
-from acciturn_data.writer import OWNERS, OutputError, check_output, read_json_dict
+from acciturn_data.atomic import read_json_dict
+from acciturn_data.partition import group_positions
+from acciturn_data.outputs import OWNERS, OutputError, check_output
 
 from .build import RECIPES_DIR, STATE_FILE, BuildLocked, _reset_work, _work_problem, build, work_lock
 from .terminal import folder_size, log_problem, native_output_to
@@ -100,8 +102,7 @@ def _run(out: Path, workers: int) -> int:
     ds_all = acciturn_data.load(split=None, source=release)
     R = ds_all.R_sfm()
     sfm_err: Dict[str, float] = {}
-    for vid in dict.fromkeys(ds_all.video_ids):
-        idx = [i for i, v in enumerate(ds_all.video_ids) if v == vid]
+    for vid, idx in group_positions(ds_all.video_ids).items():
         gt = np.stack([ds_all[i]["R_gt"] for i in idx])
         sfm_err[vid] = float(np.median(so3.pairwise_relative_errors_deg(R[idx], gt)))
     videos = acciturn_data.open_release(release).videos.to_pylist()

@@ -40,7 +40,9 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from acciturn_data.writer import OutputError, check_output, read_json_dict, write_atomic
+from acciturn_data.atomic import read_json_dict, write_atomic
+from acciturn_data.partition import group_positions
+from acciturn_data.outputs import OutputError, check_output
 
 MARKER = "experiment.json"
 THRESHOLDS: Tuple[Optional[float], ...] = (None, 30.0, 15.0, 7.0)
@@ -242,8 +244,9 @@ def _clip_table(calibrated: Path, corruption: Optional[Dict[str, Any]]) -> List[
         if v["status"] == "ok":
             rows[v["video_id"]] = {"video_id": v["video_id"], "split": v["split"], "cali_err_deg": v["cali_err_deg"],
                                    "corruption": plan.get(v["video_id"], {}).get("kind")}
+    groups = group_positions(ds.video_ids)
     for vid in rows:
-        idx = [i for i, x in enumerate(ds.video_ids) if x == vid]
+        idx = groups[vid]
         R_gt = np.stack([ds[i]["R_gt"] for i in idx])
         rows[vid]["sfm_err_vs_gt_deg"] = float(so3.calibrate(R_sfm[idx], R_gt)[1])
         rows[vid]["frames"] = len(idx)

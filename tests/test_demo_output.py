@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from acciturn_data.writer import OutputError
+from acciturn_data.outputs import OutputError
 from builders.demo import prepare_output
 from builders.terminal import LOG_HEADER as _LOG_HEADER
 from builders.terminal import folder_size

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from acciturn_data.testing import make_release
-from acciturn_data.testing_http import FileServer
+from http_server import FileServer
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))

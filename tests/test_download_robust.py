@@ -18,9 +18,10 @@ import pytest
 
 import acciturn_data
 from acciturn_data import ReleaseError
-from acciturn_data.remote import ChecksumError, DownloadError, blob_path, download, fetch_urls
+from acciturn_data.downloads import download
+from acciturn_data.remote import ChecksumError, DownloadError, blob_path, fetch_urls
 from acciturn_data.testing import make_release
-from acciturn_data.testing_http import FileServer
+from http_server import FileServer
 
 
 def _manifest(root):

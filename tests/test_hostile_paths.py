@@ -16,7 +16,7 @@ from acciturn_data import ReleaseError
 from acciturn_data.format import UnsafePathError, check_rel_path, join_inside
 from acciturn_data.schema import schema_errors
 from acciturn_data.testing import make_release
-from acciturn_data.testing_http import FileServer
+from http_server import FileServer
 from acciturn_data.verify import verify_release
 
 SHARD = "shards/train-000000.tar"

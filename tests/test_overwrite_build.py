@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 import acciturn_data
-from acciturn_data.writer import OutputError
+from acciturn_data.outputs import OutputError
 from builders.build import build
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from acciturn_data.testing import make_release
-from acciturn_data.writer import OutputError
+from acciturn_data.outputs import OutputError
 from builders.demo import prepare_output
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -67,7 +67,7 @@ def test_citations_validate(staged):
 
 def test_staging_never_replaces_a_users_folder(release, tmp_path):
     from acciturn_data.publish import stage
-    from acciturn_data.writer import OutputError
+    from acciturn_data.outputs import OutputError
 
     out = tmp_path / "mine"
     out.mkdir()

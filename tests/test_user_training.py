@@ -15,7 +15,7 @@ from acciturn_data.baseline.train import TrainConfig, train  # noqa: E402
 from acciturn_data.cli import main  # noqa: E402
 from acciturn_data.errors import RunMismatchError  # noqa: E402
 from acciturn_data.testing import make_release  # noqa: E402
-from acciturn_data.writer import OutputError  # noqa: E402
+from acciturn_data.outputs import OutputError  # noqa: E402
 
 TINY = {"backbone": "resnet18", "init": "random", "image_size": 32, "batch_size": 4, "num_workers": 0,
         "epochs": 1, "steps_per_epoch": 1, "checkpoint_every": 0, "lr": 1e-3}

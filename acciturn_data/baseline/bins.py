@@ -12,6 +12,8 @@ from typing import Tuple
 
 import numpy as np
 
+from .. import so3
+
 BIN_DEG = 15.0
 NUM_BINS = (24, 12, 24)  # azimuth, elevation, in-plane
 LOWER = (-180.0, -90.0, -180.0)
@@ -20,8 +22,8 @@ LOWER = (-180.0, -90.0, -180.0)
 def encode(angles_deg: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """``(N, 3)`` angles → bin indices ``(N, 3)`` int64 and offsets ``(N, 3)`` in [0, 1)."""
     a = np.asarray(angles_deg, dtype=np.float64).reshape(-1, 3).copy()
-    a[:, 0] = (a[:, 0] + 180.0) % 360.0 - 180.0
-    a[:, 2] = (a[:, 2] + 180.0) % 360.0 - 180.0
+    a[:, 0] = so3.wrap_deg(a[:, 0])
+    a[:, 2] = so3.wrap_deg(a[:, 2])
     a[:, 1] = np.clip(a[:, 1], -90.0, 90.0 - 1e-9)
     pos = (a - np.asarray(LOWER)) / BIN_DEG
     idx = np.minimum(np.floor(pos).astype(np.int64), np.asarray(NUM_BINS) - 1)

@@ -38,7 +38,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
-    from ..writer import check_output
+    from ..outputs import check_output
 
     if bool(args.images) == bool(args.release):
         raise ConfigError("give either --images DIR or --release SOURCE")

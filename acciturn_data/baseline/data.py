@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from PIL import Image, ImageOps
 
+from .. import so3
 from ..torch import image_to_tensor
 from ..torch import letterbox as _letterbox
 
@@ -46,5 +47,4 @@ def augment(image: Image.Image, angles_deg: np.ndarray, rng: np.random.Generator
         r = float(rng.uniform(-max_inplane_deg, max_inplane_deg))
         image = image.rotate(r, resample=Image.BILINEAR)
         t = t + r
-    wrap = lambda x: (x + 180.0) % 360.0 - 180.0  # noqa: E731
-    return image, np.array([wrap(a), e, wrap(t)])
+    return image, np.array([float(so3.wrap_deg(a)), e, float(so3.wrap_deg(t))])

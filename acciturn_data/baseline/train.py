@@ -50,7 +50,7 @@ from ..pairs import PairOptions, PairSampler
 from ..atomic import read_json_dict, write_atomic, write_atomic_with
 from ..hashing import sha256_bytes
 from ..partition import equal_share
-from ..writer import OutputError, check_output
+from ..outputs import OutputError, check_output
 from .bins import encode
 from .data import augment, to_tensor
 from .losses import bin_loss, relative_loss, rotation_from_6d
