@@ -9,14 +9,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_light_modules_import_without_torch():
-    code = ("import sys; import acciturn_data, acciturn_data.so3, acciturn_data.loader, acciturn_data.pairs, "
-            "acciturn_data.eval, acciturn_data.remote, acciturn_data.publish, acciturn_data.verify, acciturn_data.testing, "
-            "acciturn_data.baseline.calibrate, acciturn_data.cli; "
-            "bad = [m for m in ('torch', 'torchvision', 'acciturn_data.baseline.train', 'builders', 'pycolmap') if m in sys.modules]; "
+def _loads_none_of(imports: str, modules) -> None:
+    """Run ``import <imports>`` in a fresh interpreter; fail naming any of ``modules`` it loaded."""
+    code = (f"import sys; import {imports}; bad = [m for m in {tuple(modules)!r} if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_light_modules_import_without_torch():
+    _loads_none_of("acciturn_data, acciturn_data.so3, acciturn_data.loader, acciturn_data.pairs, acciturn_data.eval, "
+                   "acciturn_data.remote, acciturn_data.downloads, acciturn_data.publish, acciturn_data.verify, "
+                   "acciturn_data.testing, acciturn_data.baseline.calibrate, acciturn_data.baseline.commands, "
+                   "acciturn_data.cli",
+                   ("torch", "torchvision", "acciturn_data.baseline.train", "builders", "pycolmap"))
 
 
 def test_evaluator_does_not_import_the_baseline():
@@ -126,10 +132,7 @@ def test_reading_modules_never_import_writing_or_network_modules():
 
 
 def test_import_acciturn_data_loads_no_torch_network_or_writing_module():
-    code = ("import sys, acciturn_data; ds = acciturn_data.load; "
-            "bad = [m for m in ('torch', 'acciturn_data.writer', 'acciturn_data.outputs', 'acciturn_data.atomic', "
-            "'acciturn_data.publish', 'acciturn_data.downloads', 'acciturn_data.remote', 'acciturn_data.ranged', "
-            "'acciturn_data.transfer', 'urllib.request', 'http.client', 'huggingface_hub', 'filelock', 'tqdm') "
-            "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
-    assert res.returncode == 0, res.stdout + res.stderr
+    _loads_none_of("acciturn_data", ("torch", "acciturn_data.writer", "acciturn_data.outputs", "acciturn_data.atomic",
+                                     "acciturn_data.publish", "acciturn_data.downloads", "acciturn_data.remote",
+                                     "acciturn_data.ranged", "acciturn_data.transfer", "urllib.request", "http.client",
+                                     "huggingface_hub", "filelock", "tqdm"))

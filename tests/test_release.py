@@ -4,12 +4,10 @@ import hashlib
 import io
 import json
 import os
-import shutil
 import tarfile
 from pathlib import Path
 
 import numpy as np
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 from PIL import Image
@@ -275,17 +273,26 @@ def test_truncated_shard_is_reported(fresh_release):
         ds[len(ds) - 1]
 
 
-def test_missing_member_is_reported(fresh_release):
-    from conftest import reseal
-
-    row = _row(fresh_release, 1)
-    shard = fresh_release / row["shard"]
+def _rewrite_shard(shard, keep=lambda info: True, extra=()):
+    """Rewrite a shard's tar keeping the members ``keep`` accepts, then append ``extra``
+    (``(name, bytes)``; appended, so indexed offsets of earlier members stay valid)."""
     with tarfile.open(shard) as tar:
         members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
     with tarfile.open(shard, "w", format=tarfile.GNU_FORMAT) as tar:
         for info, data in members:
-            if info.name != row["key"] + ".jpg":
+            if keep(info):
                 tar.addfile(info, io.BytesIO(data))
+        for name, data in extra:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+
+
+def test_missing_member_is_reported(fresh_release):
+    from conftest import reseal
+
+    row = _row(fresh_release, 1)
+    _rewrite_shard(fresh_release / row["shard"], keep=lambda info: info.name != row["key"] + ".jpg")
     reseal(fresh_release)
     problems = verify_release(fresh_release)
     assert any(row["shard"] in p and f"member {row['key']}.jpg is missing" in p for p in problems)
@@ -328,16 +335,7 @@ def test_pickle_member_is_never_unpickled(fresh_release, tmp_path):
 
     payload = pickle.dumps(Evil())
     row = _row(fresh_release, 0)
-    shard = fresh_release / row["shard"]
-    with tarfile.open(shard) as tar:
-        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
-    with tarfile.open(shard, "w", format=tarfile.GNU_FORMAT) as tar:
-        for info, data in members:
-            tar.addfile(info, io.BytesIO(data))
-        for ext in ("pyd", "pickle"):  # appended, so indexed offsets stay valid
-            evil = tarfile.TarInfo(f"{row['key']}.{ext}")
-            evil.size = len(payload)
-            tar.addfile(evil, io.BytesIO(payload))
+    _rewrite_shard(fresh_release / row["shard"], extra=[(f"{row['key']}.{ext}", payload) for ext in ("pyd", "pickle")])
     reseal(fresh_release)
     problems = verify_release(fresh_release)
     assert any(f"unexpected member {row['key']}.pyd" in p for p in problems)
