@@ -3,7 +3,14 @@ normalisation; stage-2 augmentation with the matching label transforms.
 
 Label rules (checked by projection in the tests): a horizontal flip maps azimuth → −azimuth
 and in-plane → −in-plane; rotating the image content counter-clockwise on screen by ``r``
-degrees (``PIL.Image.rotate(r)``) maps in-plane → in-plane + r.
+degrees (``PIL.Image.rotate(r)``) maps in-plane → in-plane + r. For stage 1, a horizontal flip
+of both crops of a pair maps each rotation to ``M R M`` with ``M = diag(-1, 1, 1)`` (camera-
+from-object), so the pair's relative rotation ``R_i R_jᵀ`` becomes ``M R_i R_jᵀ M``: exact for
+a category with a left-right mirror symmetry (cars, aeroplanes).
+
+Appearance augmentation (:func:`appearance`) changes no label: colour jitter, and a background
+replaced outside the object mask, so that neither paint colour nor a clip's static background
+can identify a clip.
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ from typing import Tuple
 
 import numpy as np
 import torch
-from PIL import Image, ImageOps
+from PIL import Image, ImageEnhance, ImageOps
 
 from .. import so3
 from ..torch import image_to_tensor
@@ -31,6 +38,44 @@ def to_tensor(image: Image.Image, size: int) -> torch.Tensor:
     """``(3, size, size)`` float32, ImageNet-normalised."""
     x = image_to_tensor(image, size)
     return (x - torch.from_numpy(MEAN)[:, None, None]) / torch.from_numpy(STD)[:, None, None]
+
+
+MIRROR = np.diag([-1.0, 1.0, 1.0])  # a horizontal image flip in OpenCV camera axes
+
+
+def flip_pair(a: Image.Image, b: Image.Image, R_a: np.ndarray, R_b: np.ndarray
+              ) -> Tuple[Image.Image, Image.Image, np.ndarray, np.ndarray]:
+    """Both crops of a pair mirrored, with rotations ``M R M`` (their relative rotation mirrored)."""
+    return ImageOps.mirror(a), ImageOps.mirror(b), MIRROR @ R_a @ MIRROR, MIRROR @ R_b @ MIRROR
+
+
+def _smooth_field(rng: np.random.Generator, size: Tuple[int, int]) -> Image.Image:
+    """A random smooth RGB image: a 4×4 grid of random colours, bicubically upsampled."""
+    grid = rng.integers(0, 256, size=(4, 4, 3), dtype=np.uint8)
+    return Image.fromarray(grid, "RGB").resize(size, Image.BICUBIC)
+
+
+def appearance(image: Image.Image, mask: "Image.Image | None", rng: np.random.Generator, jitter: float = 0.0,
+               background: str = "keep") -> Image.Image:
+    """Label-free augmentation of an RGB crop: with ``background="random"`` and a mask (``L``,
+    255 = object), the pixels outside the object become a random smooth colour field; with
+    ``jitter`` = s > 0, brightness, contrast and saturation are scaled by factors drawn from
+    [1 − s, 1 + s] and the hue is turned by up to ±s/2 of the colour circle."""
+    if background not in ("keep", "random"):
+        raise ValueError(f"background must be 'keep' or 'random', not {background!r}")
+    image = image.convert("RGB")
+    if background == "random" and mask is not None:
+        fill = _smooth_field(rng, image.size)
+        image = Image.composite(image, fill, mask.convert("L").resize(image.size, Image.NEAREST))
+    if jitter > 0:
+        for enhance in (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color):
+            image = enhance(image).enhance(float(rng.uniform(1 - jitter, 1 + jitter)))
+        shift = int(round(rng.uniform(-jitter / 2, jitter / 2) * 255))
+        if shift:
+            h, s, v = image.convert("HSV").split()
+            h = h.point(lambda x: (x + shift) % 256)
+            image = Image.merge("HSV", (h, s, v)).convert("RGB")
+    return image
 
 
 def augment(image: Image.Image, angles_deg: np.ndarray, rng: np.random.Generator, flip: bool = True,

@@ -34,7 +34,7 @@ import pickle
 import time
 import typing
 import warnings
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -52,7 +52,7 @@ from ..hashing import sha256_bytes
 from ..partition import equal_share
 from ..outputs import OutputError, check_output
 from .bins import encode
-from .data import augment, to_tensor
+from .data import appearance, augment, flip_pair, to_tensor
 from .losses import bin_loss, relative_loss, rotation_from_6d
 from .models import build_model
 
@@ -79,6 +79,9 @@ class TrainConfig:
     checkpoint_every: int = 200
     flip: bool = True  # stage 2 augmentation
     max_inplane_deg: float = 15.0  # stage 2 augmentation
+    pair_flip: bool = False  # stage 1: mirror both crops of a pair (rotations M R M)
+    color_jitter: float = 0.0  # both stages: brightness/contrast/saturation ±s, hue ±s/2
+    background: str = "keep"  # both stages: "random" replaces the background outside the mask
     pairs: PairOptions = field(default_factory=PairOptions)  # stage 1; a JSON object of its keys in configs
 
     def __post_init__(self) -> None:
@@ -126,6 +129,10 @@ class TrainConfig:
         for key in ("epochs", "batch_size", "image_size"):
             if getattr(cfg, key) < 1:
                 raise ConfigError(f"{where}: {key}={getattr(cfg, key)}: must be at least 1")
+        if cfg.background not in ("keep", "random"):
+            raise ConfigError(f"{where}: background={cfg.background!r}: must be 'keep' or 'random'")
+        if not 0.0 <= cfg.color_jitter < 1.0:
+            raise ConfigError(f"{where}: color_jitter={cfg.color_jitter}: must lie in [0, 1)")
         return cfg
 
 
@@ -166,11 +173,16 @@ def _dist() -> Tuple[int, int]:
     return 0, 1
 
 
-class _PairBatches(torch.utils.data.Dataset):
-    """Item k: the two crops of pair k and their SfM rotations."""
+def _augmenting(cfg: TrainConfig) -> bool:
+    return cfg.pair_flip or cfg.color_jitter > 0 or cfg.background != "keep"
 
-    def __init__(self, ds: Any, pairs: np.ndarray, size: int) -> None:
-        self.ds, self.pairs, self.size = ds, pairs, size
+
+class _PairBatches(torch.utils.data.Dataset):
+    """Item k: the two crops of pair k and their SfM rotations, augmented (``pair_flip``,
+    ``color_jitter``, ``background``) from ``(seed, epoch, k)``."""
+
+    def __init__(self, ds: Any, pairs: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
+        self.ds, self.pairs, self.cfg, self.epoch = ds, pairs, cfg, epoch
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -178,8 +190,16 @@ class _PairBatches(torch.utils.data.Dataset):
     def __getitem__(self, k: int):
         i, j = (int(v) for v in self.pairs[k])
         a, b = self.ds[i], self.ds[j]
-        return (to_tensor(a["image"], self.size), to_tensor(b["image"], self.size),
-                torch.from_numpy(a["R_sfm"]).float(), torch.from_numpy(b["R_sfm"]).float())
+        ia, ib, Ra, Rb = a["image"], b["image"], a["R_sfm"], b["R_sfm"]
+        cfg = self.cfg
+        if _augmenting(cfg):
+            rng = np.random.default_rng([cfg.seed, self.epoch, k, 1])
+            ia = appearance(ia, a.get("mask"), rng, cfg.color_jitter, cfg.background)
+            ib = appearance(ib, b.get("mask"), rng, cfg.color_jitter, cfg.background)
+            if cfg.pair_flip and rng.random() < 0.5:
+                ia, ib, Ra, Rb = flip_pair(ia, ib, Ra, Rb)
+        return (to_tensor(ia, cfg.image_size), to_tensor(ib, cfg.image_size),
+                torch.from_numpy(np.ascontiguousarray(Ra)).float(), torch.from_numpy(np.ascontiguousarray(Rb)).float())
 
 
 class _EulerItems(torch.utils.data.Dataset):
@@ -196,7 +216,11 @@ class _EulerItems(torch.utils.data.Dataset):
         s = self.ds[i]
         rng = np.random.default_rng([self.cfg.seed, self.epoch, i])
         angles = np.array([s["azimuth_deg"], s["elevation_deg"], s["inplane_deg"]])
-        image, angles = augment(s["image"], angles, rng, self.cfg.flip, self.cfg.max_inplane_deg)
+        image = s["image"]
+        if self.cfg.color_jitter > 0 or self.cfg.background != "keep":
+            image = appearance(image, s.get("mask"), np.random.default_rng([self.cfg.seed, self.epoch, i, 1]),
+                               self.cfg.color_jitter, self.cfg.background)
+        image, angles = augment(image, angles, rng, self.cfg.flip, self.cfg.max_inplane_deg)
         idx, off = encode(angles[None])
         return to_tensor(image, self.cfg.image_size), torch.from_numpy(idx[0]), torch.from_numpy(off[0]).float()
 
@@ -245,7 +269,8 @@ class Stage1(Stage):
     name = "stage1"
 
     def samples(self, release: str, cfg: TrainConfig) -> Any:
-        return self._nonempty(load(split=cfg.split, source=release), release, f"split={cfg.split!r}")
+        ds = load(split=cfg.split, source=release, decode_mask=cfg.background != "keep")
+        return self._nonempty(ds, release, f"split={cfg.split!r}")
 
     def sampler(self, ds: Any, cfg: TrainConfig) -> PairSampler:
         return PairSampler.from_dataset(ds, options=cfg.pairs, seed=cfg.seed, rank=0, world_size=1)
@@ -255,7 +280,7 @@ class Stage1(Stage):
         return sampler.epoch_pairs()
 
     def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
-        return _PairBatches(ds, share, cfg.image_size)
+        return _PairBatches(ds, share, cfg, epoch)
 
     def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
         xi, xj, Ri, Rj = data
@@ -273,7 +298,7 @@ class Stage2(Stage):
     name = "stage2"
 
     def samples(self, release: str, cfg: TrainConfig) -> Any:
-        ds = load(split=cfg.split, max_cali_err=cfg.max_cali_err, source=release)
+        ds = load(split=cfg.split, max_cali_err=cfg.max_cali_err, source=release, decode_mask=cfg.background != "keep")
         return self._nonempty(ds, release, f"split={cfg.split!r}, max_cali_err={cfg.max_cali_err}")
 
     def sampler(self, ds: Any, cfg: TrainConfig) -> IndexSampler:
@@ -338,10 +363,16 @@ def run_differences(recorded: Dict[str, Any], now: Dict[str, Any]) -> List[str]:
         if f.name in RESUMABLE_CHANGES:
             continue
         if f.name not in recorded:
-            out.append(f"{f.name}: (not recorded) -> {now[f.name]!r}")
+            if now[f.name] != _default(f):  # a setting newer than the run: fine while it keeps its default
+                out.append(f"{f.name}: (not recorded) -> {now[f.name]!r}")
         elif _recorded_value(f.name, recorded[f.name]) != now[f.name]:
             out.append(f"{f.name}: {recorded[f.name]!r} -> {now[f.name]!r}")
     return out
+
+
+def _default(f: Any) -> Any:
+    value = f.default_factory() if f.default_factory is not MISSING else f.default
+    return value.to_dict() if isinstance(value, PairOptions) else value
 
 
 def _recorded_value(key: str, value: Any) -> Any:
