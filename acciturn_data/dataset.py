@@ -208,6 +208,19 @@ class AcciTurnDataset:
             )
         return data
 
+    _RUN_BYTES = 256 << 10  # the longest streaming read (a sample longer than this is one read of its own)
+
+    def _read_into(self, shard: str, offset: int, size: int, out: bytearray) -> memoryview:
+        """``size`` bytes of ``shard`` at ``offset`` read into ``out`` (reused, so no fresh pages
+        are faulted in per read); a view of them."""
+        if not hasattr(os, "preadv"):
+            return memoryview(self._read(shard, offset, size))
+        view = memoryview(out)[:size]
+        got = os.preadv(self._fd(shard), [view], offset)
+        if got != size:
+            raise ReleaseError(f"{self._path(shard)}: truncated: wanted {size} bytes at offset {offset}, got {got}")
+        return view
+
     def _sample_bytes(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> memoryview:
         """The sample's byte span (its members and the tar headers between them), checked
         against ``sample_sha256``; ``buf`` is an already-read region starting at ``base``."""
@@ -340,7 +353,7 @@ class AcciTurnDataset:
         owner = np.repeat((first * parts) // max(len(order), 1), np.diff(np.r_[first, len(order)]))
         return order[owner == number], number
 
-    def _runs(self, positions: np.ndarray, max_bytes: int = 256 << 10) -> Iterator[Tuple[str, int, int, List[int]]]:
+    def _runs(self, positions: np.ndarray, max_bytes: int = _RUN_BYTES) -> Iterator[Tuple[str, int, int, List[int]]]:
         """Group positions into runs served by one read each: (shard, start, end, positions)."""
         run: List[int] = []
         shard, start, end = "", 0, 0
@@ -361,8 +374,11 @@ class AcciTurnDataset:
         positions, number = self.part()
         rng = np.random.default_rng([self.seed, self.epoch, number]) if self.shuffle else None
         buffer: List[Any] = []
+        scratch = bytearray(0)  # this iteration's read buffer, reused from run to run
         for shard, start, end, run in self._runs(positions):
-            buf = self._read(shard, start, end - start)
+            if len(scratch) < end - start:
+                scratch = bytearray(max(end - start, self._RUN_BYTES))
+            buf = self._read_into(shard, start, end - start, scratch)
             for i in run:
                 sample = self._decode(i, buf, start)
                 if rng is None or self.shuffle_buffer <= 1:

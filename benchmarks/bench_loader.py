@@ -29,14 +29,23 @@ from acciturn_data.testing import make_release
 
 def best_rates(runs: Dict[str, Callable[[], int]], repeats: int) -> Dict[str, float]:
     """Best samples/s of each run over ``repeats`` rounds; rounds interleave the runs so that
-    machine load drifts affect all of them alike."""
+    machine load drifts affect all of them alike. Also, under ``<name>_ratio``, the median over
+    rounds of each run's rate divided by the first run's (the ceiling's) rate *in the same round*:
+    a ratio of neighbours in time, which drifts of the machine's speed between rounds (a shared
+    virtual machine) do not bias the way a ratio of two bests can be."""
     best = {name: 0.0 for name in runs}
+    ratios: Dict[str, list] = {name: [] for name in runs}
     for _ in range(repeats):
+        rates = {}
         for name, run in runs.items():
             t = time.perf_counter()
             n = run()
-            best[name] = max(best[name], n / (time.perf_counter() - t))
-    return best
+            rates[name] = n / (time.perf_counter() - t)
+            best[name] = max(best[name], rates[name])
+        first = next(iter(runs))
+        for name in runs:
+            ratios[name].append(rates[name] / rates[first])
+    return {**best, **{f"{name}_ratio": float(np.median(r)) for name, r in ratios.items()}}
 
 
 def rchar() -> int:
@@ -105,14 +114,14 @@ def throughput(root: Path, repeats: int) -> Dict[str, float]:
         "ceiling_1p": ceiling,
         "stream_1p": lambda: _count(ds),
         "map_1p": lambda: _count(ds[i] for i in range(len(ds))),
-        "hf_1p": hf,
     }, repeats))
+    r.update(best_rates({"ceiling_1p_hf": ceiling, "hf_1p": hf}, repeats))
     r.update(best_rates({
         "ceiling_2w": loader(_JpegBytes(blobs)),
         "stream_2w": loader(ds.stream()),
         "map_2w": loader(ds),
-        "hf_2w": loader(hf_ds),
     }, repeats))
+    r.update(best_rates({"ceiling_2w_hf": loader(_JpegBytes(blobs)), "hf_2w": loader(hf_ds)}, repeats))
     r["samples"] = len(ds)
     r["mean_jpeg_bytes"] = float(np.mean([len(b) for b in blobs]))
     return r
@@ -154,13 +163,15 @@ def main() -> int:
     (out / "loader.json").write_text(json.dumps(result, indent=2))
     lines = [
         f"samples: {tp['samples']}, mean JPEG {tp['mean_jpeg_bytes'] / 1024:.1f} KiB (224x224)",
-        "| reader | 1 process (samples/s) | ratio to ceiling | 2 workers (samples/s) | ratio to ceiling |",
+        "| reader | 1 process (samples/s) | ratio to ceiling: of bests, median per round | 2 workers (samples/s) | "
+        "ratio to ceiling: of bests, median per round |",
         "|---|---|---|---|---|",
     ]
     for name, key in [("Pillow decode loop (ceiling)", "ceiling"), ("acciturn_data streaming", "stream"),
                       ("acciturn_data map-style", "map"), ("HF datasets streaming", "hf")]:
         a, b = tp[f"{key}_1p"], tp[f"{key}_2w"]
-        lines.append(f"| {name} | {a:.0f} | {a / tp['ceiling_1p']:.2f} | {b:.0f} | {b / tp['ceiling_2w']:.2f} |")
+        ra, rb = tp[f"{key}_1p_ratio"], tp[f"{key}_2w_ratio"]
+        lines.append(f"| {name} | {a:.0f} | {a / tp['ceiling_1p']:.2f}, {ra:.2f} | {b:.0f} | {b / tp['ceiling_2w']:.2f}, {rb:.2f} |")
     lines.append(f"| acciturn_data streaming, first pass (records schema-checked) | {tp['stream_1p_first_pass']:.0f} | "
                  f"{tp['stream_1p_first_pass'] / tp['ceiling_1p_first']:.2f} (to a ceiling pass run next to it) | | |")
     lines.append("")
