@@ -232,7 +232,7 @@ def test_middlebury_rings_without_intrinsics(tmp_path, name, min_registered, max
     from builders.sfm import SfmOptions, run_sfm_isolated
 
     root, names, K, Rs = _middlebury(name)
-    res = run_sfm_isolated(root, names, source_camera(640, 480), tmp_path / "sfm", SfmOptions(num_threads=2))
+    res = run_sfm_isolated(root, names, source_camera(640, 480), tmp_path / "sfm", SfmOptions(num_threads=1))
     assert res.ok and res.registered >= min_registered, (res.reason, res.registered)
     reg = [n for n in names if n in res.R]
     err = so3.pairwise_relative_errors_deg(res.rotations(reg), np.stack([Rs[n] for n in reg]))
@@ -241,7 +241,7 @@ def test_middlebury_rings_without_intrinsics(tmp_path, name, min_registered, max
     assert camera_reason(res.camera) is None
 
     half = source_camera(640, 480, fx=K[0, 0] / 2, fy=K[1, 1] / 2, cx=K[0, 2], cy=K[1, 2])
-    wrong = run_sfm_isolated(root, names, half, tmp_path / "sfm-half", SfmOptions(num_threads=2))
+    wrong = run_sfm_isolated(root, names, half, tmp_path / "sfm-half", SfmOptions(num_threads=1))
     reg = [n for n in names if n in wrong.R]
     err = so3.pairwise_relative_errors_deg(wrong.rotations(reg), np.stack([Rs[n] for n in reg]))
     if np.median(err) > 5.0:
