@@ -65,5 +65,5 @@ json.dump(over, open(sys.argv[1], "w"))
 print("experiment settings overrides:", over)
 PY
 WORKERS="${WORKERS:-$(( $(nproc) > 2 ? $(nproc) - 2 : 1 ))}"
-python -m acciturn_data.cli experiment method --size paper --out "$OUT/experiment-paper" --workers "$WORKERS" \
+python -m builders.experiment method --size paper --out "$OUT/experiment-paper" --workers "$WORKERS" \
     --threads 4 --settings "$OUT/paper_settings.json" 2>&1 | tee "$OUT/experiment-paper.log"

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
@@ -405,3 +406,18 @@ def register(sub: Any) -> None:
         return 0
 
     p.set_defaults(func=run)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """``python -m builders.experiment method ...``: the ``acciturn experiment`` command for a
+    checkout that is on ``PYTHONPATH`` but not installed (no entry points), e.g. a GPU machine."""
+    parser = argparse.ArgumentParser(prog="python -m builders.experiment")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register(sub)
+    sub.choices["experiment"].prog = "python -m builders.experiment"
+    args = parser.parse_args(["experiment", *(sys.argv[1:] if argv is None else argv)])
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -2,6 +2,7 @@
 through the real builders, trainer, calibration and held-out evaluation."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -112,3 +113,16 @@ def test_tiny_experiment_end_to_end(tmp_path):
                         "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert time.perf_counter() - t < took / 2
+
+
+def test_module_entry_runs_without_an_installed_acciturn(tmp_path):
+    """A checkout on PYTHONPATH only (a GPU machine: no entry points) runs the same command."""
+    (tmp_path / "x.txt").write_text("")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "builders.experiment", "method", "--size", "tiny", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path, env=env)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "not an experiment folder" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    h = subprocess.run([sys.executable, "-m", "builders.experiment", "method", "--help"], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path, env=env)
+    assert h.returncode == 0 and h.stdout.startswith("usage: python -m builders.experiment")
