@@ -262,9 +262,10 @@ class AcciTurnDataset:
         fields = self.__dict__.get("_sample_fields")
         if fields is None:
             try:
-                fields = self._sample_fields = SampleFields(self.rows)
-            except (ValueError, pa.ArrowException) as exc:
-                raise ReleaseError(f"{self.release.files.describe()}/{INDEX}: a matrix column is not 3x3 ({exc})") from None
+                fields = self._sample_fields = SampleFields(self.rows, self.video_ids)
+            except (ValueError, TypeError, AttributeError, pa.ArrowException) as exc:
+                raise ReleaseError(f"{self.release.files.describe()}/{INDEX}: a column does not hold what the format says "
+                                   f"({exc})") from None
         return fields
 
     def _check_record(self, i: int, raw: Optional[bytes], fields: SampleFields) -> None:
@@ -286,7 +287,10 @@ class AcciTurnDataset:
         field = fields.disagreement(i, record)
         if field is not None:
             raise ReleaseError(f"{self._path(shard)}: member {key}.json and {INDEX} disagree on {field}")
-        fields.keep(i, record)
+        try:
+            fields.keep(i, record)
+        except ValueError as exc:
+            raise ReleaseError(f"{self._path(shard)}: member {key}.json: {exc}") from None
 
     def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
         shard, key = self._shard[i], self.keys[i]
@@ -530,7 +534,7 @@ def _positional(args: Tuple[Any, ...], split: Any, max_cali_err: Any, source: So
     if len(args) > 3:
         raise TypeError(f"load() takes at most 3 positional arguments ({len(args)} given)")
     if not args:
-        return ("train" if split is _UNSET else split), max_cali_err, source
+        return split, max_cali_err, source
     first = args[0]
     legacy = _is_split(first) or source is not None  # with source=..., the first one is the split
     names = ("split", "max_cali_err", "source") if legacy else ("source", "split", "max_cali_err")
@@ -544,8 +548,7 @@ def _positional(args: Tuple[Any, ...], split: Any, max_cali_err: Any, source: So
             and "/" not in first and os.sep not in first:
         raise SelectionError(f"unknown split {first!r}; splits are {list(SPLITS)} (and no release folder {first!r} "
                              "exists either: give the release as load(PATH) or source=PATH)")
-    split = "train" if given["split"] is _UNSET else given["split"]
-    return split, given["max_cali_err"], given["source"]
+    return given["split"], given["max_cali_err"], given["source"]
 
 
 def load(
@@ -593,8 +596,8 @@ def load(
     """
     split, max_cali_err, source = _positional(args, split, max_cali_err, source)
     if selection is None:
-        selection = Selection(split, max_cali_err, categories, video_ids)
-    elif (split, max_cali_err, categories, video_ids) != ("train", None, None, None):
+        selection = Selection("train" if split is _UNSET else split, max_cali_err, categories, video_ids)
+    elif split is not _UNSET or any(v is not None for v in (max_cali_err, categories, video_ids)):
         raise TypeError("load(): give either selection= or split/max_cali_err/categories/video_ids, not both")
     release = open_release(source, version=version)
     rows = release.select(selection)

@@ -133,7 +133,7 @@ def download(
     """
     if selection is None:
         selection = Selection(split, max_cali_err, categories, video_ids)
-    elif (split, max_cali_err, categories, video_ids) != (None, None, None, None):
+    elif any(v is not None for v in (split, max_cali_err, categories, video_ids)):
         raise TypeError("download(): give either selection= or split/max_cali_err/categories/video_ids, not both")
     release = open_release(source, version=version)
     rows = release.select(selection)

@@ -10,6 +10,7 @@ are resolved on the index alone: no shard is read here.
 from __future__ import annotations
 
 import json
+import numbers
 import os
 import warnings
 from dataclasses import asdict, dataclass
@@ -22,7 +23,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .errors import EmptySelectionWarning, NotCalibratedError, ReleaseError, SelectionError
-from .format import INDEX, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path
+from .format import INDEX, INDEX_SCHEMA, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path
 from .hashing import sha256_bytes
 from .schema import SchemaError, check_schema_version, validate
 from .sources import LocalFiles, Source, resolve_files
@@ -49,8 +50,11 @@ class Selection:
 
     def __post_init__(self) -> None:
         m = self.max_cali_err
-        if m is not None and (isinstance(m, bool) or not isinstance(m, (int, float))):
-            raise SelectionError(f"max_cali_err must be a number of degrees or None, not {m!r}")
+        if m is not None:
+            if isinstance(m, (bool, np.bool_)) or not isinstance(m, numbers.Real):
+                raise SelectionError(f"max_cali_err must be a number of degrees or None, not {m!r}")
+            if not isinstance(m, (int, float)):  # a numpy scalar: as a plain number
+                object.__setattr__(self, "max_cali_err", float(m))
 
     def as_dict(self) -> Dict[str, Any]:
         return asdict(self)
@@ -124,7 +128,7 @@ class Release:
         :class:`~acciturn_data.errors.EmptySelectionWarning`, saying which filter emptied it.
         """
         if isinstance(split, Selection):
-            if (max_cali_err, categories, video_ids) != (None, None, None):
+            if any(v is not None for v in (max_cali_err, categories, video_ids)):
                 raise TypeError("select(): give either a Selection or filter arguments, not both")
             sel = split
         else:
@@ -272,6 +276,10 @@ def index_faults(index: pa.Table, manifest: Dict[str, Any], where: str = INDEX) 
     missing = [c for c in _INDEX_COLUMNS if c not in index.column_names]
     if missing:
         return [f"{where}: missing column(s) {', '.join(missing)}"], np.ones(index.num_rows, bool)
+    mistyped = [f"{c} is {index.schema.field(c).type}, the format says {INDEX_SCHEMA.field(c).type}"
+                for c in _INDEX_COLUMNS if not index.schema.field(c).type.equals(INDEX_SCHEMA.field(c).type)]
+    if mistyped:
+        return [f"{where}: column type(s) differ from the format: " + "; ".join(mistyped)], np.ones(index.num_rows, bool)
     problems = []
     nulls = [c for c in _INDEX_NOT_NULL if index[c].null_count]
     if nulls:

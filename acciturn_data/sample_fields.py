@@ -5,7 +5,9 @@ the record the first time this process reads it and kept.
 The index and the records are both covered by checksums (the index by the manifest, each record
 by its sample's sha256, which is checked on every read), so a record read again is the same
 record; the first read of each checks that the record and the index agree, field by field.
-Memory: about 180 bytes per selected sample per process, touched only for samples read.
+Memory per selected sample and process: about 200 bytes for the index fields (arrays; split and
+category as codes; the clip ids are the dataset's own list) and 176 bytes for the record-only
+fields, touched only for samples read.
 Matrices are ``(3, 3)`` float64, camera-from-object (docs/conventions.md); angles in degrees.
 """
 
@@ -23,31 +25,53 @@ INDEX_TEXT = ("video_id", "frame_index", "split", "category")
 RECORD_MATRICES = ("R_gt", "K")
 
 
+def _combined(column: Any) -> Any:
+    return column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+
+
+def number_column(column: Any) -> Tuple[np.ndarray, np.ndarray]:
+    """A numeric column as float64 ``(N,)`` (NaN where null) and its validity ``(N,)``."""
+    arr = _combined(column)
+    valid = np.asarray(arr.is_valid().to_numpy(zero_copy_only=False), dtype=bool) if len(arr) else np.zeros(0, bool)
+    values = np.asarray(arr.cast(pa.float64()).fill_null(np.nan).to_numpy(zero_copy_only=False), dtype=np.float64)
+    return values, valid
+
+
 def matrix_column(column: Any) -> Tuple[np.ndarray, np.ndarray]:
     """A 3×3 matrix column of the index as ``(N, 3, 3)`` float64 (NaN where null) and its
-    validity ``(N,)``; ragged cells (not 3×3) raise ``ValueError``."""
-    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    validity ``(N,)``; cells that are not 3×3 numbers raise ``ValueError``."""
+    arr = _combined(column)
     n = len(arr)
     valid = np.asarray(arr.is_valid().to_numpy(zero_copy_only=False), dtype=bool) if n else np.zeros(0, bool)
     out = np.full((n, 3, 3), np.nan)
     if valid.any():
         dense = arr.filter(pa.array(valid))
-        flat = dense.flatten().flatten() if pa.types.is_fixed_size_list(arr.type) else None
+        nested = pa.types.is_fixed_size_list(arr.type) and pa.types.is_fixed_size_list(arr.type.value_type)
+        flat = dense.flatten().flatten() if nested else None
         if flat is not None and len(flat) == 9 * int(valid.sum()) and flat.null_count == 0:
             out[valid] = flat.to_numpy(zero_copy_only=False).reshape(-1, 3, 3)
         else:
-            out[valid] = np.stack([np.asarray(m, dtype=np.float64).reshape(3, 3) for m in dense.to_pylist()])
+            try:
+                out[valid] = np.stack([np.asarray(m, dtype=np.float64).reshape(3, 3) for m in dense.to_pylist()])
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"not 3x3 numbers ({exc})") from None
     return out, valid
 
 
 class SampleFields:
     """Per-position fields of a selection: index columns as arrays, record-only fields as parsed."""
 
-    def __init__(self, rows: pa.Table) -> None:
+    def __init__(self, rows: pa.Table, video_ids: Optional[List[str]] = None) -> None:
         n = rows.num_rows
         self.matrices = {name: matrix_column(rows[name]) for name in INDEX_MATRICES}
-        self.numbers: Dict[str, List[Optional[float]]] = {name: rows[name].to_pylist() for name in INDEX_NUMBERS}
-        self.text: Dict[str, List[Any]] = {name: rows[name].to_pylist() for name in INDEX_TEXT}
+        self.numbers = {name: number_column(rows[name]) for name in INDEX_NUMBERS}
+        self.video_ids = video_ids if video_ids is not None else rows["video_id"].to_pylist()
+        self.frame_index = np.asarray(rows["frame_index"].to_numpy(zero_copy_only=False), dtype=np.int64)
+        self.codes = {}  # split and category: few distinct values, kept as codes into their values
+        for name in ("split", "category"):
+            encoded = _combined(rows[name]).dictionary_encode()
+            self.codes[name] = (np.asarray(encoded.indices.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int32),
+                                encoded.dictionary.to_pylist() + [None])
         self.parsed = bytearray(n)
         # filled as records are first read (np.empty: pages are committed only when written)
         self.record_matrices = {name: np.empty((n, 3, 3)) for name in RECORD_MATRICES}
@@ -56,12 +80,13 @@ class SampleFields:
 
     def disagreement(self, i: int, record: Dict[str, Any]) -> Optional[str]:
         """The first field on which ``record`` (sample ``i``'s JSON) and the index differ, or None."""
+        mine = self._text(i)
         for name in INDEX_TEXT:
-            if record.get(name) != self.text[name][i]:
+            if record.get(name) != mine[name] or isinstance(record.get(name), bool):
                 return name
         for name in INDEX_NUMBERS:
-            a, b = record.get(name), self.numbers[name][i]
-            if (a is None) != (b is None) or (a is not None and float(a) != float(b)):
+            a, b = record.get(name), self._number(name, i)
+            if (a is None) != (b is None) or (a is not None and (not isinstance(a, (int, float)) or float(a) != b)):
                 return name
         for name in INDEX_MATRICES:
             values, valid = self.matrices[name]
@@ -71,25 +96,38 @@ class SampleFields:
                 return name
         return None
 
+    def _text(self, i: int) -> Dict[str, Any]:
+        out: Dict[str, Any] = {"video_id": self.video_ids[i], "frame_index": int(self.frame_index[i])}
+        for name, (codes, values) in self.codes.items():
+            out[name] = values[codes[i]]
+        return out
+
+    def _number(self, name: str, i: int) -> Optional[float]:
+        values, valid = self.numbers[name]
+        return float(values[i]) if valid[i] else None
+
     def keep(self, i: int, record: Dict[str, Any]) -> None:
-        """Keep the record-only fields of sample ``i`` (after its record was checked)."""
-        for name in RECORD_MATRICES:
-            if record.get(name) is not None:
-                self.record_matrices[name][i] = np.asarray(record[name], dtype=np.float64).reshape(3, 3)
-                self.record_has[name][i] = True
-        if record.get("bbox_xyxy") is not None:
-            self.bbox[i] = np.asarray(record["bbox_xyxy"], dtype=np.float64).reshape(4)
-            self.record_has["bbox_xyxy"][i] = True
+        """Keep the record-only fields of sample ``i`` (after its record was checked); a field
+        that is not 3×3 (4 for the box) numbers raises ``ValueError`` naming it."""
+        targets = [(n, self.record_matrices[n], (3, 3)) for n in RECORD_MATRICES] + [("bbox_xyxy", self.bbox, (4,))]
+        for name, target, shape in targets:
+            if record.get(name) is None:
+                continue
+            try:
+                target[i] = np.asarray(record[name], dtype=np.float64).reshape(shape)
+            except (TypeError, ValueError):
+                raise ValueError(f"{name} is not {'x'.join(map(str, shape))} numbers") from None
+            self.record_has[name][i] = True
         self.parsed[i] = 1
 
     def fields(self, i: int) -> Dict[str, Any]:
         """Sample ``i``'s fields other than key, image and mask (fresh arrays: callers may modify them)."""
-        out: Dict[str, Any] = {name: self.text[name][i] for name in INDEX_TEXT}
+        out = self._text(i)
         for name in INDEX_MATRICES:
             values, valid = self.matrices[name]
             out[name] = values[i].copy() if valid[i] else None
         for name in RECORD_MATRICES:
             out[name] = self.record_matrices[name][i].copy() if self.record_has[name][i] else None
-        out.update((name, self.numbers[name][i]) for name in INDEX_NUMBERS)
+        out.update((name, self._number(name, i)) for name in INDEX_NUMBERS)
         out["bbox_xyxy"] = self.bbox[i].tolist() if self.record_has["bbox_xyxy"][i] else None
         return out

@@ -62,7 +62,7 @@ def calibrate_release(
     ``predictions`` maps every sample key to its stage-1 rotation (3×3, camera-from-object in
     the network's frame). ``version`` defaults to :func:`calibrated_version` of the input's and
     may not equal it.
-    ``out_dir`` follows :func:`acciturn_data.writer.check_output` (a release of ours is replaced
+    ``out_dir`` follows :func:`acciturn_data.outputs.check_output` (a release of ours is replaced
     only with ``overwrite``; never the input or a folder around it).
     """
     check_output(out_dir, "release", overwrite=overwrite, inputs=[source] if Path(str(source)).exists() else [])
