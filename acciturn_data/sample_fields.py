@@ -5,9 +5,9 @@ the record the first time this process reads it and kept.
 The index and the records are both covered by checksums (the index by the manifest, each record
 by its sample's sha256, which is checked on every read), so a record read again is the same
 record; the first read of each checks that the record and the index agree, field by field.
-Memory per selected sample and process: about 200 bytes for the index fields (arrays; split and
-category as codes; the clip ids are the dataset's own list) and 176 bytes for the record-only
-fields, touched only for samples read.
+Memory per selected sample and process: about 150 bytes for the index fields (arrays; split and
+category as codes; the clip ids are the dataset's own list; measured on 200,000 rows) and 176
+bytes reserved for the record-only fields, committed only for samples read.
 Matrices are ``(3, 3)`` float64, camera-from-object (docs/conventions.md); angles in degrees.
 """
 
