@@ -412,6 +412,8 @@ class AcciTurnDataset:
             _TORCH_STREAM_CLASSES[id(data)] = cls
         view = cls.__new__(cls)
         view.__dict__.update(self.__getstate__())
+        if "_sample_fields" in self.__dict__:  # same rows, same process: share what was parsed
+            view._sample_fields = self._sample_fields
         return view
 
 

@@ -128,3 +128,15 @@ def test_an_index_column_of_another_type_is_refused_naming_it(fresh_release):
     from acciturn_data.verify import verify_release
 
     assert any("azimuth_deg is float" in p for p in verify_release(fresh_release))
+
+
+def test_a_stream_view_shares_the_parsed_records_in_process_but_does_not_pickle_them(release):
+    import pickle
+
+    torch = pytest.importorskip("torch")  # noqa: F841  (stream() gives an IterableDataset only with torch)
+    ds = acciturn_data.load(release, split=None)
+    first = ds[0]
+    view = ds.stream()
+    assert view._fields() is ds._fields() and view._fields().parsed[0]
+    assert np.array_equal(next(iter(view))["K"], first["K"])
+    assert "_sample_fields" not in pickle.loads(pickle.dumps(view)).__dict__
