@@ -35,19 +35,29 @@ def test_second_read_equals_first_and_arrays_are_fresh(release):
     assert first[1]["R_gt"] is not None and first[1]["K"] is not None and len(first[1]["bbox_xyxy"]) == 4
 
 
-def test_a_record_that_disagrees_with_the_index_is_refused(fresh_release):
-    ds = acciturn_data.load(split=None, source=fresh_release)
-    row = ds.rows.slice(0, 1).to_pylist()[0]
-    shard = fresh_release / row["shard"]
+def _rewrite_first_record(release, edit):
+    """Replace sample 0's JSON member by ``edit(member)`` (same length) and reseal the checksums,
+    so that only the record itself is wrong; returns the sample's index row."""
+    row = acciturn_data.load(split=None, source=release).rows.slice(0, 1).to_pylist()[0]
+    shard = release / row["shard"]
     data = bytearray(shard.read_bytes())
     member = bytes(data[row["json_offset"]: row["json_offset"] + row["json_size"]])
-    frame = f'"frame_index":{row["frame_index"]}'.encode()
-    other = f'"frame_index":{(row["frame_index"] + 7) % 10}'.encode()
-    assert frame in member and len(frame) == len(other) and other != frame
-    data[row["json_offset"]: row["json_offset"] + row["json_size"]] = member.replace(frame, other)
+    bad = edit(member, row)
+    assert bad != member and len(bad) == len(member)
+    data[row["json_offset"]: row["json_offset"] + row["json_size"]] = bad
     shard.write_bytes(bytes(data))
     span = bytes(data[row["sample_offset"]: row["sample_offset"] + row["sample_size"]])
-    reseal(fresh_release, {(row["key"], "sample_sha256"): hashlib.sha256(span).hexdigest()})
+    reseal(release, {(row["key"], "sample_sha256"): hashlib.sha256(span).hexdigest()})
+    return row
+
+
+def test_a_record_that_disagrees_with_the_index_is_refused(fresh_release):
+    def other_frame(member, row):
+        frame = f'"frame_index":{row["frame_index"]}'.encode()
+        assert frame in member
+        return member.replace(frame, f'"frame_index":{(row["frame_index"] + 7) % 10}'.encode())
+
+    row = _rewrite_first_record(fresh_release, other_frame)
     ds = acciturn_data.load(split=None, source=fresh_release)
     with pytest.raises(ReleaseError, match=rf"{row['key']}\.json and index.parquet disagree on frame_index"):
         ds[0]
@@ -90,19 +100,12 @@ def test_numpy_numbers_are_degrees_and_other_types_are_refused(release):
 
 
 def test_a_record_with_a_malformed_K_is_refused_naming_it(fresh_release):
-    ds = acciturn_data.load(split=None, source=fresh_release)
-    row = ds.rows.slice(0, 1).to_pylist()[0]
-    shard = fresh_release / row["shard"]
-    data = bytearray(shard.read_bytes())
-    member = bytes(data[row["json_offset"]: row["json_offset"] + row["json_size"]])
-    start = member.index(b'"K":[[') + len(b'"K":[')
-    end = member.index(b"]]", start) + 1
-    bad = member[:start] + b"[0]" + b" " * (end - start - 3) + member[end:]
-    assert len(bad) == len(member)
-    data[row["json_offset"]: row["json_offset"] + row["json_size"]] = bad
-    shard.write_bytes(bytes(data))
-    span = bytes(data[row["sample_offset"]: row["sample_offset"] + row["sample_size"]])
-    reseal(fresh_release, {(row["key"], "sample_sha256"): hashlib.sha256(span).hexdigest()})
+    def short_K(member, row):
+        start = member.index(b'"K":[[') + len(b'"K":[')
+        end = member.index(b"]]", start) + 1
+        return member[:start] + b"[0]" + b" " * (end - start - 3) + member[end:]
+
+    row = _rewrite_first_record(fresh_release, short_K)
     ds = acciturn_data.load(split=None, source=fresh_release, validate_records=False)
     with pytest.raises(ReleaseError, match=rf"{row['key']}\.json: K is not 3x3 numbers"):
         ds[0]
@@ -133,7 +136,7 @@ def test_an_index_column_of_another_type_is_refused_naming_it(fresh_release):
 def test_a_stream_view_shares_the_parsed_records_in_process_but_does_not_pickle_them(release):
     import pickle
 
-    torch = pytest.importorskip("torch")  # noqa: F841  (stream() gives an IterableDataset only with torch)
+    pytest.importorskip("torch")  # stream() gives an IterableDataset only with torch
     ds = acciturn_data.load(release, split=None)
     first = ds[0]
     view = ds.stream()
