@@ -136,7 +136,7 @@ def train_stage1(release: Path, run: Path, args: argparse.Namespace, steps: int)
     n_clips = len(set(acciturn_data.load(split="train", source=str(release)).video_ids))
     per_epoch = steps // args.epochs
     cfg = TrainConfig(backbone="resnet18", init="random", image_size=args.image_size, batch_size=args.batch,
-                      lr=1e-3, weight_decay=5e-4, epochs=args.epochs, steps_per_epoch=per_epoch, seed=args.seed,
+                      lr=args.lr, weight_decay=5e-4, epochs=args.epochs, steps_per_epoch=per_epoch, seed=args.seed,
                       num_workers=0, checkpoint_every=0,
                       pairs={"pairs_per_video": -(-per_epoch * args.batch // n_clips)}, **AUGMENT.get(args.augment, {}))
     done = run / "model.pt"
@@ -225,7 +225,8 @@ def scaling_run(n: int, entries: List[VideoEntry], args: argparse.Namespace, hel
     """Train on the first ``n`` clips for ``steps`` (default ``args.steps``, the fixed budget) and
     measure (see the module docstring)."""
     out = Path(args.out)
-    tag = (f"N{n}" if steps is None else f"N{n}-s{steps}") + ("-aug" if args.augment else "")
+    tag = ((f"N{n}" if steps is None else f"N{n}-s{steps}") + ("-aug" if args.augment else "")
+           + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}"))
     release = write_entries(out / f"release-N{n}", entries[:n], f"stage1-scaling-n{n}",
                             {"study": "stage1-scaling", "n_clips": n, **_data_settings(args)})
     tr = train_stage1(release, out / f"run-{tag}", args, steps or args.steps)
@@ -368,6 +369,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--corrupt-share", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (runs at another one are kept apart)")
     ap.add_argument("--augment", action="store_true",
                     help="train with stage-1 augmentation (pair flip, colour jitter 0.3, random background); "
                          "results in results-aug.json / scaling-aug.png")
@@ -397,7 +399,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         write_heldout(heldout, args.heldout_test, args.heldout_cal, image_size=args.heldout_size, overwrite=True)
     results: Dict[str, Any] = {"settings": vars(args), "sizes": sizes, "render_s": render_s,
                                "constant_baseline_acc_at_30": constant_baseline(heldout), "scaling": []}
-    suffix = "-aug" if args.augment else ""
+    suffix = ("-aug" if args.augment else "") + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
     path = out / f"results{suffix}.json"
     for n in tqdm(sizes, desc="scaling", unit="N", disable=None):
         results["scaling"].append(scaling_run(n, entries, args, heldout))
