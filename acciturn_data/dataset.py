@@ -27,7 +27,7 @@ from PIL import Image, UnidentifiedImageError
 from .errors import ReleaseError, SelectionError
 from .format import INDEX, MEMBER_SUFFIX, SPLITS
 from .hashing import sha256_bytes
-from .partition import part_number
+from .partition import clip_owner, part_number, run_starts, split_part
 from .release import Release, Selection, open_release
 from .sample_fields import SampleFields
 from .schema import fast_schema_errors
@@ -339,8 +339,7 @@ class AcciTurnDataset:
         if not self.shuffle or n == 0:
             return np.arange(n)
         rng = np.random.default_rng([self.seed, self.epoch])
-        vids = np.asarray(self.video_ids)
-        starts = np.flatnonzero(np.r_[True, vids[1:] != vids[:-1]])
+        starts = run_starts(self.video_ids)
         bounds = np.r_[starts, n]
         order = rng.permutation(len(starts))
         return np.concatenate([np.arange(bounds[k], bounds[k + 1]) for k in order])
@@ -350,12 +349,9 @@ class AcciTurnDataset:
         number, parts = part_number(self.rank, self.world_size)
         order = self.epoch_order()
         if self.partition == "sample":
-            return np.array_split(order, parts)[number], number
+            return split_part(order, number, parts), number
         # whole clips per part: a clip goes to the part in which its first sample falls
-        vids = np.asarray(self.video_ids)[order]
-        first = np.flatnonzero(np.r_[True, vids[1:] != vids[:-1]]) if len(order) else np.zeros(0, int)
-        owner = np.repeat((first * parts) // max(len(order), 1), np.diff(np.r_[first, len(order)]))
-        return order[owner == number], number
+        return order[clip_owner(np.asarray(self.video_ids)[order], parts) == number], number
 
     def _runs(self, positions: np.ndarray, max_bytes: int = _RUN_BYTES) -> Iterator[Tuple[str, int, int, List[int]]]:
         """Group positions into runs served by one read each: (shard, start, end, positions)."""
@@ -511,7 +507,7 @@ class IndexSampler:
 
     def indices(self) -> np.ndarray:
         order = np.random.default_rng([self.seed, self.epoch]).permutation(self.n) if self.shuffle else np.arange(self.n)
-        return np.array_split(order, self.world_size)[self.rank]
+        return split_part(order, self.rank, self.world_size)
 
     def __iter__(self) -> Iterator[int]:
         return iter(self.indices().tolist())

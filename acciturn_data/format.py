@@ -146,7 +146,8 @@ def check_rel_path(rel: object, where: str) -> str:
     return rel
 
 
-def _inside(path: Path, root: Path) -> bool:
+def is_within(path: Path, root: Path) -> bool:
+    """``path`` is ``root`` or lies below it (compares the paths as given; resolve them first)."""
     return path == root or root in path.parents
 
 
@@ -166,11 +167,11 @@ def join_inside(root: "str | os.PathLike", rel: str, where: str, *, target_name:
     parent = path.parent
     while not parent.exists() and parent != base:  # the deepest existing folder on the way
         parent = parent.parent
-    if not _inside(parent.resolve(), real_root):
+    if not is_within(parent.resolve(), real_root):
         raise UnsafePathError(f"{where}: path {rel!r} leads out of {base} through a symbolic link "
                               f"({parent} -> {parent.resolve()})")
     if path.is_symlink():
         real = path.resolve()
-        if not (_inside(real, real_root) or (target_name is not None and real.name == target_name)):
+        if not (is_within(real, real_root) or (target_name is not None and real.name == target_name)):
             raise UnsafePathError(f"{where}: {path} is a symbolic link to {real}, outside {base}")
     return path

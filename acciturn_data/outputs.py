@@ -20,7 +20,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence
 
 from .atomic import read_json_dict
 from .errors import AcciturnError
-from .format import MANIFEST, STAGING_FILES
+from .format import MANIFEST, STAGING_FILES, is_within
 
 PARTIAL_MARKER = ".acciturn-partial"  # inside a ``<release>.partial`` folder while it is written
 REPORT_FILES = ("report.json", "report.md", "per_image.csv", "error_cdf.png", "error_vs_azimuth.png", "predictions.jsonl")
@@ -110,10 +110,6 @@ KIND_WORDS = {"release": "a release", "partial": "an unfinished release", "stagi
               "work": "a build work folder", "demo": "demo output"}
 
 
-def _inside(a: Path, b: Path) -> bool:
-    return a == b or b in a.parents
-
-
 def check_output(
     path: "str | os.PathLike",
     kind: str,
@@ -139,8 +135,8 @@ def check_output(
         if inp is None:
             continue
         there = Path(inp).resolve()
-        if _inside(here, there) or _inside(there, here):
-            where = "is" if here == there else ("is inside" if _inside(here, there) else "contains")
+        if is_within(here, there) or is_within(there, here):
+            where = "is" if here == there else ("is inside" if is_within(here, there) else "contains")
             raise OutputError(f"{path}: output {where} the input {inp}; choose an output outside the inputs")
     if path.is_symlink():
         raise OutputError(f"{path}: is a symbolic link; give the real path as the output")

@@ -152,10 +152,9 @@ def train_stage1(release: Path, run: Path, args: argparse.Namespace, steps: int)
 
 def model_fn(checkpoint: Path) -> Callable[[List[Image.Image]], np.ndarray]:
     """PIL crops → stage-1 rotations ``(B, 3, 3)`` (the network's own frame)."""
-    from acciturn_data.baseline.train import load_checkpoint, predict_images
+    from acciturn_data.baseline.predict import predictor
 
-    model, state = load_checkpoint(checkpoint)
-    return lambda images: predict_images(model, state["stage"], images, state["config"]["image_size"])
+    return predictor(checkpoint, require_stage="stage1")[0]
 
 
 # ----------------------------------------------------------------------------------- measuring

@@ -177,14 +177,6 @@ def auroc(scores: Sequence[float], positive: Sequence[bool]) -> Optional[float]:
     return float(greater / (len(pos) * len(neg)))
 
 
-def _model_fn(checkpoint: Path) -> Tuple[Callable[[List[Any]], np.ndarray], str]:
-    from acciturn_data.baseline.train import load_checkpoint, predict_images
-
-    model, state = load_checkpoint(checkpoint)
-    size = state["config"]["image_size"]
-    return (lambda images: predict_images(model, state["stage"], images, size)), state["stage"]
-
-
 def _val_scores(fn: Callable[[List[Any]], np.ndarray], release: Path, seed: int = 0) -> Optional[Dict[str, Any]]:
     """Score on the val split: a global rotation (``R_gt ≈ R_pred @ ΔR``) from half of the val
     clips (seeded), errors on the other half."""
@@ -349,11 +341,13 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
             finish(name, info)
         advance()
     if step("evaluate"):
+        from acciturn_data.baseline.predict import predictor
+
         results: Dict[str, Any] = {}
         models = [("stage1", ck1)] + [(f"stage2-{_tag(t)}", out / done[f"stage2-{_tag(t)}"]["checkpoint"])
                                       for t in THRESHOLDS if done[f"stage2-{_tag(t)}"].get("checkpoint")]
         for name, ck in tqdm(models, desc="evaluating", unit="model", disable=None):
-            fn, _ = _model_fn(ck)
+            fn, _ = predictor(ck)
             results[name] = {"val": _val_scores(fn, calibrated),
                              "heldout": _heldout(fn, heldout, out / "eval" / name, settings["heldout"]["n_calibration"])}
         write_atomic(out / "eval" / "results.json", json.dumps(results))

@@ -5,7 +5,7 @@ from the decoded Euler angles). Torch is imported when a function runs, not with
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -15,24 +15,36 @@ from ..errors import CheckpointError, ConfigError, MissingDataError
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
-def predict_release(checkpoint: "str | Path", source: str, split: Any = None, batch_size: int = 64,
-                    require_stage: Optional[str] = None) -> Dict[str, np.ndarray]:
-    """Stage-1 (or stage-2) predictions for every selected sample of a release, by key.
-    ``require_stage`` refuses a checkpoint of another stage (calibration needs stage 1)."""
-    from tqdm import tqdm
+Predictor = Callable[[List[Any]], np.ndarray]
 
+
+def predictor(checkpoint: "str | Path", require_stage: Optional[str] = None,
+              batch_size: int = 64) -> Tuple[Predictor, str]:
+    """The checkpoint as a function of PIL images → rotations ``(B, 3, 3)`` (inputs letterboxed
+    to the checkpoint's training size), and its stage. ``require_stage`` refuses a checkpoint of
+    another stage (calibration needs stage 1)."""
     from .train import load_checkpoint, predict_images
 
     model, state = load_checkpoint(checkpoint)
     if require_stage and state["stage"] != require_stage:
         raise CheckpointError(f"{checkpoint}: is a {state['stage']} checkpoint; this needs a {require_stage} checkpoint "
                               f"(acciturn train {require_stage})")
+    stage, size = state["stage"], state["config"]["image_size"]
+    return (lambda images: predict_images(model, stage, images, size, batch_size)), stage
+
+
+def predict_release(checkpoint: "str | Path", source: str, split: Any = None, batch_size: int = 64,
+                    require_stage: Optional[str] = None) -> Dict[str, np.ndarray]:
+    """Stage-1 (or stage-2) predictions for every selected sample of a release, by key.
+    ``require_stage`` refuses a checkpoint of another stage (calibration needs stage 1)."""
+    from tqdm import tqdm
+
+    fn, _ = predictor(checkpoint, require_stage, batch_size)
     ds = load(split=split, source=source)
     out: Dict[str, np.ndarray] = {}
     for start in tqdm(range(0, len(ds), batch_size), desc="predicting", unit="batch", disable=None):
         idx = range(start, min(start + batch_size, len(ds)))
-        R = predict_images(model, state["stage"], [ds[i]["image"] for i in idx], state["config"]["image_size"], batch_size)
-        out.update({ds.keys[i]: r for i, r in zip(idx, R)})
+        out.update({ds.keys[i]: r for i, r in zip(idx, fn([ds[i]["image"] for i in idx]))})
     return out
 
 
@@ -50,12 +62,9 @@ def predict_folder(checkpoint: "str | Path", folder: "str | Path") -> Tuple[List
     and the rotations ``(N, 3, 3)``."""
     from PIL import Image
 
-    from .train import load_checkpoint, predict_images
-
     files = image_files(folder)
-    model, state = load_checkpoint(checkpoint)
-    R = predict_images(model, state["stage"], [Image.open(p).convert("RGB") for p in files], state["config"]["image_size"])
-    return [p.stem for p in files], R
+    fn, _ = predictor(checkpoint)
+    return [p.stem for p in files], fn([Image.open(p).convert("RGB") for p in files])
 
 
 def write_predictions(checkpoint: "str | Path", out: "str | Path", *, images: Optional["str | Path"] = None,

@@ -173,8 +173,9 @@ def _dist() -> Tuple[int, int]:
     return 0, 1
 
 
-def _augmenting(cfg: TrainConfig) -> bool:
-    return cfg.pair_flip or cfg.color_jitter > 0 or cfg.background != "keep"
+def _changes_appearance(cfg: TrainConfig) -> bool:
+    """Whether :func:`~.data.appearance` changes a crop under ``cfg`` (colour jitter or background)."""
+    return cfg.color_jitter > 0 or cfg.background != "keep"
 
 
 class _PairBatches(torch.utils.data.Dataset):
@@ -192,7 +193,7 @@ class _PairBatches(torch.utils.data.Dataset):
         a, b = self.ds[i], self.ds[j]
         ia, ib, Ra, Rb = a["image"], b["image"], a["R_sfm"], b["R_sfm"]
         cfg = self.cfg
-        if _augmenting(cfg):
+        if cfg.pair_flip or _changes_appearance(cfg):
             rng = np.random.default_rng([cfg.seed, self.epoch, k, 1])
             ia = appearance(ia, a.get("mask"), rng, cfg.color_jitter, cfg.background)
             ib = appearance(ib, b.get("mask"), rng, cfg.color_jitter, cfg.background)
@@ -217,7 +218,7 @@ class _EulerItems(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.cfg.seed, self.epoch, i])
         angles = np.array([s["azimuth_deg"], s["elevation_deg"], s["inplane_deg"]])
         image = s["image"]
-        if self.cfg.color_jitter > 0 or self.cfg.background != "keep":
+        if _changes_appearance(self.cfg):
             image = appearance(image, s.get("mask"), np.random.default_rng([self.cfg.seed, self.epoch, i, 1]),
                                self.cfg.color_jitter, self.cfg.background)
         image, angles = augment(image, angles, rng, self.cfg.flip, self.cfg.max_inplane_deg)
