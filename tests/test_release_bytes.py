@@ -1,19 +1,39 @@
-"""The bytes of a release do not depend on how the library is arranged inside.
+"""What a release's bytes promise, checked on two fixture releases.
 
-The sha256 of every file of two fixture releases, as written by the library before the reader,
-writer and output-path code were split into their modules (commit ad0d1f7) with the pinned
-versions in constraints.txt. A refactor that changes a single byte of a shard, a table or the
-manifest fails here. JPEG and Parquet bytes depend on Pillow and pyarrow, so with other versions
-than the pinned ones the test is skipped, saying so.
+* **On one machine the bytes are a function of the inputs**: two writes in fresh processes
+  (different hash seeds) give byte-identical files.
+* **Across machines the content is the same**: member names and order, tar metadata, image and
+  mask bytes, every JSON record in canonical form and every parquet row and schema agree with
+  the recorded content in ``tests/data/release_content.json``; floats agree to ``FLOAT_TOL``.
+  Checksums are *not* promised across machines: numpy's BLAS/LAPACK picks a kernel per CPU
+  (e.g. AVX2 vs AVX-512), so the writer's projections and products can differ in the last bits,
+  which changes a float's text, hence sizes, offsets and sha256s.
+
+A refactor that changes a name, a layout, a pixel, a field or a value fails here. JPEG and
+Parquet bytes depend on Pillow and pyarrow, so with other versions than the pinned ones the
+content test is skipped, saying so. ``python tests/test_release_bytes.py --record`` rewrites
+the recorded content after an intended format change.
 """
 
+from __future__ import annotations
+
 import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+from typing import Any, Dict
 
 import numpy
 import PIL
 import pyarrow
+import pyarrow.parquet as pq
 import pytest
 
+from acciturn_data.atomic import canonical_json
 from acciturn_data.testing import make_release
 
 PINNED = {"pillow": "13.0.0", "pyarrow": "26.0.1", "numpy": "2.4.6"}
@@ -21,36 +41,139 @@ RELEASES = {
     "calibrated": dict(videos=6, frames=4, failed_videos=1, calibrated=True, masks=True, shard_target_bytes=16 * 1024),
     "uncalibrated": dict(videos=4, frames=3, calibrated=False, masks=False, categories=("car", "airplane")),
 }
-SHA256 = {
-    "calibrated": {
-        "index.parquet": "f12f8a1075425b4e1e723708a39e398caa95363787a9d48a1db4822b16c3be68",
-        "manifest.json": "c3d7c416d8ab63244b4c35819c8538b8160bfbf8da9f12a82027b0042e9edc97",
-        "shards/test-000000.tar": "8952b97922c5481da92fe4f725e44c473edc2ad9637ecf28b50cce27ada8b787",
-        "shards/train-000000.tar": "0d0071de705e24b9847d14325fa021048e282bb8457e3b4582b05c507813ea80",
-        "shards/train-000001.tar": "4794e8df342a75d71ef43400a4b8679dc4a50b0afbf9a13dad1965157b4f9913",
-        "shards/train-000002.tar": "1d506616524b8070fa1c76c8cdb8657f40978eed6c12377a97e276c51f0c39c7",
-        "shards/train-000003.tar": "507eaab23df06a47a301da16c4a917a36669cf654e0147350ac3304186cb1e34",
-        "shards/val-000000.tar": "2b7dd3440f537dc259eda39ee02c617def5b0d5e645d6a9130d41b85be3c7373",
-        "videos.parquet": "26561e63c7f2654cea3bb1f648742fa72924c9967968bb5e575b21cc5913ff52"
-    },
-    "uncalibrated": {
-        "index.parquet": "b5331a4a943e50e47c9fe205ae51b7b5adbf89c61dd4fe78fc71b8cd6d8d3a57",
-        "manifest.json": "9d6670e4e982b1853789b77cc024978ed3630f2748712bed4d915ee0313996f3",
-        "shards/train-000000.tar": "1f2abd71ba60520419515f4fc7c23ef193d21e27daf360ce6d1c756cb9868aaf",
-        "shards/val-000000.tar": "29dfce3ce05f1a8737a54068c421db931f9661457fcfc58f227cf2cb2bab5c70",
-        "videos.parquet": "7f6c2031ec17954ca868c0448f7e812de72d2b8808ca4ec1299afd9bc6d7f9a7"
+RECORDED = Path(__file__).parent / "data" / "release_content.json"
+FLOAT_TOL = 1e-9
+# Byte positions and checksums follow the length of each float's text, so they are machine-dependent.
+_POSITION = ("_offset", "_size", "_sha256")
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _tar_view(path: Path) -> list:
+    members = []
+    with tarfile.open(path) as tar:
+        for m in tar.getmembers():
+            data = tar.extractfile(m).read()
+            meta = [m.name, m.type.decode(), m.mode, m.uid, m.gid, m.mtime, m.uname, m.gname]
+            if m.name.endswith(".json"):
+                record = json.loads(data)
+                assert data == canonical_json(record), f"{path.name}:{m.name} is not canonical JSON"
+                members.append(meta + [record])
+            else:
+                members.append(meta + [_sha256(data)])
+    return members
+
+
+def _parquet_view(path: Path) -> dict:
+    meta = pq.ParquetFile(path).metadata
+    table = pq.read_table(path)
+    keep = [c for c in table.column_names if not c.endswith(_POSITION)]
+    return {
+        "schema": table.schema.to_string(show_schema_metadata=True),
+        "row_groups": [meta.row_group(g).num_rows for g in range(meta.num_row_groups)],
+        "codecs": sorted({meta.row_group(0).column(c).compression for c in range(meta.num_columns)}),
+        "rows": table.select(keep).to_pylist(),
     }
-}
 
 
-@pytest.mark.parametrize("name", sorted(RELEASES))
-def test_release_bytes_are_unchanged(tmp_path, name):
+def _manifest_view(path: Path) -> dict:
+    manifest = json.loads(path.read_text())
+    manifest["files"] = [{k: v for k, v in f.items() if k not in ("sha256", "size")} for f in manifest["files"]]
+    return manifest
+
+
+def content_view(release: Path) -> Dict[str, Any]:
+    """Every file of ``release`` as machine-independent content (see the module docstring)."""
+    view: Dict[str, Any] = {}
+    for p in sorted(release.rglob("*")):
+        if not p.is_file():
+            continue
+        rel = p.relative_to(release).as_posix()
+        if p.suffix == ".tar":
+            view[rel] = _tar_view(p)
+        elif p.suffix == ".parquet":
+            view[rel] = _parquet_view(p)
+        elif rel == "manifest.json":
+            view[rel] = _manifest_view(p)
+        else:
+            view[rel] = _sha256(p.read_bytes())
+    return view
+
+
+def assert_same_content(got: Any, want: Any, where: str = "") -> None:
+    """Equal, except that floats may differ by ``FLOAT_TOL``; names the first place that differs."""
+    if isinstance(want, float) and isinstance(got, (float, int)) and not isinstance(got, bool):
+        assert math.isclose(got, want, rel_tol=0, abs_tol=FLOAT_TOL) or (math.isnan(got) and math.isnan(want)), (
+            f"{where}: {got!r} != {want!r}")
+    elif isinstance(want, dict):
+        assert isinstance(got, dict) and sorted(got) == sorted(want), f"{where}: keys {sorted(got)} != {sorted(want)}"
+        for k in want:
+            assert_same_content(got[k], want[k], f"{where}/{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), f"{where}: length {len(got)} != {len(want)}"
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_same_content(g, w, f"{where}[{i}]")
+    else:
+        assert got == want, f"{where}: {got!r} != {want!r}"
+
+
+def _pinned_or_skip() -> None:
     versions = {"pillow": PIL.__version__, "pyarrow": pyarrow.__version__, "numpy": numpy.__version__}
     if versions != PINNED:
         pytest.skip(f"recorded with {PINNED}, running {versions}")
+
+
+@pytest.mark.parametrize("name", sorted(RELEASES))
+def test_release_content_is_unchanged(tmp_path, name):
+    _pinned_or_skip()
     release = make_release(tmp_path / name, **RELEASES[name])
-    files = {p.relative_to(release).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-             for p in sorted(release.rglob("*")) if p.is_file()}
-    assert sorted(files) == sorted(SHA256[name])
-    changed = [rel for rel in files if files[rel] != SHA256[name][rel]]
-    assert not changed, f"bytes changed in {changed}"
+    recorded = json.loads(RECORDED.read_text())[name]
+    assert_same_content(content_view(release), recorded, name)
+
+
+_WRITE_AND_HASH = """
+import hashlib, json, sys
+from pathlib import Path
+from acciturn_data.testing import make_release
+rel = make_release(Path(sys.argv[1]), **json.loads(sys.argv[2]))
+print(json.dumps({p.relative_to(rel).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+                  for p in sorted(rel.rglob("*")) if p.is_file()}))
+"""
+
+
+def test_two_writes_in_fresh_processes_give_identical_bytes(tmp_path):
+    hashes = []
+    for seed in ("1", "2"):
+        env = dict(os.environ, PYTHONHASHSEED=seed)
+        out = subprocess.run([sys.executable, "-c", _WRITE_AND_HASH, str(tmp_path / seed),
+                              json.dumps(RELEASES["calibrated"])], env=env, capture_output=True, text=True, check=True)
+        hashes.append(json.loads(out.stdout))
+    assert len(hashes[0]) >= 8 and hashes[0] == hashes[1]
+
+
+def test_a_changed_value_or_pixel_is_caught(tmp_path):
+    """The comparison is not vacuous: a float moved by 1e-6 and a changed image member both fail."""
+    _pinned_or_skip()
+    recorded = json.loads(RECORDED.read_text())["uncalibrated"]
+    rows = recorded["index.parquet"]["rows"]
+    moved = json.loads(json.dumps(recorded))
+    moved["index.parquet"]["rows"][0]["R_sfm"][0][0] = rows[0]["R_sfm"][0][0] + 1e-6
+    with pytest.raises(AssertionError, match=r"index.parquet/rows\[0\]/R_sfm\[0\]\[0\]"):
+        assert_same_content(moved, recorded)
+    image = moved["shards/train-000000.tar"][0]
+    image[-1] = _sha256(b"other pixels")
+    moved["index.parquet"]["rows"][0]["R_sfm"][0][0] = rows[0]["R_sfm"][0][0]
+    with pytest.raises(AssertionError, match=r"train-000000.tar\[0\]"):
+        assert_same_content(moved, recorded)
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--record"]:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        views = {n: content_view(make_release(Path(tmp) / n, **kw)) for n, kw in sorted(RELEASES.items())}
+    RECORDED.parent.mkdir(exist_ok=True)
+    RECORDED.write_text(json.dumps(views, indent=1, sort_keys=True) + "\n")
+    print(f"recorded {RECORDED}")
