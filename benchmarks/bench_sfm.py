@@ -26,7 +26,7 @@ from acciturn_data import so3
 from builders.clips import Clip
 from builders.intrinsics import source_camera
 from builders.pipeline import BuildConfig, process_clip
-from builders.sfm import SfmOptions, run_sfm_isolated
+from builders.sfm import SfmJob, SfmOptions, run_sfm_isolated
 from builders.synthetic import SyntheticClipSpec, render_clip
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
@@ -83,8 +83,8 @@ def intrinsics_rows(tmp: Path, threads: int) -> list:
         for mode in ("given", "withheld"):
             known = dict(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2]) if mode == "given" else {}
             t = time.perf_counter()
-            res = run_sfm_isolated(root, names, source_camera(640, 480, **known), tmp / f"{name}-{mode}",
-                                   SfmOptions(num_threads=threads))
+            res = run_sfm_isolated(SfmJob(root, names, source_camera(640, 480, **known), tmp / f"{name}-{mode}",
+                                          SfmOptions(num_threads=threads)))
             wall = time.perf_counter() - t
             f = res.camera.get("focal_refined_px")
             rows.append({"clip": name, "frames": len(names), "K": mode, "status": "ok" if res.ok else "failed",
@@ -164,8 +164,8 @@ def main() -> int:
                 opts = SfmOptions(features=features, num_threads=args.threads, exhaustive_max_frames=0,
                                   overlap=len(names) if matching == "exhaustive" else 10)
                 t = time.perf_counter()
-                res = run_sfm_isolated(work / "sfm_images", names, camera, tmp / f"sfm-{mesh}-{features}-{matching}", opts,
-                                       work / "sfm_masks", to_source)
+                res = run_sfm_isolated(SfmJob(work / "sfm_images", names, camera, tmp / f"sfm-{mesh}-{features}-{matching}",
+                                              opts, work / "sfm_masks", to_source))
                 wall = time.perf_counter() - t
                 row = {"clip": mesh, "frames": len(names), "features": features, "matching": matching, "seconds": wall,
                        **_score(res, names, R_gt), "timings_s": res.timings_s}
@@ -182,7 +182,7 @@ def main() -> int:
             for features, fallback in (("sift", 0.0), ("sift", 0.9), ("aliked+lightglue", 0.9)):
                 opts = SfmOptions(features=features, num_threads=args.threads, fallback_share=fallback)
                 t = time.perf_counter()
-                res = run_sfm_isolated(temple, names, camera, tmp / f"temple-{features}-{fallback}", opts)
+                res = run_sfm_isolated(SfmJob(temple, names, camera, tmp / f"temple-{features}-{fallback}", opts))
                 row = {"clip": "templeRing", "frames": len(names), "features": features,
                        "matching": res.matching if res.ok else ("sequential" if fallback == 0 else "auto"),
                        "seconds": time.perf_counter() - t, **_score(res, names, Rs), "timings_s": res.timings_s}

@@ -31,8 +31,8 @@ from . import segment
 from .clips import IMAGE_SUFFIXES, Clip, iter_frames
 from .crops import crop_transform, drop_reason, make_crop
 from .intrinsics import SourceCamera, image_focal_35mm, source_camera, video_focal_35mm
-from .qa import QAOptions, check
-from .sfm import SfmOptions, run_sfm_isolated
+from .qa import CameraFit, QAOptions, check
+from .sfm import SfmJob, SfmOptions, run_sfm_isolated
 
 
 @dataclass
@@ -174,8 +174,8 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
                                               reason=f"too few usable frames ({len(kept)}; dropped {dict(dropped)})"))
         T = {r["name"]: crop_transform(r["bbox_xyxy"], cfg.crop_size) for r in kept}  # source → crop pixels
         to_source = {r["name"]: (float(T[r["name"]][0, 0]), r["bbox_xyxy"][0], r["bbox_xyxy"][1]) for r in kept}
-        sfm = run_sfm_isolated(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
-                               folder / "sfm_masks", to_source)
+        sfm = run_sfm_isolated(SfmJob(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
+                                      folder / "sfm_masks", to_source))
         base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera")}
         base["camera"] = sfm.camera or camera.to_dict()
         base["timings_s"]["sfm"] = sum(sfm.timings_s.values())
@@ -187,7 +187,8 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
             r["K"] = (T[r["name"]] @ K_source).tolist()
             r["R_sfm"] = sfm.R[r["name"]]
         R = np.asarray([r["R_sfm"] for r in registered])
-        reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa, sfm.camera)
+        reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa,
+                              CameraFit.from_record(sfm.camera))
         base["qa"] = stats
         if registered and all(r["R_gt"] is not None for r in registered):
             err = so3.pairwise_relative_errors_deg(R, np.asarray([r["R_gt"] for r in registered]))

@@ -14,7 +14,7 @@ wrong poses).
   factor ``max_step_half_ratio`` (a reconstruction bent or split between its halves; real speed
   changes of a turning car stay well within it).
 
-Camera checks (statistics from :func:`builders.sfm.camera_checks`; a wrong focal length gives a
+Camera checks (:class:`CameraChecks`, measured by :func:`builders.sfm.camera_checks`; a wrong focal length gives a
 smooth, consistent turn of the wrong size that the checks above accept):
 
 * the refined focal's horizontal field of view lies in [``min_fov_deg``, ``max_fov_deg``] and is
@@ -39,7 +39,7 @@ smooth, consistent turn of the wrong size that the checks above accept):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
@@ -115,53 +115,107 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, fl
             "step_outlier_share": outliers, "axis_consistency": consistency, "step_half_ratio": half_ratio}
 
 
-def camera_reason(camera: Dict[str, Any], opts: QAOptions = QAOptions()) -> Optional[str]:
+@dataclass
+class CameraChecks:
+    """Statistics that tell whether a model's rotations are determined by the images.
+
+    * ``fov_deg``: horizontal field of view of the model's focal (source frame);
+      ``focal_at_bound``: the focal is pinned at COLMAP's bounds; ``turn_per_frame_deg``: the
+      median angle between consecutive registered frames.
+    * unknown camera, bundle adjustment restarted from ``f·(1 ± p)``:
+      ``focal_perturb_turn_change`` is the largest relative change of the per-frame turn and
+      ``focal_perturb_focal_change`` the largest relative distance of the re-adjusted focal from
+      ``f`` (small when the focal is pinned by the data; about ``p`` when the cost is flat).
+    * given camera, bundle adjustment with the focal set free: ``given_focal_free_ratio`` is the
+      free focal over the given one (far from 1: the given intrinsics disagree with the images),
+      ``given_focal_free_turn_change`` the relative change of the per-frame turn and
+      ``given_focal_free_error_gain`` the relative drop of the reprojection error.
+
+    Statistics not measured are None and left out of :meth:`to_dict`.
+    """
+
+    fov_deg: Optional[float] = None
+    focal_at_bound: bool = False
+    turn_per_frame_deg: float = 0.0
+    given_focal_free_ratio: Optional[float] = None
+    given_focal_free_turn_change: Optional[float] = None
+    given_focal_free_error_gain: Optional[float] = None
+    focal_perturb_turn_change: Optional[float] = None
+    focal_perturb_focal_change: Optional[float] = None
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, d: Optional[Dict[str, Any]]) -> "CameraChecks":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in (d or {}).items() if k in names})
+
+
+@dataclass
+class CameraFit:
+    """What QA judges of a clip's camera: whether it was ``given``, the focal of the model
+    (source-frame pixels) and its :class:`CameraChecks`."""
+
+    given: bool
+    focal_refined_px: float
+    checks: CameraChecks
+
+    @classmethod
+    def from_record(cls, camera: Dict[str, Any]) -> "CameraFit":
+        """From :attr:`builders.sfm.SfmResult.camera` (as stored in a clip's ``result.json``)."""
+        return cls(bool(camera.get("given")), float(camera.get("focal_refined_px") or float("nan")),
+                   CameraChecks.from_dict(camera.get("checks")))
+
+
+def camera_reason(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional[str]:
     """Why the clip's camera makes its rotations untrustworthy, or None (see the module docstring)."""
-    checks = camera.get("checks") or {}
-    fov = checks.get("fov_deg")
-    if fov is not None and not camera.get("given"):
-        if checks.get("focal_at_bound"):
-            return f"QA: refined focal {camera['focal_refined_px']:.0f} px is pinned at a bound of bundle adjustment"
-        if not opts.min_fov_deg <= fov <= opts.max_fov_deg:
-            return (f"QA: refined focal {camera['focal_refined_px']:.0f} px gives an implausible field of view "
-                    f"{fov:.1f}° (outside {opts.min_fov_deg:g}-{opts.max_fov_deg:g}°)")
-    change, turn = checks.get("focal_perturb_turn_change"), checks.get("turn_per_frame_deg") or 0.0
+    c, focal = camera.checks, camera.focal_refined_px
+    if c.fov_deg is not None and not camera.given:
+        if c.focal_at_bound:
+            return f"QA: refined focal {focal:.0f} px is pinned at a bound of bundle adjustment"
+        if not opts.min_fov_deg <= c.fov_deg <= opts.max_fov_deg:
+            return (f"QA: refined focal {focal:.0f} px gives an implausible field of view "
+                    f"{c.fov_deg:.1f}° (outside {opts.min_fov_deg:g}-{opts.max_fov_deg:g}°)")
+    change, turn = c.focal_perturb_turn_change, c.turn_per_frame_deg or 0.0
     if change is not None and turn >= 0.5:
         if change > opts.max_focal_perturb_turn_change and change * turn > opts.min_focal_perturb_turn_change_deg:
             return (f"QA: the images do not determine the focal length: restarting bundle adjustment from it ±20% "
                     f"changes the turn per frame by {change:.0%} (> {opts.max_focal_perturb_turn_change:.0%})")
-        back = checks.get("focal_perturb_focal_change")
+        back = c.focal_perturb_focal_change
         if back is not None and back > opts.max_focal_perturb_focal_change:
             return (f"QA: the images do not determine the focal length: bundle adjustment restarted from it ±20% "
                     f"ends {back:.0%} away from it (> {opts.max_focal_perturb_focal_change:.0%})")
-    ratio, gain = checks.get("given_focal_free_ratio"), checks.get("given_focal_free_error_gain", 1.0)
+    ratio = c.given_focal_free_ratio
+    gain = c.given_focal_free_error_gain if c.given_focal_free_error_gain is not None else 1.0
     if ratio is not None and gain < -0.5:
         return (f"QA: the given intrinsics could not be checked: with the focal set free, bundle adjustment "
                 f"diverged (reprojection error x{1 - gain:.1f})")
-    turn_change = checks.get("given_focal_free_turn_change", 1.0)
+    turn_change = c.given_focal_free_turn_change if c.given_focal_free_turn_change is not None else 1.0
     if (ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement
             and (gain / abs(math.log(ratio)) >= opts.min_given_focal_error_slope
                  or (turn_change > opts.max_given_focal_free_turn_change and gain >= opts.min_given_focal_error_gain))):
         return (f"QA: the given intrinsics disagree with the images: set free, bundle adjustment moves the focal "
-                f"from {camera['focal_refined_px']:.0f} px to {ratio * camera['focal_refined_px']:.0f} px "
+                f"from {focal:.0f} px to {ratio * focal:.0f} px "
                 f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}), the reprojection error "
                 f"drops by {gain:.1%} and the turn per frame changes by {turn_change:.1%}")
     return None
 
 
-def camera_stats(camera: Optional[Dict[str, Any]]) -> Dict[str, Any]:
+def camera_stats(camera: CameraFit) -> Dict[str, Any]:
     """The camera statistics QA records beside the geometric ones (None when not measured)."""
-    checks = (camera or {}).get("checks") or {}
-    keys = ("fov_deg", "focal_at_bound", "focal_perturb_turn_change", "focal_perturb_focal_change",
-            "given_focal_free_ratio", "given_focal_free_error_gain")
-    return {k: checks.get(k) for k in keys}
+    c = camera.checks
+    return {"fov_deg": c.fov_deg, "focal_at_bound": c.focal_at_bound,
+            "focal_perturb_turn_change": c.focal_perturb_turn_change,
+            "focal_perturb_focal_change": c.focal_perturb_focal_change,
+            "given_focal_free_ratio": c.given_focal_free_ratio, "given_focal_free_error_gain": c.given_focal_free_error_gain}
 
 
 def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray,
-          opts: QAOptions = QAOptions(), camera: Optional[Dict[str, Any]] = None) -> Tuple[Optional[str], Dict[str, float]]:
+          opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None) -> Tuple[Optional[str], Dict[str, float]]:
     """``(reason or None, stats)``: the first failed check's reason, with every statistic.
 
-    ``camera`` is :attr:`builders.sfm.SfmResult.camera` (omit it to skip the camera checks)."""
+    ``camera``: the clip's :class:`CameraFit` (omit it to skip the camera checks)."""
     share = registered / max(total, 1)
     stats = {"registered_share": share, "mean_reproj_error_px": reproj_px if reproj_px is not None else float("nan")}
     if len(R) >= 3:

@@ -237,12 +237,12 @@ def test_low_texture_is_accurate_or_rejected(tmp_path):
 def test_temple_ring_real_photographs(tmp_path):
     from builders.intrinsics import source_camera
     from builders.middlebury import read_par
-    from builders.sfm import SfmOptions, run_sfm_isolated
+    from builders.sfm import SfmJob, SfmOptions, run_sfm_isolated
 
     root, names, Ks, Rs = read_par(REALDATA / "middlebury" / "templeRing")
     K = Ks[names[0]]  # one camera for the ring
     camera = source_camera(640, 480, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
-    res = run_sfm_isolated(root, names, camera, tmp_path / "sfm", SfmOptions(num_threads=2))
+    res = run_sfm_isolated(SfmJob(root, names, camera, tmp_path / "sfm", SfmOptions(num_threads=2)))
     assert res.ok and res.registered >= 45, (res.reason, res.registered)
     reg = [n for n in names if n in res.R]
     err = so3.pairwise_relative_errors_deg(res.rotations(reg), np.stack([Rs[n] for n in reg]))

@@ -22,7 +22,7 @@ def test_sign_aligned_flips_rows_to_the_longest_and_zeroes_orthogonal_ones():
 
 
 def test_one_turn_per_frame_for_sfm_and_qa():
-    assert sfm.per_frame_turn_deg is qa.per_frame_turn_deg
+    assert sfm.checks.per_frame_turn_deg is qa.per_frame_turn_deg
     R = _turntable(4.0, 12)
     R[5] = R[5] @ so3.rot_x(np.radians(20.0))  # one bad frame: the median ignores it
     assert qa.per_frame_turn_deg(R) == pytest.approx(4.0, abs=1e-9)

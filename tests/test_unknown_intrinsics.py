@@ -17,7 +17,7 @@ from acciturn_data import so3  # noqa: E402
 from builders.build import build  # noqa: E402
 from builders.intrinsics import (DEFAULT_FOV_DEG, focal_35mm_from_metadata, focal_from_fov,  # noqa: E402
                                  fov_from_focal, source_camera, video_focal_35mm)
-from builders.qa import QAOptions, camera_reason, check  # noqa: E402
+from builders.qa import CameraChecks, CameraFit, QAOptions, camera_reason, check  # noqa: E402
 from builders.synthetic import SyntheticClipSpec, render_clip  # noqa: E402
 
 from conftest import REALDATA  # noqa: E402
@@ -76,7 +76,7 @@ def test_focal_from_video_metadata(tmp_path):
 
 
 def _camera(given=False, **checks):
-    return {"given": given, "focal_refined_px": 300.0, "checks": {"fov_deg": 45.0, "focal_at_bound": False, **checks}}
+    return CameraFit(given, 300.0, CameraChecks(**{"fov_deg": 45.0, "focal_at_bound": False, **checks}))
 
 
 def test_camera_qa_reasons():
@@ -229,20 +229,20 @@ def _middlebury(name):
     pytest.param("templeRing", 45, 1.0, marks=pytest.mark.slow),  # about 4 minutes: exhaustive pairs and restarts
     ("templeSparseRing", 15, 2.0)])
 def test_middlebury_rings_without_intrinsics(tmp_path, name, min_registered, max_median):
-    from builders.sfm import SfmOptions, run_sfm_isolated
+    from builders.sfm import SfmJob, SfmOptions, run_sfm_isolated
 
     root, names, K, Rs = _middlebury(name)
-    res = run_sfm_isolated(root, names, source_camera(640, 480), tmp_path / "sfm", SfmOptions(num_threads=1))
+    res = run_sfm_isolated(SfmJob(root, names, source_camera(640, 480), tmp_path / "sfm", SfmOptions(num_threads=1)))
     assert res.ok and res.registered >= min_registered, (res.reason, res.registered)
     reg = [n for n in names if n in res.R]
     err = so3.pairwise_relative_errors_deg(res.rotations(reg), np.stack([Rs[n] for n in reg]))
     assert np.median(err) <= max_median, np.median(err)
     assert abs(res.camera["focal_refined_px"] / K[0, 0] - 1) <= 0.02, res.camera["focal_refined_px"]
-    assert camera_reason(res.camera) is None
+    assert camera_reason(CameraFit.from_record(res.camera)) is None
 
     half = source_camera(640, 480, fx=K[0, 0] / 2, fy=K[1, 1] / 2, cx=K[0, 2], cy=K[1, 2])
-    wrong = run_sfm_isolated(root, names, half, tmp_path / "sfm-half", SfmOptions(num_threads=1))
+    wrong = run_sfm_isolated(SfmJob(root, names, half, tmp_path / "sfm-half", SfmOptions(num_threads=1)))
     reg = [n for n in names if n in wrong.R]
     err = so3.pairwise_relative_errors_deg(wrong.rotations(reg), np.stack([Rs[n] for n in reg]))
     if np.median(err) > 5.0:
-        assert "given intrinsics" in (camera_reason(wrong.camera) or ""), wrong.camera["checks"]
+        assert "given intrinsics" in (camera_reason(CameraFit.from_record(wrong.camera)) or ""), wrong.camera["checks"]

@@ -1,0 +1,73 @@
+"""Is the rotation determined by the data? Bundle adjustment re-run around the model's camera.
+
+Unknown camera: bundle adjustment restarted from the focal perturbed by ``±focal_perturbation``;
+given camera: the given focal set free. The changes of the per-frame turn (the median angle
+between consecutive frames) and of the focal length are recorded as a
+:class:`builders.qa.CameraChecks`, which QA judges.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..intrinsics import SourceCamera, fov_from_focal
+from ..qa import CameraChecks, per_frame_turn_deg
+from .job import SfmOptions
+from .mapping import at_bound, model_focal, registered_rotations
+
+
+def _ordered_rotations(model) -> np.ndarray:
+    """The registered images' cam_from_world rotations ``(K, 3, 3)``, ordered by image name."""
+    R = registered_rotations(model)
+    return np.asarray([R[name] for name in sorted(R)], dtype=np.float64)
+
+
+def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
+    """A copy of ``model`` re-adjusted from ``start_focal_px`` with the focal length free."""
+    import pycolmap
+
+    m = pycolmap.Reconstruction(model)
+    (cam,) = m.cameras.values()
+    params = list(cam.params)
+    if cam.model == pycolmap.CameraModelId.PINHOLE:  # a given camera: fx and fy are both set free
+        aspect = params[1] / params[0]
+        params[0], params[1] = start_focal_px / math.sqrt(aspect), start_focal_px * math.sqrt(aspect)
+    else:
+        params[0] = start_focal_px
+    cam.params = params
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = True
+    ba.refine_principal_point = False
+    ba.refine_extra_params = distortion
+    ba.print_summary = False
+    ba.ceres.solver_options.num_threads = max(opts.num_threads, 1)
+    pycolmap.bundle_adjustment(m, ba)
+    return m
+
+
+def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 1.0) -> CameraChecks:
+    """The statistics of :class:`builders.qa.CameraChecks` for ``model``, whose camera is in
+    work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera."""
+    f = model_focal(model)
+    turn = per_frame_turn_deg(_ordered_rotations(model))
+    checks = CameraChecks(fov_deg=fov_from_focal(camera.width, f / sigma),
+                          focal_at_bound=at_bound(f / sigma, camera), turn_per_frame_deg=turn)
+    if model.num_reg_images() < 3 or turn <= 0:
+        return checks
+    if camera.given:
+        free = _rebundle(model, opts, f, camera.distortion)
+        checks.given_focal_free_ratio = model_focal(free) / f
+        checks.given_focal_free_turn_change = abs(per_frame_turn_deg(_ordered_rotations(free)) / turn - 1)
+        fixed_err = float(model.compute_mean_reprojection_error())
+        checks.given_focal_free_error_gain = 1 - float(free.compute_mean_reprojection_error()) / max(fixed_err, 1e-12)
+        return checks
+    turn_changes, focal_changes = [], []
+    for factor in (1 - opts.focal_perturbation, 1 + opts.focal_perturbation):
+        m = _rebundle(model, opts, f * factor, camera.distortion)
+        turn_changes.append(abs(per_frame_turn_deg(_ordered_rotations(m)) / turn - 1))
+        focal_changes.append(abs(model_focal(m) / f - 1))
+    checks.focal_perturb_turn_change = max(turn_changes)
+    checks.focal_perturb_focal_change = max(focal_changes)
+    return checks

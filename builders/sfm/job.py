@@ -1,0 +1,96 @@
+"""What one clip's SfM is asked to do (:class:`SfmJob`, :class:`SfmOptions`) and what it returns
+(:class:`SfmResult`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..intrinsics import SourceCamera
+
+CropToSource = Tuple[float, float, float]  # (s, x0, y0): x_src = x_crop / s + x0, y_src = y_crop / s + y0
+
+
+@dataclass
+class SfmOptions:
+    """SfM settings (defaults are the tuned ones from ENVIRONMENT.md)."""
+
+    features: str = "sift"  # sift | aliked+lightglue
+    overlap: int = 10
+    exhaustive_max_frames: int = 150
+    fallback_share: float = 0.9
+    mapper: str = "incremental"  # incremental | global
+    sift_peak_threshold: float = 0.002
+    max_num_features: int = 8192
+    init_min_num_inliers: int = 30
+    abs_pose_min_num_inliers: int = 15
+    init_min_tri_angle: float = 6.0
+    num_threads: int = 1  # one thread: COLMAP's result is then reproducible run to run
+    max_keypoints_learned: int = 2048
+    aliked_model: str = "aliked-n16"  # or aliked-n16rot (rotation-robust), both shipped
+    seed: int = 0
+    focal_restart_ratio: float = 2.0  # restart from other priors when refined/prior leaves [1/r, r]
+    focal_perturbation: float = 0.2  # camera check: restart bundle adjustment from f·(1 ± this)
+
+
+@dataclass
+class SfmJob:
+    """One clip's SfM.
+
+    ``image_dir``/``names``: the images features are detected on (crops, or the source frames
+    themselves when ``to_source`` is None); ``to_source[name] = (s, x0, y0)`` maps crop pixels to
+    source-frame pixels. ``camera`` is the clip's source camera; ``work`` the folder SfM writes
+    (database, models, result); ``mask_dir`` COLMAP masks ``<mask_dir>/<name>.png`` (0 = ignore).
+    """
+
+    image_dir: Path
+    names: List[str]
+    camera: SourceCamera
+    work: Path
+    opts: SfmOptions = field(default_factory=SfmOptions)
+    mask_dir: Optional[Path] = None
+    to_source: Optional[Dict[str, CropToSource]] = None
+
+    def to_dict(self) -> Dict[str, Any]:
+        """Plain JSON-able form (paths as strings), for the child process."""
+        from dataclasses import asdict
+
+        return {"image_dir": str(self.image_dir), "names": list(self.names), "camera": self.camera.to_dict(),
+                "work": str(self.work), "opts": asdict(self.opts),
+                "mask_dir": str(self.mask_dir) if self.mask_dir else None,
+                "to_source": {k: list(v) for k, v in self.to_source.items()} if self.to_source else None}
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> "SfmJob":
+        return cls(Path(d["image_dir"]), list(d["names"]), SourceCamera(**d["camera"]), Path(d["work"]),
+                   SfmOptions(**d["opts"]), Path(d["mask_dir"]) if d["mask_dir"] else None,
+                   {k: tuple(v) for k, v in d["to_source"].items()} if d["to_source"] else None)
+
+
+@dataclass
+class SfmResult:
+    """Outcome for one clip; ``R`` maps image name → 3×3 cam_from_world rotation.
+
+    ``camera``: the source camera as used (``given``, ``focal_prior_px``, ``focal_source``),
+    ``focal_refined_px`` (the focal of the returned model, = the given ``fx`` when fixed),
+    ``K`` (3×3, source-frame pixels), ``attempts`` (one entry per mapping start) and ``checks``
+    (:class:`builders.sfm.checks.CameraChecks` as a dict).
+    """
+
+    ok: bool
+    reason: Optional[str] = None
+    registered: int = 0
+    num_images: int = 0
+    num_points3d: int = 0
+    mean_reproj_error_px: Optional[float] = None
+    matching: str = ""
+    verified_pairs: int = 0
+    R: Dict[str, List[List[float]]] = field(default_factory=dict)
+    timings_s: Dict[str, float] = field(default_factory=dict)
+    camera: Dict[str, Any] = field(default_factory=dict)
+
+    def rotations(self, names: Sequence[str]) -> np.ndarray:
+        return np.asarray([self.R[n] for n in names], dtype=np.float64)

@@ -1,0 +1,159 @@
+"""Mapping: the largest model of the clip, sequential matching first and exhaustive for short
+clips that split, and restarts of an unknown focal length from other priors.
+
+Focal lengths here are in work-frame pixels (:mod:`builders.sfm.frames`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Dict, List, NamedTuple
+
+import numpy as np
+
+from ..intrinsics import PLAUSIBLE_FOV_DEG, RESTART_FOVS_DEG, SourceCamera, focal_from_fov, fov_from_focal
+from .database import clear_matches, set_focal, verified_pairs
+from .features import Matcher
+from .frames import WorkCamera
+from .job import SfmOptions
+
+
+def model_focal(model) -> float:
+    """The model's focal length (the mean of fx and fy for a PINHOLE camera), work-frame pixels."""
+    (cam,) = model.cameras.values()
+    return float(cam.mean_focal_length())
+
+
+def at_bound(focal_px: float, camera: SourceCamera, ratio_lo: float = 0.1, ratio_hi: float = 10.0) -> bool:
+    """COLMAP drops cameras whose focal / max(width, height) leaves [0.1, 10]; near those it is pinned.
+    ``focal_px`` and ``camera`` in the same frame (source or work)."""
+    r = focal_px / max(camera.width, camera.height)
+    return r <= ratio_lo * 1.05 or r >= ratio_hi / 1.05
+
+
+def plausible(focal_px: float, camera: SourceCamera) -> bool:
+    """The focal's horizontal field of view lies in :data:`PLAUSIBLE_FOV_DEG`, not at a bound
+    (``focal_px`` and ``camera`` in the same frame)."""
+    fov = fov_from_focal(camera.width, focal_px)
+    return PLAUSIBLE_FOV_DEG[0] <= fov <= PLAUSIBLE_FOV_DEG[1] and not at_bound(focal_px, camera)
+
+
+def map_once(db_path: Path, image_dir: Path, out: Path, opts: SfmOptions, refine_focal: bool, distortion: bool):
+    """The largest model from the database's current matches and camera (or None)."""
+    import pycolmap
+
+    out.mkdir(parents=True, exist_ok=True)
+    if opts.mapper == "global":
+        gopts = pycolmap.GlobalPipelineOptions()
+        gopts.num_threads = opts.num_threads
+        gopts.random_seed = opts.seed
+        ba = gopts.mapper.bundle_adjustment
+        ba.refine_focal_length = refine_focal
+        ba.refine_principal_point = False
+        ba.refine_extra_params = distortion
+        models = pycolmap.global_mapping(db_path, image_dir, out, options=gopts)
+    else:
+        mopts = pycolmap.IncrementalPipelineOptions()
+        mopts.num_threads = opts.num_threads
+        mopts.random_seed = opts.seed
+        mopts.extract_colors = False  # the images are crops; the camera is the source frame's
+        mopts.ba_refine_focal_length = refine_focal
+        mopts.ba_refine_principal_point = False
+        mopts.ba_refine_extra_params = distortion
+        mopts.mapper.init_min_num_inliers = opts.init_min_num_inliers
+        mopts.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
+        mopts.mapper.init_min_tri_angle = opts.init_min_tri_angle
+        models = pycolmap.incremental_mapping(db_path, image_dir, out, options=mopts)
+    if not models:
+        return None
+    return max(models.values(), key=lambda r: r.num_reg_images())
+
+
+class Mapping(NamedTuple):
+    """One matching's mapping: ``kind`` (sequential | exhaustive), its largest model (or None),
+    that model's registered frames and the database's verified pairs after the matching."""
+
+    kind: str
+    registered: int
+    model: Any
+    verified: int
+
+
+def map_sequential_then_exhaustive(db_path: Path, image_dir: Path, names: List[str], camera: WorkCamera,
+                                   opts: SfmOptions, work: Path, match: Matcher,
+                                   timings: Dict[str, float]) -> List[Mapping]:
+    """Match and map sequentially, then exhaustively when the clip is short enough and the
+    sequential model registered fewer than ``fallback_share`` of its frames; the mappings tried,
+    in order (the database holds the last one's matches)."""
+    tried: List[Mapping] = []
+    for kind in ("sequential", "exhaustive"):
+        if kind == "exhaustive":
+            if len(names) > opts.exhaustive_max_frames or (tried and tried[0].registered >= opts.fallback_share * len(names)):
+                break
+            clear_matches(db_path)
+        t0 = time.perf_counter()
+        match(kind)
+        timings[f"matching_{kind}_s"] = time.perf_counter() - t0
+        verified = verified_pairs(db_path)
+        t1 = time.perf_counter()
+        model = map_once(db_path, image_dir, work / f"sparse-{kind}", opts, not camera.given, camera.distortion)
+        timings[f"mapping_{kind}_s"] = time.perf_counter() - t1
+        tried.append(Mapping(kind, model.num_reg_images() if model is not None else 0, model, verified))
+    return tried
+
+
+def support(model, camera: WorkCamera) -> tuple:
+    """Order of preference between models of one clip: plausible focal, registered, lower error."""
+    if model is None:
+        return (False, 0, 0.0)
+    ok = camera.given or plausible(model_focal(model), camera)
+    return (ok, model.num_reg_images(), -float(model.compute_mean_reprojection_error()))
+
+
+def needs_restart(model, camera: WorkCamera, opts: SfmOptions, num_images: int) -> bool:
+    """An unknown camera that gave no model, a partial one, or a focal that is implausible or
+    moved too far from its prior."""
+    if camera.given:
+        return False
+    if model is None or model.num_reg_images() < opts.fallback_share * num_images:
+        return True
+    ratio = model_focal(model) / camera.focal_prior_px
+    return not plausible(model_focal(model), camera) or not 1 / opts.focal_restart_ratio <= ratio <= opts.focal_restart_ratio
+
+
+def attempt(model, start_focal_px: float, start: str) -> Dict[str, Any]:
+    """One mapping start as recorded in the camera's ``attempts``."""
+    return {"start_focal_px": start_focal_px, "start": start, "registered": model.num_reg_images() if model else 0,
+            "focal_px": model_focal(model) if model else None,
+            "mean_reproj_error_px": float(model.compute_mean_reprojection_error()) if model else None}
+
+
+def restart(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts: SfmOptions, model):
+    """Map again from each restart prior (stopping once a restart reaches the same plausible focal
+    as the best model so far); returns the best-supported model and the attempts made."""
+    best, attempts = model, []
+    for fov in RESTART_FOVS_DEG:
+        start = focal_from_fov(camera.width, fov)
+        if abs(start / camera.focal_prior_px - 1) < 0.05:
+            continue
+        set_focal(db_path, camera, start)
+        candidate = map_once(db_path, image_dir, out / f"fov{fov:g}", opts, True, camera.distortion)
+        attempts.append(attempt(candidate, start, f"restart-fov-{fov:g}"))
+        agree = (candidate is not None and best is not None and candidate.num_reg_images() == best.num_reg_images()
+                 and abs(model_focal(candidate) / model_focal(best) - 1) < 0.02 and plausible(model_focal(best), camera))
+        if support(candidate, camera) > support(best, camera):
+            best = candidate
+        if agree:  # two starts far apart reach the same plausible focal: the data decide it
+            break
+    set_focal(db_path, camera, camera.focal_prior_px)
+    return best, attempts
+
+
+def registered_rotations(model) -> Dict[str, List[List[float]]]:
+    """Image name → cam_from_world rotation (3×3 nested lists) of every registered image."""
+    R = {}
+    for image in model.images.values():
+        if image.has_pose:
+            R[image.name] = np.asarray(image.cam_from_world().rotation.matrix()).tolist()
+    return R
