@@ -13,9 +13,9 @@ members listed in the index are ever decoded.
 from __future__ import annotations
 
 import io
-import json
 import os
 import sys
+import tarfile
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
@@ -28,12 +28,39 @@ from .errors import ReleaseError, SelectionError
 from .format import INDEX, MEMBER_SUFFIX, SPLITS
 from .hashing import sha256_bytes
 from .partition import clip_owner, part_number, run_starts, split_part
-from .release import Release, Selection, open_release
+from .release import Release, Selection, open_release, unheld_problem
 from .sample_fields import SampleFields
-from .schema import fast_schema_errors
+from .schema import SchemaError, parse_record, record_errors
 from .sources import Source
 
 __all__ = ["AcciTurnDataset", "IndexSampler", "ReadOptions", "load"]
+
+BLOCK = 512  # tar block: every member's data starts right after its 512-byte header
+_ZEROS = bytes(BLOCK)
+_REGULAR = (tarfile.REGTYPE, tarfile.AREGTYPE)
+_TAR_KIND = {tarfile.GNUTYPE_SPARSE: "a GNU sparse file", tarfile.CONTTYPE: "a contiguous file",
+             tarfile.SYMTYPE: "a symbolic link", tarfile.LNKTYPE: "a hard link", tarfile.DIRTYPE: "a directory",
+             tarfile.XHDTYPE: "a PAX extended header", tarfile.GNUTYPE_LONGNAME: "a GNU long-name header"}
+
+
+def header_problem(block: "bytes | memoryview", name: str, size: int) -> Optional[str]:
+    """Why the 512-byte ``block`` is not the tar header of the regular file ``name`` of ``size``
+    bytes (e.g. "is a GNU sparse file, not a regular file"), or None when it is. The header as
+    the writer writes it (type ``0``, the name NUL-padded, the size as 11 octal digits) is
+    recognised by comparing bytes; any other is parsed by ``tarfile``."""
+    block = bytes(block)
+    if (len(block) == BLOCK and block[156] in b"0\0" and block[124:136] == b"%011o\0" % size
+            and block[:100] == name.encode("utf-8").ljust(100, b"\0")):
+        return None
+    try:
+        info = tarfile.TarInfo.frombuf(block, "utf-8", "surrogateescape")
+    except tarfile.HeaderError as exc:
+        return f"has no valid tar header before its data ({exc})"
+    if info.type not in _REGULAR:
+        return f"is {_TAR_KIND.get(info.type, f'of tar type {info.type!r}')}, not a regular file"
+    if info.name != name or info.size != size:
+        return f"has the tar header of {info.name!r} ({info.size} bytes), not of {name!r} ({size} bytes)"
+    return None
 
 
 @dataclass(frozen=True)
@@ -268,48 +295,107 @@ class AcciTurnDataset:
                                    f"({exc})") from None
         return fields
 
-    def _check_record(self, i: int, raw: Optional[bytes], fields: SampleFields) -> None:
-        """First read of sample ``i`` in this process: parse its record, check it against the
-        schema (``validate_records``) and the index, and keep what only the record holds."""
+    def _check_record(self, i: int, data: memoryview, fields: SampleFields, buf: Optional[bytes] = None,
+                      base: int = 0) -> None:
+        """First read of sample ``i`` in this process: check its members' tar headers, parse
+        its record, check it against the schema (``validate_records``) and the index, check the
+        index's rotations, and keep what only the record holds."""
         shard, key = self._shard[i], self.keys[i]
+        where = f"{self._path(shard)}: member {key}.json"
+        self._check_headers(i, data, buf, base)
         try:
-            record = json.loads(raw if raw is not None else b"")
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ReleaseError(f"{self._path(shard)}: member {key}.json is not JSON ({exc})") from None
+            record = parse_record(self._member(i, "json", data) or b"", where)
+        except SchemaError as exc:
+            raise ReleaseError(str(exc)) from None
         if self.validate_records and not self._checked[i]:
-            errors = fast_schema_errors("sample", record)
+            errors = record_errors("sample", record, fast=True)
             if errors:
-                raise ReleaseError(f"{self._path(shard)}: member {key}.json violates the sample schema: " + "; ".join(errors))
+                raise ReleaseError(f"{where} violates the sample schema: " + "; ".join(errors))
             self._checked[i] = 1
         if not isinstance(record, dict) or record.get("key") != key:
             got = record.get("key") if isinstance(record, dict) else type(record).__name__
-            raise ReleaseError(f"{self._path(shard)}: member {key}.json holds the record of {got}")
+            raise ReleaseError(f"{where} holds the record of {got}")
         field = fields.disagreement(i, record)
         if field is not None:
-            raise ReleaseError(f"{self._path(shard)}: member {key}.json and {INDEX} disagree on {field}")
+            raise ReleaseError(f"{where} and {INDEX} disagree on {field}")
+        problem = fields.rotation_problem(i)
+        if problem is not None:
+            raise ReleaseError(f"{self._path(shard)}: sample {key}: {problem} (in {INDEX} and {key}.json)")
         try:
             fields.keep(i, record)
         except ValueError as exc:
-            raise ReleaseError(f"{self._path(shard)}: member {key}.json: {exc}") from None
+            raise ReleaseError(f"{where}: {exc}") from None
+
+    def _check_headers(self, i: int, data: memoryview, buf: Optional[bytes] = None, base: int = 0) -> None:
+        """The tar header before each member of sample ``i`` is that of a regular file of the
+        member's name and size, right after the previous member (no extended or sparse headers):
+        the bytes served are then the bytes ``tarfile`` and WebDataset readers return. The
+        first member's header lies before the checksummed span and may read as zeros (a
+        partial shard holds only the spans). ``buf`` is an already-read region starting at
+        ``base`` that may hold that header."""
+        shard, lo, key = self._shard[i], self._span[0][i], self.keys[i]
+        prev_end = None
+        for m, suffix in MEMBER_SUFFIX.items():
+            off, size = self._loc[m][0][i], self._loc[m][1][i]
+            if off is None:
+                continue
+            name = f"{key}.{suffix}"
+            if prev_end is None:
+                if buf is not None and base <= off - BLOCK:
+                    block = bytes(memoryview(buf)[off - BLOCK - base: off - base])
+                else:
+                    block = self._read(shard, off - BLOCK, BLOCK) if off >= BLOCK else b""
+                problem = None if block == _ZEROS else header_problem(block, name, size)
+            elif off - BLOCK != prev_end:
+                problem = (f"starts at byte {off}, not one tar header after the previous member "
+                           f"(extended tar headers are not read)")
+            else:
+                problem = header_problem(bytes(data[off - BLOCK - lo: off - lo]), name, size)
+            if problem is not None:
+                raise ReleaseError(f"{self._path(shard)}: member {name} {problem}; only regular tar members are read")
+            prev_end = off + -(-size // BLOCK) * BLOCK
+
+    def _open_image(self, i: int, data: memoryview, member: str, fmt: str, size: Optional[Tuple[int, int]]) -> Any:
+        """Member ``member`` of sample ``i`` opened as a ``fmt`` image (header only), refused
+        before any pixel is decoded when it is not that format or its size is not ``size``
+        (the record's), and beyond Pillow's decompression-bomb limit whatever the record says."""
+        try:
+            image = Image.open(io.BytesIO(self._member(i, member, data) or b""), formats=(fmt,))
+        except UnidentifiedImageError:
+            raise ReleaseError(f"{self._where(i, member)} is not a {fmt} image") from None
+        except Image.DecompressionBombError as exc:
+            raise ReleaseError(f"{self._where(i, member)}: refused before decoding ({exc})") from None
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise ReleaseError(f"{self._where(i, member)}: unreadable {fmt} header ({exc})") from None
+        if size is not None and image.size != size:
+            raise ReleaseError(f"{self._where(i, member)} is {image.size[0]}x{image.size[1]} pixels, its record says "
+                               f"{size[0]}x{size[1]}; refused before decoding")
+        return image
+
+    def _where(self, i: int, member: str) -> str:
+        """``"<shard path>: member <key>.<suffix>"``, for messages."""
+        return f"{self._path(self._shard[i])}: member {self.keys[i]}.{MEMBER_SUFFIX[member]}"
 
     def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
-        shard, key = self._shard[i], self.keys[i]
+        key = self.keys[i]
         data = self._sample_bytes(i, buf, base)  # sha256-checked on every read
         fields = self._fields()
         if not fields.parsed[i]:
-            self._check_record(i, self._member(i, "json", data), fields)
+            self._check_record(i, data, fields, buf, base)
+        size = fields.image_size(i)
         # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
+        image = self._open_image(i, data, "jpg", "JPEG", size)
         try:
-            image = Image.open(io.BytesIO(self._member(i, "jpg", data)), formats=("JPEG",))
-        except UnidentifiedImageError:
-            raise ReleaseError(f"{self._path(shard)}: member {key}.jpg is not a JPEG image") from None
-        image = image.convert("RGB") if image.mode != "RGB" else image
-        image.load()
+            image = image.convert("RGB") if image.mode != "RGB" else image
+            image.load()
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise ReleaseError(f"{self._where(i, 'jpg')}: unreadable JPEG ({exc})") from None
         mask = None
-        if self.decode_mask:
-            mask_bytes = self._member(i, "mask", data)
-            if mask_bytes is not None:
-                mask = Image.open(io.BytesIO(mask_bytes), formats=("PNG",)).convert("L")
+        if self.decode_mask and self._loc["mask"][0][i] is not None:
+            try:
+                mask = self._open_image(i, data, "mask", "PNG", image.size).convert("L")
+            except (OSError, SyntaxError, ValueError) as exc:
+                raise ReleaseError(f"{self._where(i, 'mask')}: unreadable PNG ({exc})") from None
         sample = {"key": key, "image": image, "mask": mask, **fields.fields(i)}
         if self.transform is not None:
             sample = self.transform(sample)
@@ -582,7 +668,10 @@ def load(
     content hash (see :mod:`acciturn_data.remote`).
     ``split`` is ``"train"``, ``"val"``, ``"test"``, a list of them, or ``None`` for all.
     ``max_cali_err`` (degrees) keeps clips with ``cali_err_deg <= max_cali_err`` and needs a
-    calibrated release. Unknown filter values raise :class:`~acciturn_data.errors.SelectionError`;
+    calibrated release (a clip whose ``cali_err_deg`` is NaN is not calibrated and never kept;
+    without the filter it is served with NaN). A folder written by ``acciturn download`` must
+    hold every selected sample (:class:`~acciturn_data.errors.ReleaseError` otherwise, naming
+    what it lacks). Unknown filter values raise :class:`~acciturn_data.errors.SelectionError`;
     an empty selection warns (:class:`~acciturn_data.errors.EmptySelectionWarning`). Only shards
     holding selected samples are ever opened or fetched.
     ``shuffle`` (default False, as for :class:`IndexSampler`) shuffles the streaming order.
@@ -599,6 +688,10 @@ def load(
         raise TypeError("load(): give either selection= or split/max_cali_err/categories/video_ids, not both")
     release = open_release(source, version=version)
     rows = release.select(selection)
+    what = ", ".join(f"{k}={v!r}" for k, v in selection.as_dict().items() if v is not None) or "split=None"
+    problem = unheld_problem(release, rows, what)
+    if problem is not None:  # a partial download: refused now, not at the first read
+        raise ReleaseError(problem)
     if hasattr(release.files, "select"):  # remote sources fetch only the selected samples
         release.files.select(rows)
     options = ReadOptions(shuffle, seed, shuffle_buffer, decode_mask, transform, validate_records, rank, world_size,

@@ -16,11 +16,13 @@ import datetime
 import json
 import os
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any, Dict, Optional
 
 from .format import MANIFEST, UnsafePathError, join_inside
-from .errors import ReleaseError
+from .atomic import write_atomic
+from .errors import AcciturnWarning, ReleaseError
 from .release import Release, open_release
 from .outputs import check_output, remove_ours
 
@@ -170,7 +172,12 @@ def stage(release_dir: "str | os.PathLike", repo: str, out: "str | os.PathLike",
 
     ``out`` may be missing or empty; a staging folder written here before is replaced only with
     ``overwrite``; anything else (or ``out`` inside or above the release) is refused. Every path
-    from the manifest is joined inside the release and inside ``out``."""
+    from the manifest is joined inside the release and inside ``out``.
+
+    The release's files are staged as hard links, so nothing is ever written to a staged file
+    in place: the generated ``README.md``, ``croissant.json`` and ``CITATION.cff`` are new files
+    renamed into ``out``. A release whose manifest lists one of those names keeps its own file
+    (the staged folder then still verifies), with an :class:`~acciturn_data.errors.AcciturnWarning`."""
     src, dst = Path(release_dir), Path(out)
     check_output(dst, "staging", overwrite=overwrite, inputs=[src])
     release = open_release(release_dir)
@@ -193,9 +200,17 @@ def stage(release_dir: "str | os.PathLike", repo: str, out: "str | os.PathLike",
         except OSError:
             shutil.copy2(source, target)
     base_url = f"https://huggingface.co/datasets/{repo}/resolve/v{release.version}"
-    (dst / "README.md").write_text(dataset_card(release, repo), encoding="utf-8")
-    (dst / "croissant.json").write_text(json.dumps(croissant(release, base_url), indent=2) + "\n", encoding="utf-8")
-    (dst / "CITATION.cff").write_text(dataset_citation(release, repo), encoding="utf-8")
+    generated = {"README.md": lambda: dataset_card(release, repo),
+                 "croissant.json": lambda: json.dumps(croissant(release, base_url), indent=2) + "\n",
+                 "CITATION.cff": lambda: dataset_citation(release, repo)}
+    listed = {e["path"] for e in release.manifest["files"]}
+    for name, text in generated.items():
+        if name in listed:  # the release's own file, staged above: it stays as its manifest lists it
+            warnings.warn(f"{src / name}: the release lists its own {name} in {MANIFEST}; staged as it is, "
+                          f"instead of the generated one", AcciturnWarning, stacklevel=2)
+            continue
+        # a new file renamed into place: never a write through a link into the release
+        write_atomic(join_inside(dst, name, where), text())
     return dst
 
 

@@ -29,7 +29,7 @@ from .schema import SchemaError, check_schema_version, validate
 from .sources import LocalFiles, Source, resolve_files
 
 __all__ = ["Release", "Selection", "open_release", "index_problems", "index_faults", "read_parquet_bytes",
-           "manifest_path_problems", "max_table_bytes"]
+           "manifest_path_problems", "max_table_bytes", "download_holdings", "unheld_problem"]
 
 
 @dataclass(frozen=True)
@@ -38,8 +38,10 @@ class Selection:
     :meth:`Release.select` and :func:`~acciturn_data.download` accept.
 
     ``split``: ``"train"``, ``"val"``, ``"test"``, a list of them, or ``None`` for all.
-    ``max_cali_err``: degrees; keeps clips with ``cali_err_deg <= max_cali_err`` (needs a
-    calibrated release). ``categories`` / ``video_ids``: keep only these (a single string is
+    ``max_cali_err``: degrees; keeps clips *calibrated* with ``cali_err_deg <= max_cali_err``
+    (needs a calibrated release): a clip whose ``cali_err_deg`` is NaN or null is not calibrated
+    and is never kept, whatever the bound (``inf`` included); ``max_cali_err=nan`` is refused
+    with :class:`~acciturn_data.errors.SelectionError`. ``categories`` / ``video_ids``: keep only these (a single string is
     one value). ``None`` filters nothing.
     """
 
@@ -55,6 +57,9 @@ class Selection:
                 raise SelectionError(f"max_cali_err must be a number of degrees or None, not {m!r}")
             if not isinstance(m, (int, float)):  # a numpy scalar: as a plain number
                 object.__setattr__(self, "max_cali_err", float(m))
+            if m != m:
+                raise SelectionError("max_cali_err must be a number of degrees or None, not NaN (a NaN cali_err_deg "
+                                     "means the clip is not calibrated, so no bound selects it)")
 
     def as_dict(self) -> Dict[str, Any]:
         return asdict(self)
@@ -120,8 +125,8 @@ class Release:
         The filters are a :class:`Selection` (``select(Selection(split="val"))``) or its
         fields as arguments (``select(split="val")``).
 
-        ``max_cali_err`` keeps clips with ``cali_err_deg <= max_cali_err`` (degrees) and needs
-        a calibrated release (:class:`~acciturn_data.errors.NotCalibratedError` otherwise).
+        ``max_cali_err`` keeps clips calibrated with ``cali_err_deg <= max_cali_err`` (degrees;
+        a NaN error means not calibrated and is never kept) and needs a calibrated release (:class:`~acciturn_data.errors.NotCalibratedError` otherwise).
         A split, category or video id the release does not have raises
         :class:`~acciturn_data.errors.SelectionError` naming the values that exist; filters of
         existing values that together select no sample warn with
@@ -187,7 +192,7 @@ class Release:
                 detail = ""
                 if what.startswith("max_cali_err"):
                     rows = self.index if prev is None else self.index.filter(pc.fill_null(prev, False))
-                    errs = [e for e in rows["cali_err_deg"].to_pylist() if e is not None]
+                    errs = [e for e in rows["cali_err_deg"].to_pylist() if e is not None and e == e]
                     if errs:
                         detail = f"; their calibration errors range from {min(errs):.1f} to {max(errs):.1f} deg"
                 elif what.startswith("split"):
@@ -199,6 +204,60 @@ class Release:
                               f"{self.name} {self.version}{detail}", EmptySelectionWarning, stacklevel=4)
                 return
             before, prev = left, mask
+
+
+def download_holdings(release: Release) -> Any:
+    """What a folder written by ``acciturn download`` holds
+    (:class:`~acciturn_data.ranged.Holdings`), as far as the folder bears its
+    ``download.json`` out; None for any other release, which holds every file it lists.
+
+    The record is only a claim. A folder holding a listed file that is not a symbolic link was
+    not written by ``acciturn download`` (its record is then a file the manifest does not list);
+    a file the record calls absent but the folder holds counts as held whole; a shard it calls
+    partial counts as partial only when the file is a partial shard, and then holds the samples
+    the record names and those the partial shard's own ``held.json`` names."""
+    root = getattr(release.files, "root", None)
+    if root is None or not (Path(root) / INDEX).is_symlink():  # a download links every file it holds
+        return None
+    from .ranged import held_spans, view_holdings
+
+    held = view_holdings(release)
+    if held is None:
+        return None
+    root = Path(root)
+    present = {e["path"] for e in release.manifest["files"] if os.path.lexists(root / e["path"])}
+    if any(not (root / rel).is_symlink() for rel in present):
+        return None
+    held.absent = [rel for rel in held.absent if rel not in present]
+    for rel in list(held.partial):
+        spans = held_spans((root / rel).resolve()) if rel in present else None
+        if spans is None:
+            del held.partial[rel]  # not a partial shard: held whole (and checked as a whole file)
+            if rel in present:
+                held.whole.add(rel)
+            else:
+                held.absent.append(rel)
+        else:
+            held.partial[rel] |= {s.key for s in spans}
+    return held
+
+
+def unheld_problem(release: Release, rows: pa.Table, what: str) -> Optional[str]:
+    """Why the download folder of ``release`` cannot serve the selected ``rows`` (``what``
+    describes the selection), or None when it holds every one of them (always, for a release
+    that is not a download folder)."""
+    held = download_holdings(release)
+    if held is None or rows.num_rows == 0:
+        return None
+    absent = set(held.absent)
+    missing = [(shard, key) for shard, key in zip(rows["shard"].to_pylist(), rows["key"].to_pylist())
+               if shard in absent or (shard in held.partial and key not in held.partial[shard])]
+    if not missing:
+        return None
+    shard, key = missing[0]
+    return (f"{release.files.describe()}: a partial download does not hold {len(missing)} of the {rows.num_rows} "
+            f"sample(s) selected by {what} (e.g. {key} of {shard}); download them into this folder "
+            "(acciturn download SOURCE ... --dest FOLDER) or select what it holds")
 
 
 def max_table_bytes() -> int:

@@ -58,6 +58,46 @@ def matrix_column(column: Any) -> Tuple[np.ndarray, np.ndarray]:
     return out, valid
 
 
+ROTATION_TOL = 1e-3  # largest max |RᵀR - I| of a stored rotation (the writer's bound)
+
+
+def rotation_problem(R: np.ndarray, tol: float = ROTATION_TOL) -> Optional[str]:
+    """Why the 3×3 ``R`` is not a rotation ("holds NaN or inf", "is a reflection, ...", "is not
+    a rotation (max |RᵀR - I| = ...)"), or None when it is one within ``tol``."""
+    R = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    if not np.isfinite(R).all():
+        return "holds NaN or inf"
+    with np.errstate(all="ignore"):
+        dev, det = float(np.abs(R.T @ R - np.eye(3)).max()), float(np.linalg.det(R))
+    if det == 0:
+        return "is singular, not a rotation (det = 0)"
+    if not det > 0:
+        return f"is a reflection, not a rotation (det = {det:.4g})"
+    if not dev <= tol:
+        return f"is not a rotation (max |RᵀR - I| = {dev:.3g}, tolerance {tol})"
+    return None
+
+
+def rotation_faults(R: np.ndarray, tol: float = ROTATION_TOL) -> np.ndarray:
+    """For ``(N, 3, 3)`` matrices: True where :func:`rotation_problem` finds one (vectorised)."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    finite = np.isfinite(R).all(axis=(1, 2))
+    safe = np.where(finite[:, None, None], R, np.eye(3))
+    with np.errstate(all="ignore"):
+        dev = np.abs(np.swapaxes(safe, 1, 2) @ safe - np.eye(3)).max(axis=(1, 2)) if len(R) else np.zeros(0)
+        det = np.linalg.det(safe) if len(R) else np.zeros(0)
+    return ~finite | ~(det > 0) | ~(dev <= tol)
+
+
+def same_number(a: Any, b: Optional[float]) -> bool:
+    """``a`` (a record's number or None) equals ``b`` (the index's), NaN equal to NaN."""
+    if a is None or b is None:
+        return a is None and b is None
+    if isinstance(a, bool) or not isinstance(a, (int, float)):
+        return False
+    return float(a) == b or (a != a and b != b)
+
+
 class SampleFields:
     """Per-position fields of a selection: index columns as arrays, record-only fields as parsed."""
 
@@ -77,6 +117,7 @@ class SampleFields:
         self.record_matrices = {name: np.empty((n, 3, 3)) for name in RECORD_MATRICES}
         self.record_has = {name: np.zeros(n, dtype=bool) for name in (*RECORD_MATRICES, "bbox_xyxy")}
         self.bbox = np.empty((n, 4))
+        self.size = np.zeros((n, 2), dtype=np.int64)  # the record's image_width, image_height (0: not given)
 
     def disagreement(self, i: int, record: Dict[str, Any]) -> Optional[str]:
         """The first field on which ``record`` (sample ``i``'s JSON) and the index differ, or None."""
@@ -85,16 +126,33 @@ class SampleFields:
             if record.get(name) != mine[name] or isinstance(record.get(name), bool):
                 return name
         for name in INDEX_NUMBERS:
-            a, b = record.get(name), self._number(name, i)
-            if (a is None) != (b is None) or (a is not None and (not isinstance(a, (int, float)) or float(a) != b)):
+            if not same_number(record.get(name), self._number(name, i)):
                 return name
         for name in INDEX_MATRICES:
             values, valid = self.matrices[name]
             a = record.get(name)
-            if (a is None) == bool(valid[i]) or (a is not None and not np.array_equal(np.asarray(a, dtype=np.float64),
-                                                                                     values[i])):
+            if (a is None) == bool(valid[i]) or (a is not None and not np.array_equal(
+                    np.asarray(a, dtype=np.float64), values[i], equal_nan=True)):
                 return name
         return None
+
+    def rotation_problem(self, i: int) -> Optional[str]:
+        """Why an index rotation of sample ``i`` is not a rotation (``"R_sfm is a reflection,
+        ..."``), or None."""
+        faults = self.__dict__.get("_faults")
+        if faults is None:
+            faults = self._faults = {name: rotation_faults(values) & valid
+                                     for name, (values, valid) in self.matrices.items()}
+        for name, bad in faults.items():
+            if bad[i]:
+                return f"{name} {rotation_problem(self.matrices[name][0][i])}"
+        return None
+
+    def image_size(self, i: int) -> Optional[Tuple[int, int]]:
+        """(width, height) that sample ``i``'s record gives for its crop, once the record was
+        kept; None when the record has no usable size."""
+        w, h = self.size[i]
+        return (int(w), int(h)) if w > 0 and h > 0 else None
 
     def _text(self, i: int) -> Dict[str, Any]:
         out: Dict[str, Any] = {"video_id": self.video_ids[i], "frame_index": int(self.frame_index[i])}
@@ -118,6 +176,9 @@ class SampleFields:
             except (TypeError, ValueError):
                 raise ValueError(f"{name} is not {'x'.join(map(str, shape))} numbers") from None
             self.record_has[name][i] = True
+        w, h = record.get("image_width"), record.get("image_height")
+        if all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 1 << 31 for v in (w, h)):
+            self.size[i] = (w, h)
         self.parsed[i] = 1
 
     def fields(self, i: int) -> Dict[str, Any]:

@@ -55,6 +55,30 @@ def schema_errors(name: str, record: Any) -> List[str]:
     return out
 
 
+def parse_record(data: "bytes | bytearray | memoryview | str", where: str) -> Any:
+    """The JSON value in ``data`` (a shard member's bytes); :class:`SchemaError` naming ``where``
+    when it is not JSON, or JSON no reader should accept: nested past the interpreter's
+    recursion limit, or an integer longer than Python's digit limit. ``NaN`` and ``Infinity``
+    parse as floats (see ``cali_err_deg`` in docs/schema.md)."""
+    try:
+        return json.loads(bytes(data) if isinstance(data, memoryview) else data)
+    except RecursionError:
+        raise SchemaError(f"{where} is not usable JSON (nested too deeply)") from None
+    except UnicodeDecodeError as exc:
+        raise SchemaError(f"{where} is not JSON (not UTF-8: {exc})") from None
+    except ValueError as exc:  # JSONDecodeError, and an integer over the digit limit
+        raise SchemaError(f"{where} is not JSON ({exc})") from None
+
+
+def record_errors(name: str, record: Any, *, fast: bool = False) -> List[str]:
+    """:func:`schema_errors` (or :func:`fast_schema_errors` with ``fast``), with a record too
+    deeply nested to check reported as a violation instead of a ``RecursionError``."""
+    try:
+        return fast_schema_errors(name, record) if fast else schema_errors(name, record)
+    except RecursionError:
+        return ["<record>: nested too deeply"]
+
+
 def validate(name: str, record: Any, where: str) -> None:
     """Raise :class:`SchemaError` naming ``where`` and all violations if ``record`` is invalid."""
     errors = schema_errors(name, record)
@@ -156,12 +180,12 @@ def _compile(node: Dict[str, Any], root: Dict[str, Any]) -> _Check:
         n = node["maxLength"]
         checks.append(lambda v: not isinstance(v, str) or len(v) <= n)
     number = _TYPES["number"]
-    if "minimum" in node:
+    if "minimum" in node:  # as jsonschema: only a number below the bound fails (NaN does not)
         lo = node["minimum"]
-        checks.append(lambda v: not number(v) or v >= lo)
+        checks.append(lambda v: not number(v) or not v < lo)
     if "maximum" in node:
         hi = node["maximum"]
-        checks.append(lambda v: not number(v) or v <= hi)
+        checks.append(lambda v: not number(v) or not v > hi)
     if "minItems" in node or "maxItems" in node:
         lo, hi = node.get("minItems", 0), node.get("maxItems", float("inf"))
         checks.append(lambda v: not isinstance(v, list) or lo <= len(v) <= hi)

@@ -4,27 +4,36 @@
 fault; an empty list means the release is intact. It goes on past a problem, so one run lists
 all of them: every missing or altered file, files in the folder the manifest does not list,
 index rows that are duplicated or point outside their shard, tar members that are not regular
-files or whose names repeat (plain WebDataset readers would serve a different copy), members
-the index does not know, and records that break the schema or disagree with the index. Shard
-members are only hashed and, for ``.json``, parsed as JSON: nothing in a shard is ever
-unpickled or executed, and no byte range from the index is read before it is checked.
+files (links, devices, GNU or PAX sparse files) or whose names repeat (plain WebDataset readers
+would serve a different copy), members the index does not know, records that break the schema
+(or are JSON no reader should accept: nested too deeply, huge integers) or disagree with the
+index (NaN agrees with NaN), index rotations that are not rotations, and crops or masks whose
+image headers give another size than the record. Shard members are only hashed, parsed as
+JSON (``.json``) or read up to their image header (``.jpg``, ``.mask.png``; no pixel is
+decoded): nothing in a shard is ever unpickled or executed, and no byte range from the index
+is read before it is checked. A folder that calls itself a download (``download.json``) is
+checked for what it holds, not for what it says it holds
+(:func:`~acciturn_data.release.download_holdings`).
 """
 
 from __future__ import annotations
 
-import json
+import io
 import os
 import tarfile
+import warnings
 from collections import Counter
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
+
+import numpy as np
 
 from .format import INDEX, MANIFEST, MEMBER_SUFFIX, STAGING_FILES, VIDEOS, UnsafePathError, check_rel_path
 from .errors import ReleaseError
-from .release import Release, index_faults, open_release
+from .release import Release, download_holdings, index_faults, open_release
 from .sources import LocalFiles
-from .ranged import view_holdings
-from .schema import schema_errors
+from .sample_fields import INDEX_MATRICES, matrix_column, rotation_faults, rotation_problem
+from .schema import SchemaError, parse_record, record_errors, schema_errors
 from .hashing import sha256_bytes, sha256_file
 
 _INDEX_FIELDS = ("key", "video_id", "frame_index", "split", "category", "R_sfm", "R_cali",
@@ -41,7 +50,9 @@ def _check_file(path: str, size: int, sha256: str) -> List[str]:
     return []
 
 
-_KIND = {tarfile.SYMTYPE: "a symbolic link", tarfile.LNKTYPE: "a hard link", tarfile.CHRTYPE: "a character device",
+_REGULAR = (tarfile.REGTYPE, tarfile.AREGTYPE)
+_KIND = {tarfile.GNUTYPE_SPARSE: "a GNU sparse file", tarfile.CONTTYPE: "a contiguous file",
+         tarfile.SYMTYPE: "a symbolic link", tarfile.LNKTYPE: "a hard link", tarfile.CHRTYPE: "a character device",
          tarfile.BLKTYPE: "a block device", tarfile.FIFOTYPE: "a FIFO", tarfile.DIRTYPE: "a directory"}
 
 
@@ -56,10 +67,11 @@ def _shard_members(path: str) -> Tuple[Dict[str, List[Tuple[int, int]]], List[st
         with tarfile.open(path, "r:") as tar:
             for info in tar:
                 names[info.name] += 1
-                if info.isreg():
+                if info.type in _REGULAR and info.sparse is None:
                     members.setdefault(info.name, []).append((info.offset_data, info.size))
                     continue
-                kind = _KIND.get(info.type, f"of tar type {info.type!r}")
+                kind = "a sparse file (PAX GNU.sparse headers)" if info.type in _REGULAR else \
+                    _KIND.get(info.type, f"of tar type {info.type!r}")
                 link = f" to {info.linkname}" if info.issym() or info.islnk() else ""
                 problems.append(f"{path}: member {info.name} is {kind}{link}, not a regular file")
     except (tarfile.TarError, OSError, EOFError) as exc:
@@ -123,17 +135,78 @@ def _check_rows(path: str, rows: List[dict], members: Dict[str, List[Tuple[int, 
             start = row["json_offset"] - row["sample_offset"]
             name = names["json"]
             try:
-                record = json.loads(span[start: start + row["json_size"]])
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                problems.append(f"{path}: member {name} is not JSON ({exc})")
+                record = parse_record(span[start: start + row["json_size"]], f"{path}: member {name}")
+            except SchemaError as exc:
+                problems.append(str(exc))
                 continue
-            errors = schema_errors("sample", record)
+            errors = record_errors("sample", record)
             if errors:
                 problems.append(f"{path}: member {name} violates the sample schema: " + "; ".join(errors))
                 continue
-            diff = [k for k in _INDEX_FIELDS if record[k] != row[k]]
+            diff = [k for k in _INDEX_FIELDS if not _same(record[k], row[k])]
             if diff:
                 problems.append(f"{path}: member {name} disagrees with {INDEX} on {diff}")
+                continue
+            problems += _image_problems(path, row, span, names, record)
+    return problems
+
+
+def _same(a: Any, b: Any) -> bool:
+    """A record's value equals the index's, NaN equal to NaN (numbers, matrices, text)."""
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float) and a != a and b != b:
+        return True
+    return a == b and isinstance(a, bool) == isinstance(b, bool)
+
+
+def _image_problems(path: str, row: dict, span: bytes, names: Dict[str, str], record: dict) -> List[str]:
+    """The crop and mask of one sample: a JPEG and a PNG whose headers give the size the record
+    does (read from the headers alone: nothing is decoded, so a decompression bomb costs nothing)."""
+    from PIL import Image, UnidentifiedImageError
+
+    problems = []
+    size = (record["image_width"], record["image_height"])
+    for member, fmt in (("jpg", "JPEG"), ("mask", "PNG")):
+        if member not in names:
+            continue
+        start = row[f"{member}_offset"] - row["sample_offset"]
+        where = f"{path}: member {names[member]}"
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # reported below as a size
+                with Image.open(io.BytesIO(span[start: start + row[f"{member}_size"]]), formats=(fmt,)) as image:
+                    got = image.size
+        except UnidentifiedImageError:
+            problems.append(f"{where} is not a {fmt} image")
+            continue
+        except Image.DecompressionBombError as exc:
+            problems.append(f"{where}: {exc}")
+            continue
+        except (OSError, SyntaxError, ValueError) as exc:
+            problems.append(f"{where}: unreadable {fmt} header ({exc})")
+            continue
+        if got != size:
+            problems.append(f"{where} is {got[0]}x{got[1]} pixels, the record says {size[0]}x{size[1]}")
+    return problems
+
+
+def _rotation_problems(index: Any, unreadable: Any, where: str) -> List[str]:
+    """Index rotations (``R_sfm``, ``R_cali``) that are not rotations, naming each sample (up to
+    five per column) and why."""
+    problems = []
+    keys, shards = index["key"].to_pylist(), index["shard"].to_pylist()
+    for name in INDEX_MATRICES:
+        try:
+            values, valid = matrix_column(index[name])
+        except ValueError as exc:
+            problems.append(f"{where}: column {name} does not hold 3x3 numbers ({exc})")
+            continue
+        bad = np.flatnonzero(rotation_faults(values) & valid & ~unreadable)
+        shown = [f"{keys[i]} of {shards[i]} ({rotation_problem(values[i])})" for i in bad[:5]]
+        if len(bad):
+            problems.append(f"{where}: {len(bad)} sample(s) have an {name} that is not a rotation: " + "; ".join(shown)
+                            + (f" and {len(bad) - 5} more" if len(bad) > 5 else ""))
     return problems
 
 
@@ -145,11 +218,11 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
         return [str(exc)]
     problems: List[str] = []
     paths: Dict[str, Optional[str]] = {}
-    held = view_holdings(release)  # a folder written by `acciturn download`: what it holds (None: everything)
+    held = download_holdings(release)  # a folder written by `acciturn download`: what it holds (None: everything)
     problems += held.problems if held is not None else []
     for entry in release.manifest["files"]:
         if held is not None and entry["path"] in held.absent:
-            continue  # not downloaded (held.notes says so)
+            continue  # not downloaded and not in the folder (held.notes says so)
         try:
             path = str(release.fetch(entry["path"]))
         except ReleaseError as exc:
@@ -164,6 +237,8 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
     where = f"{release.files.describe()}/{INDEX}"
     index_problems, unreadable = index_faults(release.index, release.manifest, where)
     problems += index_problems
+    if not unreadable.all():
+        problems += _rotation_problems(release.index, unreadable, where)
     rows = release.index.to_pylist() if not unreadable.all() else []
     by_shard: Dict[str, List[dict]] = {}
     for row, bad in zip(rows, unreadable.tolist()):

@@ -30,6 +30,7 @@ from .hashing import sha256_bytes, sha256_file
 from .outputs import PARTIAL_MARKER, check_output, recover_release, remove_ours, replace_release
 from .format import (INDEX, INDEX_SCHEMA, MANIFEST, MEMBER_SUFFIX, SPLITS, VIDEO_SCHEMA, VIDEOS, check_id, sample_key,
                      shard_name)
+from .sample_fields import rotation_problem
 from .schema import SCHEMA_VERSION, validate
 
 @dataclass
@@ -93,13 +94,9 @@ def _rotation(x: Any, what: str, tol: float = 1e-3) -> np.ndarray:
         R = np.asarray(x, dtype=np.float64).reshape(3, 3)
     except (TypeError, ValueError):
         raise ValueError(f"{what} is not a 3x3 matrix") from None
-    if not np.isfinite(R).all():
-        raise ValueError(f"{what} holds NaN or inf")
-    dev, det = float(np.abs(R.T @ R - np.eye(3)).max()), float(np.linalg.det(R))
-    if det <= 0:
-        raise ValueError(f"{what} is a reflection, not a rotation (det = {det:.4g})")
-    if dev > tol:
-        raise ValueError(f"{what} is not a rotation (max |RᵀR - I| = {dev:.3g}, tolerance {tol})")
+    problem = rotation_problem(R, tol)
+    if problem is not None:
+        raise ValueError(f"{what} {problem}")
     return R
 
 
