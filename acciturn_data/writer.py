@@ -79,6 +79,11 @@ class VideoEntry:
     qa_step_half_ratio: Optional[float] = None
     qa_focal_perturb_turn_change: Optional[float] = None
     qa_given_focal_free_ratio: Optional[float] = None
+    frames_unregistered: Optional[int] = None
+    qa_failed_check: Optional[str] = None
+    qa_turn_span_deg: Optional[float] = None
+    qa_turn_path_ratio: Optional[float] = None
+    qa_fixed_focal_error_ratio: Optional[float] = None
     delta_R: Optional[np.ndarray] = None
     cali_err_deg: Optional[float] = None
 
@@ -213,6 +218,11 @@ def _video_record(video: VideoEntry) -> Dict[str, Any]:
         "qa_step_half_ratio": _finite_or_none(video.qa_step_half_ratio),
         "qa_focal_perturb_turn_change": _finite_or_none(video.qa_focal_perturb_turn_change),
         "qa_given_focal_free_ratio": _finite_or_none(video.qa_given_focal_free_ratio),
+        "frames_unregistered": None if video.frames_unregistered is None else int(video.frames_unregistered),
+        "qa_failed_check": video.qa_failed_check,
+        "qa_turn_span_deg": _finite_or_none(video.qa_turn_span_deg),
+        "qa_turn_path_ratio": _finite_or_none(video.qa_turn_path_ratio),
+        "qa_fixed_focal_error_ratio": _finite_or_none(video.qa_fixed_focal_error_ratio),
         "cali_err_deg": None if video.cali_err_deg is None else float(video.cali_err_deg),
         "delta_R": _matrix(video.delta_R),
     }
