@@ -276,8 +276,12 @@ def _user_error(exc: BaseException) -> bool:
 
 
 def _one_line(exc: BaseException) -> str:
+    """The error as one line: its first line, joined with the next when the first only
+    introduces it (ends with ``:``), so that the reason is always on the line."""
     text = getattr(exc, "cli_message", None) or str(exc) or type(exc).__name__
     lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
+    if len(lines) > 1 and lines[0].endswith(":"):
+        lines[:2] = [f"{lines[0]} {lines[1]}"]
     if len(lines) > 1:
         return f"{lines[0]} (and {len(lines) - 1} more line(s); --debug shows all)"
     return lines[0] if lines else type(exc).__name__

@@ -13,7 +13,7 @@ import os
 import secrets
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence, Union
+from typing import Any, Dict, FrozenSet, Iterator, List, Optional, Sequence, Tuple, Union
 
 from filelock import FileLock
 from tqdm import tqdm
@@ -24,10 +24,11 @@ from .hashing import sha256_bytes
 from .outputs import PARTIAL_MARKER, check_output, recover_release, release_problem, remove_ours, replace_release
 from .release import Selection, open_release
 from .ranged import DOWNLOAD_RECORD, download_record, held_spans
-from .remote import RemoteFiles
-from .transfer import DownloadError, blob_ok, cache_dir
+from .remote import RemoteFiles, Transfer, file_transfer
+from .sources import LocalFiles
+from .transfer import DownloadError, blob_ok, cache_dir, check_file_size
 
-__all__ = ["download"]
+__all__ = ["download", "FolderFiles"]
 
 
 def _view_problem(folder: Path) -> Optional[str]:
@@ -121,13 +122,19 @@ def download(
     Range requests (see :mod:`acciturn_data.ranged`); ``whole_shards=True`` fetches every shard
     that holds a selected sample whole. The folder's ``download.json`` records which shards it
     holds whole and which in part; ``acciturn verify`` checks what it holds. Cached blobs and
-    partial shards are re-hashed and fetched again when corrupt.
+    partial shards are re-hashed and fetched again when corrupt. ``source`` may also be a
+    release folder on local disk: its files are copied into the cache and checked like any
+    download (:class:`FolderFiles`).
 
     ``dest`` may be missing, an empty folder, or a folder an earlier ``download`` wrote; anything
     else is refused (nothing in it is touched). An earlier download is updated atomically: the new
     folder (with the shards of the earlier one that this release still lists) is assembled next
-    to it and swapped in, so readers see either the old or the new release, never a mix, and
-    concurrent downloads into the same folder are serialised. The filters are those of
+    to it and swapped in, so readers see either the old or the new release, never a mix.
+    Concurrent downloads into the same folder each keep what the others added: the update is
+    committed under a lock only when nothing the folder holds by then would be lost, otherwise
+    the selection is widened by it and fetched again (from the cache). A shard listed with a
+    size beyond :func:`~acciturn_data.transfer.max_file_bytes` is refused before any file is
+    written, and a failed download leaves no folder of its own behind. The filters are those of
     :class:`~acciturn_data.release.Selection` (``selection=`` stands for all four); here
     ``split=None`` (all splits) is the default.
     """
@@ -136,16 +143,42 @@ def download(
     elif any(v is not None for v in (split, max_cali_err, categories, video_ids)):
         raise TypeError("download(): give either selection= or split/max_cali_err/categories/video_ids, not both")
     release = open_release(source, version=version)
+    local_source = release.files.root if isinstance(release.files, LocalFiles) else None
+    if local_source is not None:
+        release.files = FolderFiles(local_source)
     rows = release.select(selection)
     shards = sorted(set(rows.column("shard").to_pylist()))
+    for rel in shards:
+        check_file_size(f"{release.files.describe()}/{rel}", release.file_entry(rel)["size"])
     out = Path(dest) if dest is not None else cache_dir() / "releases" / release.name / release.version
-    local_source = None if source is None or isinstance(source, (list, tuple)) or "://" in os.fspath(source) else source
     inputs = [p for p in (local_source, cache_dir() / "blobs") if p is not None]
     check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)
-    remote = isinstance(release.files, RemoteFiles)
-    if remote and not whole_shards:
-        release.files.select(_with_earlier(out, release, rows))
+    created = [p for p in [out.parent, *out.parent.parents] if not p.exists()]
+    try:
+        for _ in range(_ROUNDS):
+            done = _download_once(release, rows, shards, out, inputs, ranged=not whole_shards)
+            if done is not None:
+                return done
+        raise DownloadError(f"{out}: other downloads into it changed it {_ROUNDS} times while this one ran; "
+                            "run it again")
+    except BaseException:
+        for folder in created:  # deepest first; only the folders this call made and left empty
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
 
+
+_ROUNDS = 20  # tries to commit while concurrent downloads into the same folder commit first
+
+
+def _download_once(release: Any, rows: Any, shards: List[str], out: Path, inputs: List, ranged: bool) -> Optional[Path]:
+    """Fetch ``rows`` and what ``out`` holds now, and commit the view; None when another download
+    changed ``out`` in between so that committing would lose what it added (the caller tries again)."""
+    remote = isinstance(release.files, RemoteFiles)
+    if remote and ranged:
+        release.files.select(_with_earlier(release, rows, _earlier(out, release)))
     blobs: Dict[str, Path] = {}
     for rel in tqdm([INDEX, VIDEOS] + shards, desc=f"{release.name} {release.version}", unit="file", disable=None):
         entry = release.file_entry(rel)
@@ -164,19 +197,28 @@ def download(
         raise DownloadError(f"{out}: cannot write the release folder ({exc})") from None
 
 
-def _with_earlier(out: Path, release, rows: Any) -> Any:
-    """``rows`` and the rows of the samples that an earlier download into ``out`` holds in
-    partial shards that are still part of this release (so an update keeps them; their bytes
-    are copied from the cache, not fetched again)."""
-
+def _earlier(out: Path, release: Any) -> Dict[str, Tuple[Path, Optional[FrozenSet[str]]]]:
+    """What the download folder ``out`` holds of this release's files (its links to intact
+    cached files of the same sha256): path -> (link target, ``None`` when held whole, else the
+    keys its partial shard holds). Empty when ``out`` is not a download folder."""
     if not out.is_dir() or _view_problem(out):
-        return rows
-    shas = {e["path"]: e["sha256"] for e in release.manifest["files"]}
-    keys = set()
+        return {}
+    entries = {e["path"]: e for e in release.manifest["files"]}
+    held: Dict[str, Tuple[Path, Optional[FrozenSet[str]]]] = {}
     for rel, target in _view_links(out, read_json_dict(out / MANIFEST) or {}).items():
-        held = held_spans(target) if target.name == shas.get(rel) else None
-        if held:
-            keys.update(s.key for s in held)
+        entry = entries.get(rel)
+        if entry is None or target.name != entry["sha256"] or not blob_ok(target, entry["size"]):
+            continue
+        spans = held_spans(target)
+        held[rel] = (target, None if spans is None else frozenset(s.key for s in spans))
+    return held
+
+
+def _with_earlier(release: Any, rows: Any, earlier: Dict[str, Tuple[Path, Optional[FrozenSet[str]]]]) -> Any:
+    """``rows`` and the rows of the samples that an earlier download holds in partial shards
+    that are still part of this release (so an update keeps them; their bytes are copied from
+    the cache, not fetched again). Shards held whole are kept whole by :func:`_commit`."""
+    keys = set().union(*(held for _, held in earlier.values() if held))
     if not keys:
         return rows
     import pyarrow as pa
@@ -187,40 +229,62 @@ def _with_earlier(out: Path, release, rows: Any) -> Any:
     return index.filter(pc.is_in(index["key"], pa.array(sorted(keys), pa.string())))
 
 
-def _commit(out: Path, release, blobs: Dict[str, Path], inputs: List) -> Path:
-    """Assemble the view next to ``out`` and swap it in (caller holds the folder lock)."""
+def _commit(out: Path, release: Any, blobs: Dict[str, Path], inputs: List) -> Optional[Path]:
+    """Assemble the view next to ``out`` and swap it in (caller holds the folder lock). Every
+    file ``out`` holds now stays held: shards this download did not fetch keep their link, a
+    shard held whole stays whole; None (nothing written) when ``out`` holds samples of a shard
+    that ``blobs`` lacks (another download added them after this one looked)."""
     recover_release(out)
     for stale in out.parent.glob(f".{out.name}.download-*"):  # left by a killed download (we hold the lock)
         if (stale / PARTIAL_MARKER).is_file():
             remove_ours(stale)
     check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)  # again, under the lock
+    links = {rel: Path(os.path.abspath(blob)) for rel, blob in blobs.items()}
+    for rel, (target, held) in _earlier(out, release).items():
+        mine = links.get(rel)
+        spans = held_spans(mine) if mine is not None else None
+        if mine is None or (held is None and spans is not None):
+            links[rel] = target
+        elif held is not None and spans is not None and not held <= {s.key for s in spans}:
+            return None
     tmp = out.parent / f".{out.name}.download-{os.getpid()}-{secrets.token_hex(4)}"
     tmp.mkdir()
     (tmp / PARTIAL_MARKER).touch()
     try:
-        links = {rel: Path(os.path.abspath(blob)) for rel, blob in blobs.items()}
-        old = read_json_dict(out / MANIFEST) if out.is_dir() else None
-        if old is not None:  # keep the earlier download's shards that this release lists unchanged
-            old_sha = {e.get("path"): e.get("sha256") for e in old.get("files", []) if isinstance(e, dict)}
-            for entry in release.manifest["files"]:
-                rel = entry["path"]
-                if rel in links or old_sha.get(rel) != entry["sha256"]:
-                    continue
-                try:
-                    target = _link_target(join_inside(out, rel, f"{out / MANIFEST}", target_name=entry["sha256"]))
-                except UnsafePathError:
-                    continue
-                if target is not None and target.name == entry["sha256"] and blob_ok(target, entry["size"]):
-                    links[rel] = target
         where = f"{release.files.describe()}/{MANIFEST}"
         for rel, target in links.items():
             link = join_inside(tmp, rel, where)
             link.parent.mkdir(parents=True, exist_ok=True)
             os.symlink(target, link)
-
         write_atomic(tmp / DOWNLOAD_RECORD, download_record(links))
         write_atomic(tmp / MANIFEST, release.manifest_raw)
+        open_release(tmp)  # a view that does not open is never swapped in
         return replace_release(tmp, out)
     except BaseException:
         remove_ours(tmp)
         raise
+
+
+class FolderFiles(RemoteFiles):
+    """A release folder on local disk read like a mirror (for :func:`~acciturn_data.download`):
+    its files are copied into the content-addressed cache, checked against the manifest on the
+    way like any download, and partial shards hold only the selected samples. Paths are joined
+    as :class:`~acciturn_data.sources.LocalFiles` joins them (nothing outside the folder)."""
+
+    network = False
+
+    def __init__(self, root: Path) -> None:
+        super().__init__("folder", [str(root)])
+        self.local = LocalFiles(Path(root))
+
+    def describe(self) -> str:
+        return self.local.describe()
+
+    def manifest_bytes(self) -> bytes:
+        return self.local.manifest_bytes()
+
+    def _transport(self) -> Transfer:
+        return file_transfer
+
+    def _locations(self, rel: str, sha256: Optional[str] = None) -> List[Tuple[str, str]]:
+        return [(self.describe(), str(self.local.fetch(rel, sha256)))]

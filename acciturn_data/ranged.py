@@ -11,7 +11,9 @@ runs (default 4) are in flight at once. When the runs would cover at least
 Each sample is hashed as its bytes arrive and written only when it matches its
 ``sample_sha256``; a run that brings a wrong sample is rejected from that sample on and fetched
 again (once more from the same mirror, then from the next). A cut transfer resumes at the first
-sample not yet verified, within the same call or a later one.
+sample not yet verified, within the same call or a later one; a failed fetch that verified no
+sample keeps no partial file. Shards listed beyond ``$ACCITURN_MAX_FILE_BYTES`` are refused
+before any file is made.
 
 A *partial shard* is a sparse file of the shard's full size in which only the verified samples'
 bytes are written, each at the same offset as in the shard; everything else is a hole that reads
@@ -50,7 +52,8 @@ from filelock import FileLock
 
 from .hashing import new_sha256, sha256_bytes
 from .format import MANIFEST, UnsafePathError, check_rel_path
-from .transfer import ChecksumError, DownloadError, Retry, cache_dir, is_offline, transfer_deadline_s
+from .transfer import (ChecksumError, DownloadError, Retry, cache_dir, check_file_size, is_offline, summary,
+                       transfer_deadline_s)
 from .atomic import read_json_dict, write_atomic
 
 DOWNLOAD_RECORD = "download.json"
@@ -337,16 +340,21 @@ class _Runs:
 
 
 def fetch_partial(rel: str, sha256: str, size: int, spans: Sequence[Span],
-                  readers: Sequence[Tuple[str, RangeReader]], *, name: str) -> Optional[Path]:
+                  readers: Sequence[Tuple[str, RangeReader]], *, name: str,
+                  offline: Optional[bool] = None) -> Optional[Path]:
     """The partial shard of ``rel`` (whole-shard ``sha256`` and ``size``) holding ``spans``,
     fetched with Range requests from ``readers`` (one per mirror, tried in order) where the
     cache does not hold them yet. Returns None when the mirrors do not serve byte ranges
     (the caller fetches the whole shard); raises :class:`DownloadError` /
-    :class:`ChecksumError` naming the shard, the samples and every mirror's answer otherwise."""
+    :class:`ChecksumError` naming the shard, the samples and every mirror's answer otherwise
+    (one line), and :class:`~acciturn_data.transfer.TooLargeError` before creating anything
+    when ``size`` is beyond :func:`~acciturn_data.transfer.max_file_bytes`. ``offline``
+    (default :func:`~acciturn_data.transfer.is_offline`) refuses to fetch."""
     found = find_partial(sha256, size, spans)
     if found is not None:
         return found
-    if is_offline():
+    check_file_size(name, size)
+    if is_offline() if offline is None else offline:
         raise DownloadError(f"offline: {name}: the cache {cache_dir()} holds neither the shard nor a partial copy with "
                             f"its {len(spans)} selected samples (e.g. {spans[0].key})")
     key = set_key(sha256, spans)
@@ -362,20 +370,27 @@ def fetch_partial(rel: str, sha256: str, size: int, spans: Sequence[Span],
             return found
         work = root / "partial" / f"ranged-{sha256}-{key}"
         fd = os.open(work, os.O_RDWR | os.O_CREAT, 0o644)
+        discard = False  # a partial file without one verified sample is not kept for resuming
         try:
             if os.fstat(fd).st_size != size:
-                os.ftruncate(fd, size)  # sparse: unwritten bytes are holes
+                try:
+                    os.ftruncate(fd, size)  # sparse: unwritten bytes are holes
+                except OSError as exc:
+                    raise DownloadError(f"{name}: cannot make a partial shard of {size} bytes in {work} "
+                                        f"({exc.strerror or exc})") from None
             missing = [s for s in spans if not _span_ok(fd, s)]  # resume: verified samples stay
             missing = _copy_from_partials(fd, sha256, size, missing)
             runs = _Runs(fd, readers, name)
             if not runs.fetch_all(plan_runs(missing)):
+                discard = not any(_span_ok(fd, s) for s in spans)
                 if runs.no_range:
                     return None
                 cls = ChecksumError if runs.corrupt else DownloadError
-                raise cls(f"{name}: selected samples could not be fetched intact from any mirror:\n  "
-                          + "\n  ".join(runs.errors))
+                raise cls(f"{name}: selected samples could not be fetched intact from any mirror: {summary(runs.errors)}")
         finally:
             os.close(fd)
+            if discard:
+                work.unlink(missing_ok=True)
         return _finish(work, sha256, key, rel, size, spans)
 
 

@@ -6,7 +6,8 @@ Both the whole-file client (:mod:`acciturn_data.remote`) and the ranged reads
 Environment: ``ACCITURN_RETRIES`` (retries per mirror, default 4), ``ACCITURN_BACKOFF`` (first
 back-off in seconds, doubled per retry, default 0.5), ``ACCITURN_DEADLINE`` and
 ``ACCITURN_MIN_RATE`` (a transfer's total deadline), ``ACCITURN_MAX_MANIFEST_BYTES``,
-``ACCITURN_CACHE`` and ``ACCITURN_OFFLINE`` / ``HF_HUB_OFFLINE``.
+``ACCITURN_MAX_FILE_BYTES``, ``ACCITURN_CACHE`` and ``ACCITURN_OFFLINE`` / ``HF_HUB_OFFLINE``.
+The same limits hold for every source (mirrors, the Hub, a local release folder).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import os
 import time
 import urllib.error
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 from .errors import ReleaseError
 
@@ -47,6 +48,40 @@ def transfer_deadline_s(size: Optional[int]) -> float:
 def max_manifest_bytes() -> int:
     """Largest ``manifest.json`` accepted from a mirror (``$ACCITURN_MAX_MANIFEST_BYTES``, default 16 MiB)."""
     return int(os.environ.get("ACCITURN_MAX_MANIFEST_BYTES", 16 << 20))
+
+
+def max_file_bytes() -> int:
+    """Largest shard (or other listed file besides the index and video tables, whose limit is
+    ``ACCITURN_MAX_INDEX_BYTES``) a download accepts, in bytes, as the manifest lists it
+    (``$ACCITURN_MAX_FILE_BYTES``, default 64 GiB); checked before any file is created."""
+    return int(os.environ.get("ACCITURN_MAX_FILE_BYTES", 64 << 30))
+
+
+def check_file_size(name: str, size: Optional[int]) -> None:
+    """Raise :class:`TooLargeError` naming ``name`` when its listed ``size`` is beyond
+    :func:`max_file_bytes` (or negative)."""
+    if size is None:
+        return
+    if size < 0:
+        raise TooLargeError(f"{name}: the manifest lists a negative size ({size} bytes)")
+    if size > max_file_bytes():
+        raise TooLargeError(f"{name} is {size} bytes, more than the limit of {max_file_bytes()} "
+                            "(ACCITURN_MAX_FILE_BYTES)")
+
+
+def summary(errors: List[str]) -> str:
+    """The failures of one transfer as one line: repeats of the same message counted, not
+    repeated, and the messages joined by ``; ``."""
+    out: List[str] = []
+    counts: List[int] = []
+    for msg in errors:
+        msg = " ".join(msg.split())
+        if out and out[-1] == msg:
+            counts[-1] += 1
+        else:
+            out.append(msg)
+            counts.append(1)
+    return "; ".join(m + (f" ({n} times)" if n > 1 else "") for m, n in zip(out, counts)) or "no mirror answered"
 
 
 class DownloadError(ReleaseError):
@@ -105,6 +140,9 @@ def transient(exc: BaseException) -> bool:
         return False
     if isinstance(exc, urllib.error.HTTPError):
         return exc.code >= 500 or exc.code in (408, 429)
+    code = getattr(getattr(exc, "response", None), "status_code", None)  # huggingface_hub's HTTP errors
+    if isinstance(code, int):
+        return code >= 500 or code in (408, 429)
     return isinstance(exc, (urllib.error.URLError, http.client.HTTPException, ConnectionError, TimeoutError, OSError))
 
 

@@ -320,3 +320,153 @@ def test_a_corrupt_cached_blob_is_fetched_again(env, rel):
         _corrupt(blob)
         out = download(srv.url, split=None, dest=env / "D")  # download re-hashes what the cache holds
         assert _sha(out / shard) == e["sha256"]
+
+
+# -- concurrent downloads of different clips of one shard into one --dest -----------------------
+
+def _download_clip(url, dest, video_id, cache, barrier, q):
+    os.environ["ACCITURN_CACHE"] = str(cache)
+    barrier.wait()
+    try:
+        download(url, split=None, video_ids=[video_id], dest=dest)
+        q.put("ok")
+    except BaseException as exc:  # noqa: BLE001 - reported to the test
+        q.put(f"{type(exc).__name__}: {exc}")
+
+
+def test_concurrent_downloads_of_clips_of_one_shard_keep_both(env, tmp_path, monkeypatch):
+    rel = make_release(tmp_path / "one-shard", videos=6, frames=6, seed=13, splits=["train"] * 6,
+                       shard_target_bytes=1 << 20)
+    index = acciturn_data.open_release(rel).index
+    shards = set(index["shard"].to_pylist())
+    assert len(shards) == 1  # every clip in one shard
+    shard = shards.pop()
+    x, y = "clip0001", "clip0004"
+    want = sorted(k for k, v in zip(index["key"].to_pylist(), index["video_id"].to_pylist()) if v in (x, y))
+    monkeypatch.setenv("ACCITURN_RANGE_GAP", "0")  # a run per sample: both clips together stay a partial shard
+    ctx = mp.get_context("fork")
+    with FileServer(rel) as srv:
+        srv.trickle[shard] = 10_000  # a few tenths of a second per sample: the two downloads overlap
+        for trial in range(4):  # each with a cache of its own, so that both fetch over the network
+            dest = env / f"D{trial}"
+            barrier, q = ctx.Barrier(2), ctx.Queue()
+            procs = [ctx.Process(target=_download_clip, args=(srv.url, dest, vid, env / f"cache{trial}", barrier, q))
+                     for vid in (x, y)]
+            for p in procs:
+                p.start()
+            results = [q.get(timeout=120) for _ in procs]
+            for p in procs:
+                p.join(60)
+            assert results == ["ok", "ok"], (trial, results)
+            ds = acciturn_data.load(split=None, video_ids=[x, y], source=dest)
+            assert sorted(ds[i]["key"] for i in range(len(ds))) == want, trial  # every sample read and checked
+            assert srv.bytes_served[shard] > 0
+            held = json.loads((dest / "download.json").read_text())["files"][shard]
+            assert held["held"] == "whole" or sorted(held["keys"]) == want, (trial, held)
+
+
+# -- a local release folder as the source --------------------------------------------------------
+
+def _tree(folder):
+    return sorted(p.relative_to(folder).as_posix() for p in Path(folder).rglob("*")) if Path(folder).exists() else None
+
+
+@pytest.mark.parametrize("dest", [None, "D"])
+def test_download_from_a_local_release_folder(env, rel, cli, dest):
+    args = ["download", str(rel), "--split", "train", "--max-cali-err", "7"]
+    if dest:
+        args += ["--dest", str(env / dest)]
+    rc, out, err = cli(*args)
+    assert rc == 0, err
+    folder = env / dest if dest else env / "cache" / "releases" / "acciturn-fixture" / "0.0.1"
+    assert str(folder) in out
+    want = acciturn_data.load("train", max_cali_err=7, source=rel)
+    got = acciturn_data.load("train", max_cali_err=7, source=folder)
+    assert sorted(got.keys) == sorted(want.keys) and len(want) > 0
+    assert [s["key"] for s in got] == [s["key"] for s in want]  # every sample read and checked
+    assert all(os.path.realpath(p).startswith(str(env / "cache")) for p in folder.rglob("*") if p.is_symlink())
+    rc, out, err = cli("verify", str(folder))
+    assert rc == 0, err
+
+
+def test_a_failed_download_leaves_nothing_behind(env, rel, cli):
+    shard = next(e["path"] for e in _manifest(rel)["files"] if e["path"].startswith("shards/train"))
+    (rel / shard).write_bytes(b"\0" * _entry(rel, shard)["size"])  # same size, other bytes
+    for dest in (None, env / "D"):
+        before = _tree(env / "cache")
+        args = ["download", str(rel), "--split", "train"] + (["--dest", str(dest)] if dest else [])
+        rc, out, err = cli(*args)
+        assert rc == 2 and shard in err and "\n" not in err, err
+        assert dest is None or not dest.exists()
+        assert not (env / "cache" / "releases").exists()
+        new = [p for p in _tree(env / "cache") or [] if p not in (before or [])]
+        assert not [p for p in new if p.startswith("partial/")], new  # nothing verified: nothing kept
+
+
+# -- sizes in the manifest beyond the limits ------------------------------------------------------
+
+@pytest.mark.parametrize("size", [1 << 40, 1 << 62])
+def test_shard_listed_over_the_limit_is_refused_before_creating_files(env, rel, size):
+    manifest = _manifest(rel)
+    shard = next(e for e in manifest["files"] if e["path"].startswith("shards/train"))
+    shard["size"] = size
+    (rel / "manifest.json").write_text(json.dumps(manifest))
+    with FileServer(rel) as srv:
+        for whole in (False, True):
+            with pytest.raises(DownloadError, match=rf"{shard['path']} is {size} bytes, more than the limit"):
+                download(srv.url, split="train", dest=env / "D", whole_shards=whole)
+        assert srv.bytes_served[shard["path"]] == 0
+    assert not (env / "D").exists()
+    assert not [p for p in (env / "cache").rglob("*") if p.is_file() and p.stat().st_size > (1 << 30)]
+    assert not list((env / "cache").glob("ranged/*/*"))
+
+
+# -- messages --------------------------------------------------------------------------------------
+
+class _Redirect(threading.Thread):
+    """An HTTP server on 127.0.0.1 answering every GET with a redirect to ``location``."""
+
+    def __init__(self, location):
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_GET(self):
+                self.send_response(302)
+                self.send_header("Location", location)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+
+            def log_message(self, *args):
+                pass
+
+        super().__init__(daemon=True)
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}"
+
+    def run(self):
+        self.httpd.serve_forever()
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+def test_download_errors_keep_the_reason_in_the_one_line(env, cli):
+    with _Redirect("file:///etc/passwd") as srv:
+        rc, out, err = cli("download", srv.url, "--dest", str(env / "D"))
+    assert rc == 2 and "\n" not in err, err
+    assert "cannot fetch manifest.json" in err and "file:///etc/passwd" in err and "not allowed" in err, err
+    assert "more line(s)" not in err
+    assert not (env / "D").exists()
+
+
+def test_a_several_line_error_keeps_its_reason_on_the_cli_line():
+    from acciturn_data.cli import _one_line
+
+    exc = DownloadError("S: cannot fetch manifest.json:\n  u1: HTTPError: refused\n  u2: URLError: down")
+    assert _one_line(exc) == "S: cannot fetch manifest.json: u1: HTTPError: refused (and 1 more line(s); --debug shows all)"
+    assert _one_line(DownloadError("one line")) == "one line"

@@ -1,6 +1,7 @@
 """Evaluator: metric, PASCAL3D+ reader, formats, calibration, reports, CLI."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -327,3 +328,80 @@ def test_eval_report_inside_the_input_is_refused(tmp_path):
     res = _eval_cli(gt2, pred, data)
     assert res.returncode == 2 and "contains the input" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert sorted(p.name for p in data.iterdir()) == ["gt.jsonl"]
+
+
+# -- hostile prediction files: each a one-line error naming the file and the line -----------------
+
+_EYE = np.eye(3).tolist()
+
+
+def _refused_in_one_line(path, line, **kw):
+    """The one-line message of ``read_rotations(path)``'s refusal; it names the file and ``line``."""
+    with pytest.raises(PredictionFormatError) as exc:
+        read_rotations(path, **kw)
+    msg = exc.value.cli_message
+    assert "\n" not in msg and str(path) in msg and len(msg) < 2000, msg[:3000]
+    if line is not None:
+        assert f"line {line}:" in msg or f"line {line} (image_id" in msg, msg
+    return msg
+
+
+def test_csv_cell_over_the_csv_field_limit_is_a_problem_of_its_line(tmp_path):
+    path = tmp_path / "p.csv"
+    cells = ",".join(str(v) for v in np.eye(3).ravel())
+    header = "image_id," + ",".join(f"r{i}{j}" for i in range(3) for j in range(3))
+    path.write_text(f"{header}\na,{cells}\n{'x' * (200 << 10)},{cells}\nb,{cells}\n")
+    msg = _refused_in_one_line(path, 3)
+    assert "field limit" in msg
+
+
+def test_jsonl_with_a_unicode_line_separator_inside_a_string_is_read(tmp_path):
+    path = tmp_path / "p.jsonl"
+    ids = ["a\u2028b", "c\u2029d\x85e"]
+    path.write_text("".join(json.dumps({"image_id": k, "R": _EYE}, ensure_ascii=False) + "\n" for k in ids),
+                    encoding="utf-8")
+    assert read_rotations(path).ids == ids
+
+
+def test_a_huge_image_id_is_cut_in_the_message(tmp_path):
+    path = tmp_path / "p.jsonl"
+    huge = "x" * (8 << 20)
+    path.write_text(json.dumps({"image_id": huge, "R": [[2, 0, 0], [0, 1, 0], [0, 0, 1]]}) + "\n"
+                    + json.dumps({"image_id": huge + "\n", "R": _EYE}) + "\n")
+    msg = _refused_in_one_line(path, 1, expected_ids={"a"})
+    assert "(8388608 characters)" in msg
+
+
+def test_a_fifo_as_the_predictions_file_is_refused_at_once(tmp_path):
+    import threading
+
+    path = tmp_path / "p.jsonl"
+    os.mkfifo(path)
+    result = {}
+
+    def read():
+        try:
+            read_rotations(path)
+        except Exception as exc:  # noqa: BLE001 - checked below
+            result["exc"] = exc
+
+    thread = threading.Thread(target=read, daemon=True)
+    thread.start()
+    thread.join(5)
+    if thread.is_alive():  # it waits for a writer: give it one so that the thread ends
+        os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+        thread.join(5)
+    assert not thread.is_alive() and isinstance(result.get("exc"), PredictionFormatError), result
+    msg = result["exc"].cli_message
+    assert str(path) in msg and "FIFO" in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("line", [
+    '{"image_id": "a", "R": ' + "[" * 100_000 + "]" * 100_000 + "}",
+    '{"image_id": "a", "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "score": ' + "9" * 5000 + "}",
+    "[" * 100_000 + "]" * 100_000,
+], ids=["deep R", "5000-digit number", "deep array"])
+def test_hostile_json_is_a_problem_of_its_line(tmp_path, line):
+    path = tmp_path / "p.jsonl"
+    path.write_text(json.dumps({"image_id": "ok", "R": _EYE}) + "\n" + line + "\n")
+    _refused_in_one_line(path, 2)

@@ -5,6 +5,7 @@ import json
 import multiprocessing as mp
 import os
 import socket
+import time
 from pathlib import Path
 
 import pytest
@@ -52,7 +53,7 @@ def test_only_needed_shards_are_fetched(env, rel):
     assert fetched == wanted and len(wanted) < sum(e["role"] == "shard" for e in _manifest(rel)["files"])
     ds = acciturn_data.load("train", max_cali_err=7, source=out)  # the local view, no network
     assert len(list(ds)) == len(ds) > 0
-    with pytest.raises(ReleaseError, match="missing"):
+    with pytest.raises(ReleaseError, match="missing|does not hold"):
         list(acciturn_data.load("test", source=out))
 
 
@@ -161,3 +162,42 @@ def test_hf_source_through_the_hub_client(env, rel, monkeypatch):
         assert len(list(ds2)) == len(ds2)
         with pytest.raises(ReleaseError, match="cannot fetch manifest.json"):
             acciturn_data.load(source="hf://datasets/acciturn/cars@v9.9.9")
+
+
+# -- the Hub's whole-file fetches under the same limits as the mirrors' ----------------------------
+
+@pytest.fixture
+def hub(env, rel, monkeypatch):
+    """The local Hub stand-in serving ``rel`` as acciturn/cars (revision main)."""
+    with FileServer(rel, hf_repo="acciturn/cars") as srv:
+        monkeypatch.setenv("HF_ENDPOINT", srv.url)
+        monkeypatch.setenv("HF_HOME", str(env / "hf-home"))
+        yield srv
+
+
+def test_hf_index_longer_than_listed_is_cut(env, rel, hub):
+    size = _entry(rel, "index.parquet")["size"]
+    hub.endless.add("index.parquet")
+    t0 = time.monotonic()
+    with pytest.raises(DownloadError, match=f"index.parquet.*more than the {size} bytes allowed"):
+        acciturn_data.open_release("hf://datasets/acciturn/cars")
+    assert time.monotonic() - t0 < 20
+    assert not [p for p in env.rglob("*") if p.is_file() and p.stat().st_size > 4 * size + (1 << 20)]
+
+
+def test_endless_hf_manifest_is_cut_at_the_size_limit(env, hub, monkeypatch):
+    monkeypatch.setenv("ACCITURN_MAX_MANIFEST_BYTES", str(1 << 20))
+    hub.endless.add("manifest.json")
+    with pytest.raises(DownloadError, match=f"manifest.json.*more than the {1 << 20} bytes allowed"):
+        acciturn_data.open_release("hf://datasets/acciturn/cars")
+
+
+def test_trickled_hf_index_ends_at_the_deadline(env, hub, monkeypatch):
+    monkeypatch.setenv("ACCITURN_DEADLINE", "1.5")
+    monkeypatch.setenv("ACCITURN_MIN_RATE", "1e12")
+    monkeypatch.setenv("ACCITURN_RETRIES", "0")
+    hub.trickle["index.parquet"] = 300  # bytes per second
+    t0 = time.monotonic()
+    with pytest.raises(DownloadError, match="index.parquet.*deadline"):
+        acciturn_data.open_release("hf://datasets/acciturn/cars")
+    assert time.monotonic() - t0 < 6

@@ -126,3 +126,31 @@ def test_config_pairs_are_pair_options_recorded_as_before(cli, release, tmp_path
     assert run_differences(dict(now, pairs=dict(full, min_gap=2)), now) == [f"pairs: {dict(full, min_gap=2)!r} -> {full!r}"]
     rc, _, err = cli("train", "stage1", "--release", release, "--out", tmp_path / "run", "--set", 'pairs={"gap": 1}')
     assert rc == 2 and len(err.splitlines()) == 1 and "pairs: unknown key(s) ['gap']" in err, err
+
+
+class _Marks:
+    """A pickle that, if it were ever unpickled, would create the file ``path``."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        import pathlib
+
+        return pathlib.Path.touch, (pathlib.Path(self.path),)
+
+
+@pytest.mark.parametrize("kind", ["pickle", "missing", "not torch", "other weights"])
+def test_a_bad_init_file_is_one_line_and_leaves_no_run_folder(cli, release, tmp_path, kind):
+    bad, marker = tmp_path / "evil.pt", tmp_path / "unpickled"
+    if kind == "pickle":
+        bad.write_bytes(pickle.dumps({"model": _Marks(marker)}))
+    elif kind == "not torch":
+        bad.write_text("not weights")
+    elif kind == "other weights":
+        torch.save({"model": {"w": torch.zeros(2)}}, bad)
+    out = tmp_path / "run"
+    rc, _, err = cli("train", "stage1", "--release", release, "--out", out, "--set", f"init={bad}",
+                     *[f"{k}={v}" for k, v in TINY.items() if k != "init"])
+    assert rc == 2 and len(err.splitlines()) == 1 and str(bad) in err and "Traceback" not in err, err
+    assert not out.exists() and not marker.exists()

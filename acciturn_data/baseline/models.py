@@ -2,19 +2,25 @@
 or the PoseContrast head (stage 2: per-angle bin classification and within-bin offsets).
 
 Initialisation: ``imagenet`` (torchvision weights from ``weights_path`` or the torch hub cache,
-never downloaded: a clear error when absent), ``random``, or a checkpoint path.
+never downloaded: a clear error when absent), ``random``, or a checkpoint path. Every weights
+file is read by :func:`read_weights` (tensors and plain containers only; nothing else is ever
+unpickled), and a file that cannot be used is a one-line
+:class:`~acciturn_data.errors.CheckpointError` naming it.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
+import warnings
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Any, Dict, Optional
 
 import torch
 import torchvision
 from torch import nn
 
+from ..errors import CheckpointError
 from .bins import NUM_BINS
 
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
@@ -25,6 +31,31 @@ def imagenet_weights_file(backbone: str) -> Path:
     """Where torchvision's IMAGENET1K_V1 weights for ``backbone`` sit in the torch hub cache."""
     weights = getattr(torchvision.models, _WEIGHTS[backbone]).IMAGENET1K_V1
     return Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(weights.url)
+
+
+def read_weights(path: Path, what: str) -> Any:
+    """What the torch file ``path`` holds, read with ``torch.load(weights_only=True)``: tensors
+    and plain containers, never other pickled objects. Any failure raises
+    :class:`~acciturn_data.errors.CheckpointError` as one line, ``"PATH: WHAT (why)"``."""
+    try:  # weights_only: tensors and plain containers, never arbitrary pickled objects
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's notes on pickle protocols
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise CheckpointError(f"{path}: {what} (it holds pickled Python objects other than tensors, which are never "
+                              "loaded)") from None
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise CheckpointError(f"{path}: {what} ({type(exc).__name__}: {first[:160]})") from None
+
+
+def load_into(net: nn.Module, state: Any, path: Path, what: str) -> None:
+    """``net.load_state_dict(state)``; weights that do not fit are a one-line ``CheckpointError``."""
+    try:
+        net.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: weights do not fit {what} ({first[:160]})") from None
 
 
 def make_backbone(name: str, init: str = "random", weights_path: Optional[str] = None) -> nn.Module:
@@ -39,7 +70,7 @@ def make_backbone(name: str, init: str = "random", weights_path: Optional[str] =
                 f"ImageNet weights for {name} not found at {path}; put torchvision's file there (or pass "
                 "weights_path), or use init='random'. Weights are never downloaded."
             )
-        net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+        load_into(net, read_weights(path, "not a torchvision weights file"), path, f"a {name} backbone")
     elif init != "random":
         raise ValueError(f"backbone init must be 'imagenet' or 'random', not {init!r}")
     net.fc = nn.Identity()
@@ -84,11 +115,19 @@ class PoseContrastNet(nn.Module):
 
 
 def build_model(stage: str, backbone: str, init: str = "imagenet", weights_path: Optional[str] = None) -> nn.Module:
-    """Model for ``stage`` (``stage1`` | ``stage2``); ``init`` may also be a checkpoint path."""
+    """Model for ``stage`` (``stage1`` | ``stage2``); ``init`` may also be the path of a
+    checkpoint (its ``model`` weights, or a bare state dict); a file that is missing, not a
+    weights file (e.g. a pickle) or of another model raises
+    :class:`~acciturn_data.errors.CheckpointError` naming it."""
     cls = RelativePoseNet if stage == "stage1" else PoseContrastNet
     if init not in ("imagenet", "random"):
+        path = Path(init)
+        if not path.is_file():
+            raise CheckpointError(f"{path}: init checkpoint not found (init is 'imagenet', 'random' or the path of a "
+                                  "checkpoint file)")
+        state = read_weights(path, "not a checkpoint to initialise from")
         model = cls(backbone, "random")
-        state = torch.load(init, map_location="cpu", weights_only=True)
-        model.load_state_dict(state["model"] if "model" in state else state)
+        weights = state["model"] if isinstance(state, dict) and "model" in state else state
+        load_into(model, weights, path, f"a {stage} {backbone} model")
         return model
     return cls(backbone, init, weights_path)

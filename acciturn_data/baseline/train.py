@@ -30,10 +30,8 @@ from __future__ import annotations
 import csv
 import json
 import os
-import pickle
 import time
 import typing
-import warnings
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
@@ -54,7 +52,7 @@ from ..outputs import OutputError, check_output
 from .bins import encode
 from .data import appearance, augment, flip_pair, to_tensor
 from .losses import bin_loss, relative_loss, rotation_from_6d
-from .models import build_model
+from .models import load_into, build_model, read_weights
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
@@ -527,8 +525,8 @@ def train(stage: str, release: str, out: "str | Path", cfg: TrainConfig, *, resu
         return out / FINAL
     ds = steps.samples(release, cfg)
     sampler = steps.sampler(ds, cfg)
+    run = _Run(out, steps, cfg, record, rank)  # the model first: a bad init file leaves no run folder
     out.mkdir(parents=True, exist_ok=True)
-    run = _Run(out, steps, cfg, record, rank)
     if continuing and (out / LAST).exists():
         run.restore()
     elif rank == 0:
@@ -591,16 +589,7 @@ def load_checkpoint(path: "str | Path") -> Tuple[torch.nn.Module, Dict[str, Any]
         raise CheckpointError(f"{path}: is a folder, not a checkpoint file{hint}")
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
-    try:  # weights_only: tensors and plain containers, never arbitrary pickled objects
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # torch's notes on pickle protocols
-            state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise CheckpointError(f"{path}: not a checkpoint written by acciturn train (it holds pickled Python objects "
-                              "other than tensors, which are never loaded)") from None
-    except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise CheckpointError(f"{path}: not a checkpoint written by acciturn train ({type(exc).__name__}: {first[:160]})") from None
+    state = read_weights(path, "not a checkpoint written by acciturn train")
     missing = [k for k in ("model", "stage", "config") if not isinstance(state, dict) or k not in state]
     if missing:
         raise CheckpointError(f"{path}: not a checkpoint written by acciturn train (no {', '.join(missing)})")
@@ -610,11 +599,7 @@ def load_checkpoint(path: "str | Path") -> Tuple[torch.nn.Module, Dict[str, Any]
     if not isinstance(cfg, dict) or cfg.get("backbone") not in ("resnet18", "resnet34", "resnet50"):
         raise CheckpointError(f"{path}: not a checkpoint written by acciturn train (no known backbone in its config)")
     model = build_model(state["stage"], cfg["backbone"], "random")
-    try:
-        model.load_state_dict(state["model"])
-    except (RuntimeError, TypeError, AttributeError) as exc:
-        raise CheckpointError(f"{path}: weights do not fit a {state['stage']} {cfg['backbone']} model "
-                              f"({str(exc).strip().splitlines()[0][:160]})") from None
+    load_into(model, state["model"], path, f"a {state['stage']} {cfg['backbone']} model")
     model.eval()
     return model, state
 

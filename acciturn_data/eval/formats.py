@@ -5,6 +5,13 @@ A row gives one rotation as ``R`` (3×3 row-major; CSV columns ``r00..r22``), ``
 ``rad``) and ``convention`` (``acciturn`` | ``pascal3d``) per row or as file-level defaults.
 See ``schemas/prediction.v1.schema.json`` and docs/benchmark.md.
 
+Reading: the file must be a regular file (a FIFO or a device is refused, never waited on);
+JSONL lines end at ``\n`` only (U+2028 and other Unicode line breaks are text inside strings);
+CSV follows :mod:`csv` (quoted cells may hold line breaks; a cell longer than
+``csv.field_size_limit()`` is a problem of its line). Every problem names its line, and values
+echoed into a message are cut to :data:`ECHO_CHARS` characters, so a message stays one short
+line whatever the file holds.
+
 Every rotation is converted to the acciturn convention (camera-from-object, OpenCV axes):
 ``R`` / ``quat`` in the ``pascal3d`` convention are in PASCAL3D+ camera axes and are mapped by
 ``diag(1, -1, -1) @ R``; Euler angles mean the PASCAL3D+ viewpoint in both conventions.
@@ -13,8 +20,11 @@ Every rotation is converted to the acciturn convention (camera-from-object, Open
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Container, Dict, Iterable, List, Optional, Sequence, Tuple
@@ -22,7 +32,7 @@ from typing import Any, Container, Dict, Iterable, List, Optional, Sequence, Tup
 import numpy as np
 
 from .. import so3
-from ..errors import AcciturnError
+from ..errors import AcciturnError, MissingDataError
 from ..hashing import sha256_bytes
 from ..schema import schema_errors
 
@@ -30,6 +40,23 @@ _FLIP_YZ = np.diag([1.0, -1.0, -1.0])
 R_COLUMNS = [f"r{i}{j}" for i in range(3) for j in range(3)]
 QUAT_COLUMNS = ["qw", "qx", "qy", "qz"]
 EULER = ("azimuth", "elevation", "inplane")
+ECHO_CHARS = 80  # longest value from a file echoed into a message
+PROBLEM_CHARS = 400  # longest single problem message
+
+
+def echo(value: Any, limit: int = ECHO_CHARS) -> str:
+    """``value`` as shown in a message: a string as it is when short and printable, otherwise its
+    ``repr``; cut to ``limit`` characters with the full length said."""
+    text = value if isinstance(value, str) and value.isprintable() else repr(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[: limit - 20]}... ({len(text)} characters)"
+
+
+def _one_line(problem: str) -> str:
+    """A problem as one line (line breaks as spaces) of at most :data:`PROBLEM_CHARS` characters."""
+    text = problem if problem.isprintable() else " ".join(problem.split())
+    return text if len(text) <= PROBLEM_CHARS else f"{text[: PROBLEM_CHARS - 20]}... ({len(text)} characters)"
 
 
 class PredictionFormatError(AcciturnError, ValueError):
@@ -37,6 +64,7 @@ class PredictionFormatError(AcciturnError, ValueError):
     message lists up to 200, one per line; ``cli_message`` is one line with the first three)."""
 
     def __init__(self, path: str, problems: List[str]) -> None:
+        problems = [_one_line(p) for p in problems]
         self.path, self.problems = path, problems
         shown = "\n  ".join(problems[:200])
         more = f"\n  ... and {len(problems) - 200} more" if len(problems) > 200 else ""
@@ -74,15 +102,19 @@ def _no_duplicate_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
 
 
 def _rows_jsonl(text: str) -> Iterable[Tuple[int, Any, Optional[str]]]:
-    for n, line in enumerate(text.splitlines(), 1):
+    for n, line in enumerate(text.split("\n"), 1):  # not splitlines: U+2028 and the like may be inside strings
         if not line.strip():
             continue
         try:
             yield n, json.loads(line, object_pairs_hook=_no_duplicate_keys), None
         except _DuplicateKey as exc:
-            yield n, None, f"line {n}: key {exc.args[0]!r} appears twice (which one is meant is ambiguous)"
+            yield n, None, f"line {n}: key {echo(exc.args[0])!r} appears twice (which one is meant is ambiguous)"
         except json.JSONDecodeError as exc:
             yield n, None, f"line {n}: not valid JSON ({exc.msg})"
+        except RecursionError:
+            yield n, None, f"line {n}: nested too deeply"
+        except ValueError as exc:  # e.g. an integer of more digits than Python converts
+            yield n, None, f"line {n}: not valid JSON ({echo(str(exc), 160)})"
 
 
 def _number(cell: str) -> Any:
@@ -92,19 +124,40 @@ def _number(cell: str) -> Any:
         return cell  # left for the schema check to report
 
 
+def _csv_lines(reader: Any) -> Iterable[Tuple[int, Optional[List[str]], Optional[str]]]:
+    """``(line, cells, None)`` per CSV record, or ``(line, None, problem)`` for one that
+    :mod:`csv` refuses (the reader goes on with the next line)."""
+    while True:
+        try:
+            values = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            yield reader.line_num, None, f"line {reader.line_num}: not valid CSV ({exc})"
+            continue
+        yield reader.line_num, values, None
+
+
 def _rows_csv(text: str) -> Iterable[Tuple[int, Any, Optional[str]]]:
-    reader = csv.reader(text.splitlines())
-    header = [h.strip() for h in next(reader, [])]
+    reader = csv.reader(io.StringIO(text, newline=""))
+    records = _csv_lines(reader)
+    n, first, problem = next(records, (1, [], None))
+    if problem:
+        yield n, None, problem
+        return
+    header = [h.strip() for h in first or []]
     known = {"image_id", "unit", "convention", "score", *R_COLUMNS, *QUAT_COLUMNS, *EULER}
     unknown = [c for c in header if c not in known]
     repeated = sorted({c for c in header if header.count(c) > 1})
     if unknown or repeated or "image_id" not in header:
-        why = (f"has unknown columns {unknown}" if unknown else
-               f"repeats column(s) {repeated}" if repeated else "lacks image_id")
-        yield 1, None, f"line 1: header {header} {why}"
+        why = (f"has unknown columns {echo(unknown, 200)}" if unknown else
+               f"repeats column(s) {echo(repeated, 200)}" if repeated else "lacks image_id")
+        yield 1, None, f"line 1: header {echo(header, 200)} {why}"
         return
-    for values in reader:
-        n = reader.line_num
+    for n, values, problem in records:
+        if problem or values is None:
+            yield n, None, problem
+            continue
         if not any(v.strip() for v in values):
             continue
         if len(values) != len(header):
@@ -154,11 +207,14 @@ def read_rotations(
     ``max |RᵀR - I|`` and ``|det R - 1|``.
     """
     path = Path(path)
-    data = path.read_bytes()
+    data = _read_regular_file(path)
     text = data.decode("utf-8-sig", errors="replace")
     table = _Collected()
     for n, row, error in (_rows_csv(text) if path.suffix.lower() == ".csv" else _rows_jsonl(text)):
-        problem = error or table.add(n, row, default_unit, default_convention, orthonormal_tol)
+        try:
+            problem = error or table.add(n, row, default_unit, default_convention, orthonormal_tol)
+        except RecursionError:
+            problem = f"line {n}: nested too deeply"
         if problem:
             table.problems.append(problem)
     table.problems += table.euler_unit_problems() + table.id_problems(expected_ids, required_ids)
@@ -171,6 +227,27 @@ def read_rotations(
 
 # ---------------------------------------------------------------------------------------------
 # the steps of read_rotations
+
+_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder"))
+
+
+def _read_regular_file(path: Path) -> bytes:
+    """The bytes of ``path``; anything but a regular file is refused without waiting on it
+    (opened non-blocking, so a FIFO with no writer does not hang)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        raise MissingDataError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise PredictionFormatError(str(path), ["is a folder, not a file of rows"]) from None
+    with open(fd, "rb") as f:
+        mode = os.fstat(f.fileno()).st_mode
+        if not stat.S_ISREG(mode):
+            kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+            raise PredictionFormatError(str(path), [f"is {kind}, not a regular file of rows"])
+        return f.read()
+
 
 
 @dataclass
@@ -192,7 +269,7 @@ class _Collected:
         """Take the row on line ``n``, or return its problem (an id with a bad rotation still
         counts as given: a later row with it is a duplicate)."""
         image_id = row.get("image_id") if isinstance(row, dict) else None
-        where = f"line {n}" + (f" (image_id {image_id})" if image_id else "")
+        where = f"line {n}" + (f" (image_id {echo(image_id)})" if image_id else "")
         problem = _row_problem(row, where) or self._duplicate(image_id, where)
         if problem:
             return problem
@@ -228,7 +305,7 @@ class _Collected:
         if expected_ids is not None:
             for k in self.ids:
                 if k not in expected_ids:
-                    problems.append(f"line {self.first_line[k]} (image_id {k}): unknown image_id for this benchmark")
+                    problems.append(f"line {self.first_line[k]} (image_id {echo(k)}): unknown image_id for this benchmark")
         if required_ids is not None:
             missing = [k for k in required_ids if k not in self.first_line]
             if missing:
