@@ -9,7 +9,10 @@
 * stage timings per 100 frames (features, matching, mapping) for SIFT;
 * next-10 sequential matching against exhaustive matching on the same clip.
 
-    python benchmarks/bench_sfm.py --out benchmarks/results [--frames 40] [--only-intrinsics]
+* SfM seconds per 100 frames through the builder with K withheld, median and worst, on renders,
+  the hard cases and the Middlebury rings (``--only-cost``).
+
+    python benchmarks/bench_sfm.py --out benchmarks/results [--frames 40] [--only-intrinsics | --only-cost]
 """
 
 from __future__ import annotations
@@ -123,15 +126,81 @@ def intrinsics_table(rows: list) -> list:
     return lines
 
 
+def cost_rows(tmp: Path, threads: int, frames: int = 100) -> list:
+    """Seconds of SfM per 100 frames through the builder, K withheld, on the renders of the
+    accuracy tests, the hard cases (:mod:`builders.hard_cases`, ``segmenter: none``) and the
+    Middlebury rings (``segmenter: none``, SfM at the frames' own resolution)."""
+    import math
+
+    from builders.hard_cases import default_cases, write_hard_cases
+
+    cfg = BuildConfig(sfm=SfmOptions(num_threads=threads))
+    plain = BuildConfig.from_dict({"segmenter": "none", "sfm": {"num_threads": threads}})
+    jobs = []
+    for cid, (mesh, texture, fov) in RENDERS.items():
+        distance = 3.2 * math.tan(math.radians(20.0)) / math.tan(math.radians(fov / 2))
+        spec = SyntheticClipSpec(cid, mesh=mesh, texture=texture, frames=frames, image_size=256, deg_per_frame=3.0,
+                                 fov_deg=fov, distance=distance, seed=1)
+        jobs.append(("render", Clip(cid, str(render_clip(spec, tmp / "src" / cid) / "frames")), cfg, None))
+    hard = write_hard_cases(tmp / "hard")
+    for case in default_cases():
+        jobs.append(("hard case", Clip(case.spec.clip_id, str(tmp / "hard" / case.spec.clip_id / "frames")), plain, None))
+    for name in ("templeRing", "templeSparseRing", "dinoSparseRing"):
+        if (REALDATA / "middlebury" / name).is_dir():
+            root, names, _, Rs = _middlebury(name)
+            jobs.append(("Middlebury", Clip(name, str(root)), plain, [Rs[n] for n in names]))
+    del hard
+    rows = []
+    for kind, clip, config, truth in jobs:
+        r = process_clip(clip, tmp / "work", config)
+        n = r.get("num_source_frames") or 1
+        err = (r.get("gt_error_deg") or {}).get("median")
+        if truth is not None and r["frames"]:
+            R = np.stack([f["R_sfm"] for f in r["frames"]])
+            err = float(np.median(so3.pairwise_relative_errors_deg(R, np.stack([truth[f["frame_index"]] for f in r["frames"]]))))
+        stages = {k: v * 100 / n for k, v in r.get("sfm", {}).get("timings_s", {}).items()}
+        row = {"kind": kind, "clip": clip.clip_id, "frames": n, "status": r["status"], "reason": r.get("reason"),
+               "registered": len(r["frames"]), "median_deg": err, "sfm_s_per_100": r["timings_s"].get("sfm", 0.0) * 100 / n,
+               "stages_s_per_100": stages}
+        rows.append(row)
+        print(json.dumps(row))
+    return rows
+
+
+def cost_table(rows: list) -> list:
+    f = lambda v, fmt="{:.2f}": "-" if v is None else fmt.format(v)  # noqa: E731
+    lines = ["| set | clip | frames | status | registered | median ° | SfM s / 100 frames | features | matching | mapping | checks |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        st = r["stages_s_per_100"]
+        part = lambda key: sum(v for k, v in st.items() if key in k)  # noqa: E731
+        lines.append(f"| {r['kind']} | {r['clip']} | {r['frames']} | {r['status']} | {r['registered']} | {f(r['median_deg'])} | "
+                     f"{r['sfm_s_per_100']:.1f} | {part('features'):.1f} | {part('matching'):.1f} | {part('mapping'):.1f} | "
+                     f"{part('checks'):.1f} |")
+    per = np.array([r["sfm_s_per_100"] for r in rows])
+    lines += ["", f"SfM seconds per 100 frames over {len(rows)} clips: median {np.median(per):.1f}, worst {per.max():.1f} "
+              f"({rows[int(per.argmax())]['clip']})"]
+    return lines
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--only-intrinsics", action="store_true", help="only the K given vs withheld comparison")
+    parser.add_argument("--only-cost", action="store_true",
+                        help="only SfM seconds per 100 frames through the builder, K withheld (renders, hard cases, Middlebury)")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.only_cost:
+        with tempfile.TemporaryDirectory() as tmp:
+            crows = cost_rows(Path(tmp), args.threads)
+        (out / "sfm_cost.json").write_text(json.dumps(crows, indent=2))
+        (out / "sfm_cost.md").write_text("\n".join(cost_table(crows)) + "\n")
+        print("\n".join(cost_table(crows)))
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         krows = intrinsics_rows(Path(tmp), args.threads)
     (out / "sfm_intrinsics.json").write_text(json.dumps(krows, indent=2))
@@ -155,9 +224,12 @@ def main() -> int:
             names = [f["name"] for f in r["frames"]]
             camera = source_camera(256, 256, fx=K[0][0], fy=K[1][1], cx=K[0][2], cy=K[1][2])
             to_source = {}
+            from PIL import Image
+
+            side = Image.open(work / "sfm_images" / names[0]).size[0]  # the clip's SfM crop side
             for f in r["frames"]:
                 x0, y0, x1, _ = f["bbox_xyxy"]
-                to_source[f["name"]] = (256 / (x1 - x0), x0, y0)  # BuildConfig's default crop size
+                to_source[f["name"]] = (side / (x1 - x0), x0, y0)
             R_gt = {f["name"]: np.asarray(f["R_gt"]) for f in r["frames"]}
             for features, matching in (("sift", "sequential"), ("sift", "exhaustive"), ("aliked+lightglue", "sequential")):
                 # one pass, no fallback; "exhaustive" = every frame with every later frame

@@ -19,8 +19,8 @@ comes from, first match wins:
 
 A prior only initialises bundle adjustment, which refines the focal length (principal point
 fixed at the frame centre unless ``cx, cy`` are given; radial distortion off unless asked for).
-When the refined focal lands at a bound or moves by more than 2× from its prior, SfM restarts
-from each of :data:`RESTART_FOVS_DEG` and keeps the best-supported model.
+When the camera is doubtful (no model, an implausible focal, or camera checks that QA would
+reject), SfM restarts from each of :data:`RESTART_FOVS_DEG` and keeps the best-supported model.
 """
 
 from __future__ import annotations
@@ -34,7 +34,14 @@ import numpy as np
 
 DEFAULT_FOV_DEG = 60.0
 RESTART_FOVS_DEG = (30.0, 50.0, 70.0)
-PLAUSIBLE_FOV_DEG = (5.0, 130.0)  # horizontal; outside it a refined focal length is not believed
+# Horizontal field of view a refined focal may have. Above 100° a pinhole camera without a
+# distortion term describes no real lens: lenses that wide (full-frame 15 mm and shorter, phone
+# ultra-wides) bend straight lines strongly, and such frames are either distorted (which the model
+# cannot fit) or corrected by cropping to below ~100°. Wrong self-calibrations collapse to wide
+# fields of view (116° and 122° seen on clips registered at under 0.6 px with 21-65° errors). With
+# a radial term fitted, up to MAX_FOV_WITH_DISTORTION_DEG is believed.
+PLAUSIBLE_FOV_DEG = (5.0, 100.0)
+MAX_FOV_WITH_DISTORTION_DEG = 130.0
 FULL_FRAME_WIDTH_MM = 36.0  # a 35 mm-equivalent focal length is relative to this width
 
 

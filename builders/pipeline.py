@@ -1,7 +1,7 @@
 """One clip, top to bottom: frames → masks → crops → SfM (child process) → QA → a result folder.
 
 ``process_clip`` writes ``<work>/<clip_id>/`` with ``crops/`` (training JPEGs), ``sfm_images/``
-and ``sfm_masks/`` (masked crops for COLMAP), ``sfm/`` (database, model) and, last,
+and ``sfm_masks/`` (masked crops at the object's source resolution, for COLMAP), ``sfm/`` (database, model) and, last,
 ``result.json``: the clip's status (ok / failed / rejected) with its reason, per-frame records
 (frame_index, crop file, K, bbox, R_sfm, and R_gt for synthetic clips), drop reasons, the clip's
 camera (given or refined, see :mod:`builders.intrinsics`), SfM and QA statistics and, where ground
@@ -44,7 +44,9 @@ class BuildConfig:
     min_frames: int = 8
     focal_prior_fov_deg: Optional[float] = None  # the recipe's prior for clips without intrinsics
     camera_distortion: bool = False  # refine one radial distortion term for unknown cameras
-    sfm_mask_erode_px: int = 4  # keep SfM features this far inside the silhouette (crop pixels)
+    sfm_mask_erode_px: int = 4  # keep SfM features this far inside the silhouette (pixels of a crop_size crop)
+    # SfM crops keep the object's source resolution (never below crop_size, never above this long side)
+    sfm_max_side: int = 1600
     sfm: SfmOptions = field(default_factory=SfmOptions)
     qa: QAOptions = field(default_factory=QAOptions)
     jpeg_quality: int = 95
@@ -118,6 +120,15 @@ def sfm_mask(mask: Image.Image, erode_px: int) -> Image.Image:
     return mask.filter(ImageFilter.MinFilter(2 * erode_px + 1))
 
 
+def sfm_crop_side(boxes_xyxy, cfg: BuildConfig) -> int:
+    """Side (pixels) of the crops SfM sees, one for the clip (COLMAP's one camera needs one image
+    size): the median crop box at the source's own resolution, so that geometry is not measured
+    at the training crops' scale, but at least ``crop_size`` (a small object is enlarged as for
+    training: SIFT finds more on it) and at most ``sfm_max_side``."""
+    side = float(np.median([b[2] - b[0] for b in boxes_xyxy]))
+    return int(min(cfg.sfm_max_side, max(cfg.crop_size, round(side))))
+
+
 def _write_result(folder: Path, result: Dict[str, Any]) -> Dict[str, Any]:
     write_atomic(folder / "result.json", json.dumps(result, indent=1))
     return result
@@ -152,7 +163,7 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         dropped: Counter = Counter()
         for sub in ("crops", "sfm_images", "sfm_masks"):
             (folder / sub).mkdir()
-        kept = []
+        kept, usable = [], []
         for idx, frame, name, mask in zip(indices, frames, names, masks):
             reason = drop_reason(mask, cfg.min_side)
             if reason:
@@ -162,18 +173,25 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
             stem = f"{idx:06d}"
             crop.image.save(folder / "crops" / f"{stem}.jpg", quality=cfg.jpeg_quality)
             crop.mask.save(folder / "crops" / f"{stem}.mask.png")
-            crop.masked.save(folder / "sfm_images" / f"{stem}.png")
-            sfm_mask(crop.mask, cfg.sfm_mask_erode_px).save(folder / "sfm_masks" / f"{stem}.png.png")
             rec = {"frame_index": int(idx), "name": f"{stem}.png", "bbox_xyxy": list(crop.bbox_xyxy),
                    "R_gt": gt[name].tolist() if gt is not None and name in gt else None}
             kept.append(rec)
+            usable.append((frame, mask, crop))
         base["dropped"] = dict(dropped)
-        base["timings_s"]["crops"] = time.perf_counter() - t0 - base["timings_s"]["load_segment"]
         if len(kept) < cfg.min_frames:
             return _write_result(folder, dict(base, status="failed",
                                               reason=f"too few usable frames ({len(kept)}; dropped {dict(dropped)})"))
+        side = sfm_crop_side([r["bbox_xyxy"] for r in kept], cfg)
+        for rec, (frame, mask, crop) in zip(kept, usable):
+            geo = crop if side == cfg.crop_size else make_crop(frame, mask, None, side, cfg.crop_margin)
+            geo.masked.save(folder / "sfm_images" / rec["name"])
+            sfm_mask(geo.mask, round(cfg.sfm_mask_erode_px * side / cfg.crop_size)).save(
+                folder / "sfm_masks" / f"{rec['name']}.png")
+        del usable
+        base["timings_s"]["crops"] = time.perf_counter() - t0 - base["timings_s"]["load_segment"]
         T = {r["name"]: crop_transform(r["bbox_xyxy"], cfg.crop_size) for r in kept}  # source → crop pixels
-        to_source = {r["name"]: (float(T[r["name"]][0, 0]), r["bbox_xyxy"][0], r["bbox_xyxy"][1]) for r in kept}
+        to_source = {r["name"]: (side / (r["bbox_xyxy"][2] - r["bbox_xyxy"][0]), r["bbox_xyxy"][0],
+                                 r["bbox_xyxy"][1]) for r in kept}  # SfM crop → source pixels
         sfm = run_sfm_isolated(SfmJob(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
                                       folder / "sfm_masks", to_source))
         base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera")}
@@ -187,8 +205,12 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
             r["K"] = (T[r["name"]] @ K_source).tolist()
             r["R_sfm"] = sfm.R[r["name"]]
         R = np.asarray([r["R_sfm"] for r in registered])
+        unregistered = len(kept) - len(registered)
+        base["frames_unregistered"] = unregistered
+        if unregistered:  # a partial clip ships only its registered frames (when QA passes them)
+            base["dropped"]["not registered by SfM"] = unregistered
         reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa,
-                              CameraFit.from_record(sfm.camera))
+                              CameraFit.from_record(sfm.camera), [r["frame_index"] for r in registered])
         base["qa"] = stats
         if registered and all(r["R_gt"] is not None for r in registered):
             err = so3.pairwise_relative_errors_deg(R, np.asarray([r["R_gt"] for r in registered]))

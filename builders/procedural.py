@@ -77,8 +77,10 @@ class Instance:
 
 def parse(mesh: str) -> Optional[Tuple[str, int]]:
     """``"car:17"`` → ``("car", 17)``; None for names that are not procedural."""
+    from .household import CATEGORIES as HOUSEHOLD
+
     kind, sep, value = mesh.partition(":")
-    if not sep or kind not in CATEGORIES:
+    if not sep or kind not in CATEGORIES + HOUSEHOLD:
         return None
     if not value.isdigit():
         raise ValueError(f"mesh {mesh!r}: the seed after '{kind}:' must be a non-negative integer")
@@ -353,10 +355,15 @@ def airplane(seed: int, with_textures: bool = True) -> Instance:
 
 
 def make(category: str, seed: int, with_textures: bool = True) -> Instance:
-    """The instance ``(category, seed)``; see :func:`car` and :func:`airplane`. Geometry and
+    """The instance ``(category, seed)``; see :func:`car`, :func:`airplane` and
+    :mod:`builders.household` (bottle, mug, ball). Geometry and
     colours do not depend on ``with_textures`` (textures come from their own random stream)."""
     if category == "car":
         return car(seed, with_textures)
     if category == "airplane":
         return airplane(seed, with_textures)
+    from . import household
+
+    if category in household.CATEGORIES:
+        return household.make(category, seed)
     raise ValueError(f"unknown procedural category {category!r}; known: {', '.join(CATEGORIES)}")

@@ -47,7 +47,7 @@ from scipy.spatial.transform import Rotation
 
 from acciturn_data import so3
 
-from .intrinsics import PLAUSIBLE_FOV_DEG
+from .intrinsics import MAX_FOV_WITH_DISTORTION_DEG, PLAUSIBLE_FOV_DEG
 
 
 @dataclass
@@ -71,6 +71,21 @@ class QAOptions:
     min_given_focal_error_slope: float = 0.06
     max_given_focal_free_turn_change: float = 0.045  # relative change of the turn per frame, focal set free
     min_given_focal_error_gain: float = 0.01  # ... counted only with at least this drop of the reprojection error
+    max_fov_with_distortion_deg: float = MAX_FOV_WITH_DISTORTION_DEG  # the upper bound when a radial term is fitted
+    # unknown camera: bundle adjustment with the focal fixed at f·factor and f/factor; a refit that
+    # explains the images as well (error ratio ≤ this) but turns them differently is ambiguity
+    fixed_focal_factor: float = 1.5
+    max_ambiguous_error_ratio: float = 1.005
+    min_ambiguous_turn_change: float = 0.05
+    # steps between registered frames further apart than this many frames are not steps
+    max_step_gap: int = 3
+    # direct over summed turn between frames whose summed turn is 20-150°: the 5th percentile must reach 0.85
+    path_ratio_min_deg: float = 20.0
+    path_ratio_quantile: float = 0.05
+    min_turn_path_ratio: float = 0.85
+    # a clip with fewer than min_registered_share of its frames registered ships them when they pass
+    # every check and span at least this turn (degrees, over linked steps)
+    min_partial_turn_deg: float = 90.0
 
 
 def per_frame_turn_deg(R: np.ndarray) -> float:
@@ -88,11 +103,55 @@ def sign_aligned(v: np.ndarray) -> np.ndarray:
     return v * np.sign(v @ ref)[:, None]
 
 
-def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, float]:
-    """Step angles and axis consistency of consecutive rotations ``(K, 3, 3)``."""
-    rel = so3.relative(R[1:], R[:-1])  # camera k-1 to camera k
-    steps = so3.angle_of(rel)
-    med = per_frame_turn_deg(R)
+def _steps(R: np.ndarray, frame_indices: np.ndarray, max_gap: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(pair, per_frame_deg, rel)`` for consecutive registered frames at most ``max_gap`` frame
+    indices apart: the index of the earlier frame of each pair, the step angle divided by the
+    gap, and the relative rotations ``R_k R_{k-1}ᵀ``. Wider gaps are left out: across them the
+    turn may have passed half a revolution, so the angle no longer measures it."""
+    gaps = np.diff(frame_indices)
+    pair = np.nonzero((gaps >= 1) & (gaps <= max_gap))[0]
+    rel = so3.relative(R[pair + 1], R[pair])  # camera k-1 to camera k
+    return pair, so3.angle_of(rel) / gaps[pair], rel
+
+
+def turn_path_ratio(R: np.ndarray, frame_indices: np.ndarray, opts: "QAOptions") -> Optional[float]:
+    """How well consecutive steps add up: for pairs of registered frames joined by a chain of
+    steps (gaps ≤ ``max_step_gap``) whose summed angle lies in [``path_ratio_min_deg``, 150°],
+    the direct relative angle over the summed one; the ``path_ratio_quantile`` of that ratio.
+    About 1 for an object turning about one axis (the relative angle grows with frame distance
+    until the turn's half); well below 1 when the reconstruction drifts or folds back. None when
+    no pair qualifies."""
+    pair, per_frame, _ = _steps(R, frame_indices, opts.max_step_gap)
+    if len(pair) < 2:
+        return None
+    gaps = np.diff(frame_indices)
+    path = np.zeros(len(R))  # cumulative turn along chains; NaN breaks a chain
+    linked = np.zeros(len(R) - 1, dtype=bool)
+    linked[pair] = True
+    angle = np.zeros(len(R) - 1)
+    angle[pair] = per_frame * gaps[pair]
+    path[1:] = np.cumsum(np.where(linked, angle, 0.0))
+    chain = np.concatenate([[0], np.cumsum(~linked)])  # frames with the same chain id are linked
+    ratios = []
+    for a in range(len(R)):
+        b = np.arange(a + 1, len(R))
+        b = b[(chain[b] == chain[a]) & (path[b] - path[a] >= opts.path_ratio_min_deg) & (path[b] - path[a] <= 150.0)]
+        if len(b):
+            direct = so3.angle_of(so3.relative(R[b], np.broadcast_to(R[a], R[b].shape)))
+            ratios.append(direct / (path[b] - path[a]))
+    if not ratios:
+        return None
+    return float(np.quantile(np.concatenate(ratios), opts.path_ratio_quantile))
+
+
+def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions(),
+                   frame_indices: Optional[np.ndarray] = None) -> Dict[str, float]:
+    """Step angles, axis consistency and turn statistics of registered rotations ``(K, 3, 3)``
+    in frame order; ``frame_indices`` (default ``0..K-1``) let a partial registration be judged
+    per frame of the clip (see :func:`_steps`)."""
+    idx = np.arange(len(R)) if frame_indices is None else np.asarray(frame_indices)
+    pair, steps, rel = _steps(R, idx, opts.max_step_gap)
+    med = float(np.median(steps)) if len(steps) else 0.0
     outliers = 0.0
     if len(steps) >= 3:
         dev = []
@@ -100,19 +159,22 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions()) -> Dict[str, fl
             dev.append(abs(steps[k] - np.median(steps[max(0, k - 5):k + 6])))
         tol = np.maximum(opts.step_abs_tol_deg, opts.step_rel_tol * med)
         outliers = float(np.mean(np.asarray(dev) > tol))
-    axes = Rotation.from_matrix(rel).as_rotvec()
-    norms = np.linalg.norm(axes, axis=1)
-    ok = norms > 1e-6
     consistency = 1.0
-    if ok.sum() >= 2:
-        u = sign_aligned(axes[ok]) / norms[ok, None]  # unit axes, aligned to the largest step's
-        consistency = float(np.linalg.norm(u.mean(0)))
+    if len(rel):
+        axes = Rotation.from_matrix(rel).as_rotvec()
+        norms = np.linalg.norm(axes, axis=1)
+        ok = norms > 1e-6
+        if ok.sum() >= 2:
+            u = sign_aligned(axes[ok]) / norms[ok, None]  # unit axes, aligned to the largest step's
+            consistency = float(np.linalg.norm(u.mean(0)))
     half_ratio = 1.0
     if len(steps) >= 6:
         m1, m2 = float(np.median(steps[: len(steps) // 2])), float(np.median(steps[len(steps) // 2:]))
         half_ratio = max(m1, m2) / max(min(m1, m2), 1e-9)
+    spanned = float(np.sum(steps * np.diff(idx)[pair]))  # degrees turned over the linked steps
     return {"median_step_deg": med, "max_step_deg": float(steps.max()) if len(steps) else 0.0,
-            "step_outlier_share": outliers, "axis_consistency": consistency, "step_half_ratio": half_ratio}
+            "step_outlier_share": outliers, "axis_consistency": consistency, "step_half_ratio": half_ratio,
+            "turn_span_deg": spanned, "turn_path_ratio": turn_path_ratio(R, idx, opts)}
 
 
 @dataclass
@@ -130,6 +192,12 @@ class CameraChecks:
       free focal over the given one (far from 1: the given intrinsics disagree with the images),
       ``given_focal_free_turn_change`` the relative change of the per-frame turn and
       ``given_focal_free_error_gain`` the relative drop of the reprojection error.
+    * unknown camera, bundle adjustment with the focal *fixed* at ``f·a`` and ``f/a``
+      (``fixed_focal_factor``, kept in the plausible range): of the two refits, the one that
+      explains the images best gives ``fixed_focal_px`` (source frame), ``fixed_focal_error_ratio``
+      (its mean reprojection error over the model's) and ``fixed_focal_turn_change`` (the relative
+      change of the turn per frame). A ratio near 1 with a different turn means the images do
+      not pin the rotations down, however well the refined focal came back from ±20%.
 
     Statistics not measured are None and left out of :meth:`to_dict`.
     """
@@ -142,6 +210,9 @@ class CameraChecks:
     given_focal_free_error_gain: Optional[float] = None
     focal_perturb_turn_change: Optional[float] = None
     focal_perturb_focal_change: Optional[float] = None
+    fixed_focal_px: Optional[float] = None
+    fixed_focal_error_ratio: Optional[float] = None
+    fixed_focal_turn_change: Optional[float] = None
 
     def to_dict(self) -> Dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if v is not None}
@@ -160,46 +231,67 @@ class CameraFit:
     given: bool
     focal_refined_px: float
     checks: CameraChecks
+    distortion: bool = False  # a radial distortion term was fitted (SIMPLE_RADIAL)
 
     @classmethod
     def from_record(cls, camera: Dict[str, Any]) -> "CameraFit":
         """From :attr:`builders.sfm.SfmResult.camera` (as stored in a clip's ``result.json``)."""
         return cls(bool(camera.get("given")), float(camera.get("focal_refined_px") or float("nan")),
-                   CameraChecks.from_dict(camera.get("checks")))
+                   CameraChecks.from_dict(camera.get("checks")), camera.get("model") == "SIMPLE_RADIAL")
 
 
-def camera_reason(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional[str]:
-    """Why the clip's camera makes its rotations untrustworthy, or None (see the module docstring)."""
+def camera_problem(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional[Tuple[str, str]]:
+    """``(statistic, why)`` when the clip's camera makes its rotations untrustworthy, else None
+    (see the module docstring)."""
     c, focal = camera.checks, camera.focal_refined_px
     if c.fov_deg is not None and not camera.given:
+        max_fov = opts.max_fov_with_distortion_deg if camera.distortion else opts.max_fov_deg
         if c.focal_at_bound:
-            return f"QA: refined focal {focal:.0f} px is pinned at a bound of bundle adjustment"
-        if not opts.min_fov_deg <= c.fov_deg <= opts.max_fov_deg:
-            return (f"QA: refined focal {focal:.0f} px gives an implausible field of view "
-                    f"{c.fov_deg:.1f}° (outside {opts.min_fov_deg:g}-{opts.max_fov_deg:g}°)")
+            return "focal_at_bound", f"refined focal {focal:.0f} px is pinned at a bound of bundle adjustment"
+        if not opts.min_fov_deg <= c.fov_deg <= max_fov:
+            return "fov_deg", (f"refined focal {focal:.0f} px gives an implausible field of view "
+                               f"{c.fov_deg:.1f}° (outside {opts.min_fov_deg:g}-{max_fov:g}° for a "
+                               f"{'radial' if camera.distortion else 'pinhole'} camera)")
     change, turn = c.focal_perturb_turn_change, c.turn_per_frame_deg or 0.0
     if change is not None and turn >= 0.5:
         if change > opts.max_focal_perturb_turn_change and change * turn > opts.min_focal_perturb_turn_change_deg:
-            return (f"QA: the images do not determine the focal length: restarting bundle adjustment from it ±20% "
-                    f"changes the turn per frame by {change:.0%} (> {opts.max_focal_perturb_turn_change:.0%})")
+            return "focal_perturb_turn_change", (
+                f"the images do not determine the focal length: restarting bundle adjustment from it ±20% "
+                f"changes the turn per frame by {change:.0%} (> {opts.max_focal_perturb_turn_change:.0%})")
         back = c.focal_perturb_focal_change
         if back is not None and back > opts.max_focal_perturb_focal_change:
-            return (f"QA: the images do not determine the focal length: bundle adjustment restarted from it ±20% "
-                    f"ends {back:.0%} away from it (> {opts.max_focal_perturb_focal_change:.0%})")
+            return "focal_perturb_focal_change", (
+                f"the images do not determine the focal length: bundle adjustment restarted from it ±20% "
+                f"ends {back:.0%} away from it (> {opts.max_focal_perturb_focal_change:.0%})")
+    ratio, fixed_change = c.fixed_focal_error_ratio, c.fixed_focal_turn_change
+    if (ratio is not None and fixed_change is not None and turn >= 0.5 and ratio <= opts.max_ambiguous_error_ratio
+            and fixed_change >= opts.min_ambiguous_turn_change):
+        return "fixed_focal_error_ratio", (
+            f"the images do not determine the rotations: with the focal fixed at {c.fixed_focal_px:.0f} px "
+            f"(refined {focal:.0f} px) bundle adjustment explains them as well (reprojection error x{ratio:.3f}, "
+            f"limit x{opts.max_ambiguous_error_ratio:g}) with a turn per frame {fixed_change:.0%} different")
     ratio = c.given_focal_free_ratio
     gain = c.given_focal_free_error_gain if c.given_focal_free_error_gain is not None else 1.0
     if ratio is not None and gain < -0.5:
-        return (f"QA: the given intrinsics could not be checked: with the focal set free, bundle adjustment "
-                f"diverged (reprojection error x{1 - gain:.1f})")
+        return "given_focal_free_error_gain", (
+            f"the given intrinsics could not be checked: with the focal set free, bundle adjustment "
+            f"diverged (reprojection error x{1 - gain:.1f})")
     turn_change = c.given_focal_free_turn_change if c.given_focal_free_turn_change is not None else 1.0
     if (ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement
             and (gain / abs(math.log(ratio)) >= opts.min_given_focal_error_slope
                  or (turn_change > opts.max_given_focal_free_turn_change and gain >= opts.min_given_focal_error_gain))):
-        return (f"QA: the given intrinsics disagree with the images: set free, bundle adjustment moves the focal "
-                f"from {focal:.0f} px to {ratio * focal:.0f} px "
-                f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}), the reprojection error "
-                f"drops by {gain:.1%} and the turn per frame changes by {turn_change:.1%}")
+        return "given_focal_free_ratio", (
+            f"the given intrinsics disagree with the images: set free, bundle adjustment moves the focal "
+            f"from {focal:.0f} px to {ratio * focal:.0f} px "
+            f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}), the reprojection error "
+            f"drops by {gain:.1%} and the turn per frame changes by {turn_change:.1%}")
     return None
+
+
+def camera_reason(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional[str]:
+    """:func:`camera_problem` as a rejection reason ("QA: ..."), or None."""
+    found = camera_problem(camera, opts)
+    return None if found is None else f"QA: {found[1]}"
 
 
 def camera_stats(camera: CameraFit) -> Dict[str, Any]:
@@ -208,39 +300,64 @@ def camera_stats(camera: CameraFit) -> Dict[str, Any]:
     return {"fov_deg": c.fov_deg, "focal_at_bound": c.focal_at_bound,
             "focal_perturb_turn_change": c.focal_perturb_turn_change,
             "focal_perturb_focal_change": c.focal_perturb_focal_change,
-            "given_focal_free_ratio": c.given_focal_free_ratio, "given_focal_free_error_gain": c.given_focal_free_error_gain}
+            "given_focal_free_ratio": c.given_focal_free_ratio, "given_focal_free_error_gain": c.given_focal_free_error_gain,
+            "fixed_focal_error_ratio": c.fixed_focal_error_ratio, "fixed_focal_turn_change": c.fixed_focal_turn_change}
+
+
+def _failed(stat: str, message: str, stats: Dict[str, Any]) -> Tuple[str, Dict[str, Any]]:
+    """A rejection: ``stats["failed_check"]`` names the statistic, the message starts "QA: "."""
+    stats["failed_check"] = stat
+    return f"QA: {message}", stats
 
 
 def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray,
-          opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None) -> Tuple[Optional[str], Dict[str, float]]:
-    """``(reason or None, stats)``: the first failed check's reason, with every statistic.
+          opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None,
+          frame_indices: Optional[np.ndarray] = None) -> Tuple[Optional[str], Dict[str, Any]]:
+    """``(reason or None, stats)``: the first failed check's reason, with every statistic;
+    ``stats["failed_check"]`` names the statistic that failed.
 
-    ``camera``: the clip's :class:`CameraFit` (omit it to skip the camera checks)."""
+    ``R``: the registered frames' rotations ``(K, 3, 3)`` in frame order, ``frame_indices`` their
+    frame numbers (default consecutive), ``total`` the clip's usable frames. A partial registration
+    (share below ``min_registered_share``) passes when its frames pass every check and span at
+    least ``min_partial_turn_deg``. ``camera``: the clip's :class:`CameraFit` (omit it to skip the
+    camera checks)."""
     share = registered / max(total, 1)
-    stats = {"registered_share": share, "mean_reproj_error_px": reproj_px if reproj_px is not None else float("nan")}
+    stats: Dict[str, Any] = {"registered_share": share,
+                             "mean_reproj_error_px": reproj_px if reproj_px is not None else float("nan")}
     if len(R) >= 3:
-        stats.update(geometry_stats(R, opts))
+        stats.update(geometry_stats(R, opts, frame_indices))
     if camera is not None:
         stats.update(camera_stats(camera))
-    if share < opts.min_registered_share:
-        return f"QA: only {registered} of {total} frames registered ({share:.0%} < {opts.min_registered_share:.0%})", stats
+    partial = share < opts.min_registered_share
+    if partial and (len(R) < 3 or stats["turn_span_deg"] < opts.min_partial_turn_deg):
+        span = stats.get("turn_span_deg", 0.0)
+        return _failed("turn_span_deg", f"only {registered} of {total} frames registered ({share:.0%} < "
+                       f"{opts.min_registered_share:.0%}) and they span a turn of {span:.0f}° "
+                       f"(< {opts.min_partial_turn_deg:g}°)", stats)
     if reproj_px is not None and reproj_px > opts.max_reproj_error_px:
-        return f"QA: mean reprojection error {reproj_px:.2f} px > {opts.max_reproj_error_px} px", stats
+        return _failed("mean_reproj_error_px", f"mean reprojection error {reproj_px:.2f} px > {opts.max_reproj_error_px} px", stats)
     jump_limit = max(opts.max_jump_deg, opts.max_jump_ratio * stats.get("median_step_deg", 0.0))
     if stats.get("max_step_deg", 0.0) > jump_limit:
-        return (f"QA: a rotation step of {stats['max_step_deg']:.1f}° between consecutive frames "
-                f"(limit {jump_limit:.1f}°; typical of front/rear confusion)"), stats
+        return _failed("max_step_deg", f"a rotation step of {stats['max_step_deg']:.1f}° between consecutive frames "
+                       f"(limit {jump_limit:.1f}°; typical of front/rear confusion)", stats)
     if stats.get("step_outlier_share", 0.0) > opts.max_step_outlier_share:
-        return (f"QA: {stats['step_outlier_share']:.0%} of rotation steps disagree with their neighbours "
-                f"(> {opts.max_step_outlier_share:.0%})"), stats
+        return _failed("step_outlier_share", f"{stats['step_outlier_share']:.0%} of rotation steps disagree with their "
+                       f"neighbours (> {opts.max_step_outlier_share:.0%})", stats)
     turning = stats.get("median_step_deg", 0.0) >= 0.5
     if turning and stats.get("axis_consistency", 1.0) < opts.min_axis_consistency:
-        return f"QA: rotation axes inconsistent (consistency {stats['axis_consistency']:.2f} < {opts.min_axis_consistency})", stats
+        return _failed("axis_consistency", f"rotation axes inconsistent (consistency {stats['axis_consistency']:.2f} "
+                       f"< {opts.min_axis_consistency})", stats)
     if turning and stats.get("step_half_ratio", 1.0) > opts.max_step_half_ratio:
-        return (f"QA: the turn per frame differs between the clip's halves by x{stats['step_half_ratio']:.2f} "
-                f"(> x{opts.max_step_half_ratio:g})"), stats
+        return _failed("step_half_ratio", f"the turn per frame differs between the clip's halves by "
+                       f"x{stats['step_half_ratio']:.2f} (> x{opts.max_step_half_ratio:g})", stats)
+    path_ratio = stats.get("turn_path_ratio")
+    if turning and path_ratio is not None and path_ratio < opts.min_turn_path_ratio:
+        return _failed("turn_path_ratio", f"the relative rotation does not grow with frame distance as the steps add up "
+                       f"(direct over summed turn {path_ratio:.2f} < {opts.min_turn_path_ratio}; a drifting or "
+                       f"folded reconstruction)", stats)
     if camera is not None:
-        reason = camera_reason(camera, opts)
-        if reason:
-            return reason, stats
+        found = camera_problem(camera, opts)
+        if found:
+            stat, message = found
+            return _failed(stat, message, stats)
     return None, stats

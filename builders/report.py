@@ -49,6 +49,7 @@ def _rows(clips, work: Path) -> List[Dict[str, Any]]:
             "clip_id": c.clip_id, "split": c.split, "status": r["status"], "reason": r.get("reason"),
             "source_frames": r.get("num_source_frames"), "dropped": r.get("dropped", {}),
             "registered": sfm.get("registered"), "sfm_images": sfm.get("num_images"), "matching": sfm.get("matching"),
+            "frames_unregistered": r.get("frames_unregistered"),
             "mean_reproj_error_px": sfm.get("mean_reproj_error_px"), "qa": r.get("qa"), "gt_error_deg": r.get("gt_error_deg"),
             "camera": {k: (r.get("camera") or {}).get(k) for k in ("given", "focal_source", "focal_prior_px", "focal_refined_px")},
             "timings_s": dict(r.get("timings_s", {}), **{f"sfm_{k}": v for k, v in sfm.get("timings_s", {}).items()}),
@@ -58,6 +59,16 @@ def _rows(clips, work: Path) -> List[Dict[str, Any]]:
 
 def _fmt(v: Any, spec: str = ".2f") -> str:
     return "-" if v is None else format(v, spec)
+
+
+def _stages(timings: Dict[str, float]) -> str:
+    """The SfM stage timings of one clip, e.g. ``features 4.1, matching 2.0, mapping 9.3, checks 0.4``."""
+    stages = {"features": 0.0, "matching": 0.0, "mapping": 0.0, "checks": 0.0}
+    for k, v in timings.items():
+        for stage in stages:
+            if k.startswith("sfm_") and stage in k:
+                stages[stage] += v
+    return ", ".join(f"{k} {v:.1f}" for k, v in stages.items() if v)
 
 
 def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
@@ -74,13 +85,18 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     summary = {"release": str(release), "name": manifest["name"], "version": manifest["version"],
                "calibrated": manifest["calibrated"], "clips": rows,
                "counts": {s: sum(r["status"] == s for r in rows) for s in ("ok", "rejected", "failed")}}
+    summary["partial"] = {"clips_ok": sum(r["status"] == "ok" and bool(r["frames_unregistered"]) for r in rows),
+                          "frames_unregistered": sum(r["frames_unregistered"] or 0 for r in rows if r["status"] == "ok")}
+    summary["gave_up_budget"] = sum((r["reason"] or "").startswith("gave up: budget") for r in rows)
     write_atomic(folder / "build_report.json", json.dumps(summary, indent=1))
     lines = [f"# Build report: {manifest['name']} {manifest['version']}", "",
              f"clips ok {summary['counts']['ok']}, rejected {summary['counts']['rejected']}, failed {summary['counts']['failed']}; "
-             f"calibrated: {manifest['calibrated']}", "",
+             f"calibrated: {manifest['calibrated']}; partial clips shipped {summary['partial']['clips_ok']} "
+             f"({summary['partial']['frames_unregistered']} unregistered frames dropped); gave up on the time budget "
+             f"{summary['gave_up_budget']}", "",
              "| clip | split | status | frames | registered | reproj px | focal px (prior → refined) | FOV ° | "
-             "GT median ° | GT p90 ° | SfM s | reason |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "GT median ° | GT p90 ° | SfM s | SfM stages s | reason |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         gt = r["gt_error_deg"] or {}
         sfm_s = sum(v for k, v in r["timings_s"].items() if k.startswith("sfm_"))
@@ -92,7 +108,7 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
                      f"{r['registered'] if r['registered'] is not None else '-'}/{r['sfm_images'] or '-'} | "
                      f"{_fmt(r['mean_reproj_error_px'])} | {focal} | {_fmt(qa.get('fov_deg'), '.1f')} | "
                      f"{_fmt(gt.get('median'))} | {_fmt(gt.get('p90'))} | "
-                     f"{sfm_s:.1f} | {r['reason'] or ''} |")
+                     f"{sfm_s:.1f} | {_stages(r['timings_s'])} | {r['reason'] or ''} |")
     ds = acciturn_data.load(split=None, source=release)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     clip_positions = group_positions(ds.video_ids)

@@ -172,8 +172,8 @@ def test_renders_without_intrinsics_are_accurate(withheld_build, cid):
     assert not cam["given"] and cam["focal_source"] == "default-fov"
     assert abs(cam["focal_refined_px"] / truth[cid] - 1) <= 0.05, (cid, cam["focal_refined_px"], truth[cid])
     assert r["qa"]["mean_reproj_error_px"] <= 2.0  # in work-frame (about crop) pixels
-    if cid == "duck_tele":  # the 60 degree prior is 3.6x too short: mapping restarted from other priors
-        assert len(cam["attempts"]) >= 2 and cam["attempts"][0]["start"] == "default-fov", cam["attempts"]
+    if cid == "duck_tele":  # the 60 degree prior is 3.6x too short, yet the camera checks pass: no restart paid
+        assert [a["start"] for a in cam["attempts"]] == ["default-fov"], cam["attempts"]
 
 
 @pytest.mark.parametrize("cid", ["box_half_k", "duck_tele_half_k"])

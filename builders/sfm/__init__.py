@@ -11,10 +11,11 @@ pixel). COLMAP itself runs in a *work frame*, the source frame scaled by the cro
 
 The camera (:class:`builders.intrinsics.SourceCamera`) is either given (PINHOLE, kept fixed in
 bundle adjustment) or unknown: one SIMPLE_PINHOLE camera (SIMPLE_RADIAL with ``distortion``)
-whose focal length bundle adjustment refines from a prior, principal point fixed. When the refined
-focal lands at a bound or moves by more than ``focal_restart_ratio`` from its prior, mapping restarts
-from the priors of :data:`builders.intrinsics.RESTART_FOVS_DEG` and the best-supported model wins
-(plausible field of view first, then registered frames, then the lower reprojection error).
+whose focal length bundle adjustment refines from a prior, principal point fixed. When the camera
+is doubtful (no model, an implausible focal, or camera checks that QA would reject), mapping
+restarts from the priors of :data:`builders.intrinsics.RESTART_FOVS_DEG` and the best-supported
+model wins (plausible field of view first, then registered frames, then the lower reprojection
+error). Each clip has a time budget (``SfmOptions.time_budget_s``); restarts stop early to stay in it.
 
 Stages, top to bottom:
 

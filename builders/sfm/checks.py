@@ -1,7 +1,8 @@
 """Is the rotation determined by the data? Bundle adjustment re-run around the model's camera.
 
-Unknown camera: bundle adjustment restarted from the focal perturbed by ``±focal_perturbation``;
-given camera: the given focal set free. The changes of the per-frame turn (the median angle
+Unknown camera: bundle adjustment restarted from the focal perturbed by ``±focal_perturbation``,
+and bundle adjustment with the focal fixed 1.5x away from it; given camera: the given focal set
+free. The changes of the per-frame turn (the median angle
 between consecutive frames) and of the focal length are recorded as a
 :class:`builders.qa.CameraChecks`, which QA judges.
 """
@@ -12,7 +13,7 @@ import math
 
 import numpy as np
 
-from ..intrinsics import SourceCamera, fov_from_focal
+from ..intrinsics import SourceCamera, focal_from_fov, fov_from_focal
 from ..qa import CameraChecks, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
@@ -47,6 +48,57 @@ def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     return m
 
 
+def _rebundle_fixed(model, opts: SfmOptions, focal_px: float, distortion: bool, steps: int = 3):
+    """A copy of ``model`` re-adjusted with the focal *fixed*, moved to ``focal_px`` in
+    ``steps`` geometric steps (each followed by bundle adjustment, so that the points follow the
+    camera instead of landing behind it)."""
+    import pycolmap
+
+    m = pycolmap.Reconstruction(model)
+    (cam,) = m.cameras.values()
+    start = model_focal(model)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = False
+    ba.refine_principal_point = False
+    ba.refine_extra_params = distortion
+    ba.print_summary = False
+    ba.ceres.solver_options.num_threads = max(opts.num_threads, 1)
+    for k in range(1, steps + 1):
+        params = list(cam.params)
+        params[0] = start * (focal_px / start) ** (k / steps)
+        cam.params = params
+        pycolmap.bundle_adjustment(m, ba)
+    return m
+
+
+def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: float, turn: float,
+                       checks: CameraChecks) -> None:
+    """Fill ``checks.fixed_focal_*``: bundle adjustment with the focal fixed at ``f·a`` and
+    ``f/a`` (``a = qa.fixed_focal_factor``, default 1.5; targets kept inside the plausible field
+    of view, and skipped when that leaves them within 20% of ``f``); the refit with the lower
+    reprojection error is recorded."""
+    from ..qa import QAOptions
+
+    qa = QAOptions()
+    f = model_focal(model)
+    top = qa.max_fov_with_distortion_deg if camera.distortion else qa.max_fov_deg
+    lo, hi = focal_from_fov(camera.width, top) * sigma, focal_from_fov(camera.width, qa.min_fov_deg) * sigma
+    err0 = max(float(model.compute_mean_reprojection_error()), 1e-12)
+    best = None
+    for factor in (qa.fixed_focal_factor, 1 / qa.fixed_focal_factor):
+        target = min(max(f * factor, lo), hi)
+        if abs(target / f - 1) < 0.2:
+            continue
+        m = _rebundle_fixed(model, opts, target, camera.distortion)
+        err = float(m.compute_mean_reprojection_error())
+        ratio = err / err0 if math.isfinite(err) else math.inf
+        change = abs(per_frame_turn_deg(_ordered_rotations(m)) / turn - 1)
+        if best is None or ratio < best[1]:
+            best = (target / sigma, ratio, change)
+    if best is not None:
+        checks.fixed_focal_px, checks.fixed_focal_error_ratio, checks.fixed_focal_turn_change = best
+
+
 def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 1.0) -> CameraChecks:
     """The statistics of :class:`builders.qa.CameraChecks` for ``model``, whose camera is in
     work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera."""
@@ -70,4 +122,5 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 
         focal_changes.append(abs(model_focal(m) / f - 1))
     checks.focal_perturb_turn_change = max(turn_changes)
     checks.focal_perturb_focal_change = max(focal_changes)
+    _fixed_focal_refit(model, camera, opts, sigma, turn, checks)
     return checks

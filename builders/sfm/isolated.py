@@ -1,5 +1,5 @@
 """SfM in a child process that dies with its parent: a native abort or a hang costs the clip,
-not the build."""
+not the build. The child's output (COLMAP's log) goes to ``<work>/colmap.log``."""
 
 from __future__ import annotations
 
@@ -8,9 +8,18 @@ import multiprocessing as mp
 import os
 import traceback
 from dataclasses import asdict
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 from .job import SfmJob, SfmResult
+
+
+def _log_to(path) -> None:
+    """Send this process's stdout and stderr (COLMAP's own log lines among them) to ``path``, so
+    that a build's terminal shows its progress, not the log of every bundle adjustment."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
 
 
 def _child(job: Dict[str, Any], parent_pid: int) -> None:
@@ -21,6 +30,7 @@ def _child(job: Dict[str, Any], parent_pid: int) -> None:
 
     die_with_parent(parent_pid)
     sfm_job = SfmJob.from_dict(job)
+    _log_to(sfm_job.work / "colmap.log")
     out = sfm_job.work / "sfm_result.json"
     try:
         res = run_sfm(sfm_job)
@@ -30,8 +40,11 @@ def _child(job: Dict[str, Any], parent_pid: int) -> None:
     write_atomic(out, json.dumps(asdict(res)))
 
 
-def run_sfm_isolated(job: SfmJob, timeout_s: float = 3600) -> SfmResult:
-    """:func:`builders.sfm.run.run_sfm` in a child process; a crash or timeout becomes a failed result."""
+def run_sfm_isolated(job: SfmJob, timeout_s: Optional[float] = None) -> SfmResult:
+    """:func:`builders.sfm.run.run_sfm` in a child process; a crash becomes a failed result, and
+    so does a clip still running after ``timeout_s`` (default ``job.opts.time_budget_s``): the
+    child is killed and the reason says "gave up: budget"."""
+    timeout_s = job.opts.time_budget_s if timeout_s is None else timeout_s
     job.work.mkdir(parents=True, exist_ok=True)
     (job.work / "sfm_result.json").unlink(missing_ok=True)
     ctx = mp.get_context("spawn")
@@ -41,7 +54,9 @@ def run_sfm_isolated(job: SfmJob, timeout_s: float = 3600) -> SfmResult:
     if proc.is_alive():
         proc.kill()
         proc.join()
-        return SfmResult(False, f"SfM timed out after {timeout_s:.0f} s", num_images=len(job.names))
+        return SfmResult(False, f"gave up: budget (SfM still running after {timeout_s:g} s; "
+                                f"sfm.time_budget_s allows more)", num_images=len(job.names),
+                         timings_s={"gave_up_after_s": float(timeout_s)})
     result = job.work / "sfm_result.json"
     if proc.exitcode != 0 or not result.exists():
         return SfmResult(False, f"SfM process died (exit code {proc.exitcode})", num_images=len(job.names))

@@ -32,8 +32,10 @@ class SfmOptions:
     max_keypoints_learned: int = 2048
     aliked_model: str = "aliked-n16"  # or aliked-n16rot (rotation-robust), both shipped
     seed: int = 0
-    focal_restart_ratio: float = 2.0  # restart from other priors when refined/prior leaves [1/r, r]
     focal_perturbation: float = 0.2  # camera check: restart bundle adjustment from f·(1 ± this)
+    # wall-clock seconds one clip's SfM may take; past it the clip is recorded "gave up: budget".
+    # 240 s is 4x the 60 s worst case per 100 frames this stage is held to on 2 cores.
+    time_budget_s: float = 240.0
 
 
 @dataclass

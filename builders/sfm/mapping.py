@@ -6,13 +6,14 @@ Focal lengths here are in work-frame pixels (:mod:`builders.sfm.frames`).
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import Any, Dict, List, NamedTuple
 
 import numpy as np
 
-from ..intrinsics import PLAUSIBLE_FOV_DEG, RESTART_FOVS_DEG, SourceCamera, focal_from_fov, fov_from_focal
+from ..intrinsics import MAX_FOV_WITH_DISTORTION_DEG, PLAUSIBLE_FOV_DEG, RESTART_FOVS_DEG, SourceCamera, focal_from_fov, fov_from_focal
 from .database import clear_matches, set_focal, verified_pairs
 from .features import Matcher
 from .frames import WorkCamera
@@ -33,14 +34,26 @@ def at_bound(focal_px: float, camera: SourceCamera, ratio_lo: float = 0.1, ratio
 
 
 def plausible(focal_px: float, camera: SourceCamera) -> bool:
-    """The focal's horizontal field of view lies in :data:`PLAUSIBLE_FOV_DEG`, not at a bound
+    """The focal's horizontal field of view lies in :data:`PLAUSIBLE_FOV_DEG` (up to
+    :data:`MAX_FOV_WITH_DISTORTION_DEG` with a radial term), not at a bound
     (``focal_px`` and ``camera`` in the same frame)."""
     fov = fov_from_focal(camera.width, focal_px)
-    return PLAUSIBLE_FOV_DEG[0] <= fov <= PLAUSIBLE_FOV_DEG[1] and not at_bound(focal_px, camera)
+    top = MAX_FOV_WITH_DISTORTION_DEG if camera.distortion else PLAUSIBLE_FOV_DEG[1]
+    return PLAUSIBLE_FOV_DEG[0] <= fov <= top and not at_bound(focal_px, camera)
 
 
-def map_once(db_path: Path, image_dir: Path, out: Path, opts: SfmOptions, refine_focal: bool, distortion: bool):
-    """The largest model from the database's current matches and camera (or None)."""
+class BudgetSpent(Exception):
+    """Incremental mapping stopped at the clip's time budget."""
+
+
+def map_once(db_path: Path, image_dir: Path, out: Path, opts: SfmOptions, refine_focal: bool, distortion: bool,
+             deadline: float = math.inf, input_model=None, relaxed: bool = False):
+    """The largest model from the database's current matches and camera (or None).
+
+    ``deadline`` (a ``time.perf_counter()`` value) bounds incremental mapping; a mapping that
+    reaches it raises :class:`BudgetSpent`. ``input_model``: continue from this model (written
+    to ``out/input``) instead of starting anew; ``relaxed`` lowers the registration thresholds
+    (half the inliers, a 15% inlier ratio, more trials) for images left out of it."""
     import pycolmap
 
     out.mkdir(parents=True, exist_ok=True)
@@ -64,7 +77,25 @@ def map_once(db_path: Path, image_dir: Path, out: Path, opts: SfmOptions, refine
         mopts.mapper.init_min_num_inliers = opts.init_min_num_inliers
         mopts.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
         mopts.mapper.init_min_tri_angle = opts.init_min_tri_angle
-        models = pycolmap.incremental_mapping(db_path, image_dir, out, options=mopts)
+        if relaxed:
+            mopts.mapper.abs_pose_min_num_inliers = max(8, opts.abs_pose_min_num_inliers // 2)
+            mopts.mapper.abs_pose_min_inlier_ratio = 0.15
+            mopts.mapper.max_reg_trials = 6
+            mopts.multiple_models = False
+        allowed = deadline - time.perf_counter()
+        if allowed <= 0:
+            raise BudgetSpent("no time left for incremental mapping")
+        if math.isfinite(allowed):
+            mopts.max_runtime_seconds = max(1, int(allowed))
+        inp = ""
+        if input_model is not None:
+            inp = out / "input"
+            inp.mkdir(parents=True, exist_ok=True)
+            input_model.write(str(inp))
+        t0 = time.perf_counter()
+        models = pycolmap.incremental_mapping(db_path, image_dir, out, options=mopts, input_path=str(inp))
+        if math.isfinite(allowed) and time.perf_counter() - t0 >= max(1, int(allowed)) - 0.5:
+            raise BudgetSpent(f"incremental mapping stopped after {time.perf_counter() - t0:.0f} s")
     if not models:
         return None
     return max(models.values(), key=lambda r: r.num_reg_images())
@@ -82,7 +113,7 @@ class Mapping(NamedTuple):
 
 def map_sequential_then_exhaustive(db_path: Path, image_dir: Path, names: List[str], camera: WorkCamera,
                                    opts: SfmOptions, work: Path, match: Matcher,
-                                   timings: Dict[str, float]) -> List[Mapping]:
+                                   timings: Dict[str, float], deadline: float = math.inf) -> List[Mapping]:
     """Match and map sequentially, then exhaustively when the clip is short enough and the
     sequential model registered fewer than ``fallback_share`` of its frames; the mappings tried,
     in order (the database holds the last one's matches)."""
@@ -97,7 +128,7 @@ def map_sequential_then_exhaustive(db_path: Path, image_dir: Path, names: List[s
         timings[f"matching_{kind}_s"] = time.perf_counter() - t0
         verified = verified_pairs(db_path)
         t1 = time.perf_counter()
-        model = map_once(db_path, image_dir, work / f"sparse-{kind}", opts, not camera.given, camera.distortion)
+        model = map_once(db_path, image_dir, work / f"sparse-{kind}", opts, not camera.given, camera.distortion, deadline)
         timings[f"mapping_{kind}_s"] = time.perf_counter() - t1
         tried.append(Mapping(kind, model.num_reg_images() if model is not None else 0, model, verified))
     return tried
@@ -111,15 +142,12 @@ def support(model, camera: WorkCamera) -> tuple:
     return (ok, model.num_reg_images(), -float(model.compute_mean_reprojection_error()))
 
 
-def needs_restart(model, camera: WorkCamera, opts: SfmOptions, num_images: int) -> bool:
-    """An unknown camera that gave no model, a partial one, or a focal that is implausible or
-    moved too far from its prior."""
+def needs_restart(model, camera: WorkCamera) -> bool:
+    """An unknown camera that gave no model or an implausible focal. A partial model, or a focal
+    far from its prior, is no reason by itself: restarts cost a mapping each."""
     if camera.given:
         return False
-    if model is None or model.num_reg_images() < opts.fallback_share * num_images:
-        return True
-    ratio = model_focal(model) / camera.focal_prior_px
-    return not plausible(model_focal(model), camera) or not 1 / opts.focal_restart_ratio <= ratio <= opts.focal_restart_ratio
+    return model is None or not plausible(model_focal(model), camera)
 
 
 def attempt(model, start_focal_px: float, start: str) -> Dict[str, Any]:
@@ -129,16 +157,25 @@ def attempt(model, start_focal_px: float, start: str) -> Dict[str, Any]:
             "mean_reproj_error_px": float(model.compute_mean_reprojection_error()) if model else None}
 
 
-def restart(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts: SfmOptions, model):
+def restart(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts: SfmOptions, model,
+            deadline: float = math.inf):
     """Map again from each restart prior (stopping once a restart reaches the same plausible focal
-    as the best model so far); returns the best-supported model and the attempts made."""
+    as the best model so far, or at ``deadline``, a ``time.perf_counter()`` value); returns the
+    best-supported model and the attempts made (a start skipped for time says ``"skipped": "budget"``)."""
     best, attempts = model, []
     for fov in RESTART_FOVS_DEG:
         start = focal_from_fov(camera.width, fov)
         if abs(start / camera.focal_prior_px - 1) < 0.05:
             continue
+        if time.perf_counter() > deadline:
+            attempts.append(dict(attempt(None, start, f"restart-fov-{fov:g}"), skipped="budget"))
+            break
         set_focal(db_path, camera, start)
-        candidate = map_once(db_path, image_dir, out / f"fov{fov:g}", opts, True, camera.distortion)
+        try:
+            candidate = map_once(db_path, image_dir, out / f"fov{fov:g}", opts, True, camera.distortion, deadline)
+        except BudgetSpent:
+            attempts.append(dict(attempt(None, start, f"restart-fov-{fov:g}"), skipped="budget"))
+            break
         attempts.append(attempt(candidate, start, f"restart-fov-{fov:g}"))
         agree = (candidate is not None and best is not None and candidate.num_reg_images() == best.num_reg_images()
                  and abs(model_focal(candidate) / model_focal(best) - 1) < 0.02 and plausible(model_focal(best), camera))
@@ -148,6 +185,21 @@ def restart(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts:
             break
     set_focal(db_path, camera, camera.focal_prior_px)
     return best, attempts
+
+
+def register_leftovers(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts: SfmOptions, model,
+                       num_images: int, deadline: float = math.inf):
+    """``model`` with the images it left out registered into it where they can be (mapping
+    continued from it with relaxed registration thresholds, its camera as refined), or
+    ``model`` itself when that registers no more; the frames a split or a weak stretch left out
+    are then not dropped without a second try. QA judges the result like any model."""
+    if model is None or model.num_reg_images() >= num_images:
+        return model
+    try:
+        grown = map_once(db_path, image_dir, out, opts, not camera.given, camera.distortion, deadline, model, relaxed=True)
+    except BudgetSpent:
+        return model
+    return grown if grown is not None and grown.num_reg_images() > model.num_reg_images() else model
 
 
 def registered_rotations(model) -> Dict[str, List[List[float]]]:

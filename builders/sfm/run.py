@@ -11,12 +11,21 @@ from typing import Any, Dict, List
 import numpy as np
 
 from ..intrinsics import SourceCamera
+from ..qa import CameraChecks, CameraFit, camera_problem
 from .checks import camera_checks
 from .database import camera_model, clear_matches, fresh_database
 from .features import extract_features
 from .frames import attempts_in_source_frame, work_frame
 from .job import SfmJob, SfmOptions, SfmResult
-from .mapping import attempt, map_sequential_then_exhaustive, model_focal, needs_restart, registered_rotations, restart
+from .mapping import (BudgetSpent, attempt, map_sequential_then_exhaustive, model_focal, needs_restart,
+                      register_leftovers, registered_rotations, restart)
+
+
+# no restart begins after this share of the clip's time budget: the model in hand and its camera
+# checks must still fit in it
+RESTART_SHARE_OF_BUDGET = 0.6
+# seconds of the budget kept for the camera checks after the last mapping
+CHECKS_RESERVE_S = 15.0
 
 
 def run_sfm(job: SfmJob) -> SfmResult:
@@ -29,8 +38,9 @@ def run_sfm(job: SfmJob) -> SfmResult:
     then registers fewer than ``fallback_share`` of a clip of at most ``exhaustive_max_frames``
     frames, the clip is matched exhaustively and mapped again, and the model registering more
     frames wins (the sequential one on ties: it has fewer wrong matches across symmetric sides).
-    An unknown focal that needs it is then mapped again from other priors
-    (:func:`builders.sfm.mapping.restart`).
+    An unknown camera is then checked (:mod:`builders.sfm.checks`), and mapped again from other
+    priors (:func:`builders.sfm.mapping.restart`) only when it is doubtful: no model, an
+    implausible focal, or checks that QA would reject.
     """
     from PIL import Image  # noqa: F401  (Pillow before pycolmap)
     import pycolmap
@@ -41,32 +51,69 @@ def run_sfm(job: SfmJob) -> SfmResult:
     db_path = fresh_database(work)
     timings: Dict[str, float] = {}
     t0 = time.perf_counter()
+    restart_deadline = t0 + RESTART_SHARE_OF_BUDGET * opts.time_budget_s
     match = extract_features(db_path, job.image_dir, names, frame.camera, opts, job.mask_dir, frame.to_work, work)
     timings["features_s"] = time.perf_counter() - t0
-    tried = map_sequential_then_exhaustive(db_path, job.image_dir, names, frame.camera, opts, work, match, timings)
+    deadline = t0 + opts.time_budget_s - CHECKS_RESERVE_S
+    try:
+        tried = map_sequential_then_exhaustive(db_path, job.image_dir, names, frame.camera, opts, work, match, timings,
+                                               deadline)
+    except BudgetSpent as exc:
+        return SfmResult(False, f"gave up: budget ({exc}; sfm.time_budget_s allows more)", num_images=len(names),
+                         timings_s=timings, camera=_camera_record(job.camera, frame.sigma, []))
     chosen = max(tried, key=lambda m: (m.registered, m.kind == "sequential"))
     best = chosen.model
     attempts = [attempt(best, frame.camera.focal_prior_px, frame.camera.focal_source)]
-    if needs_restart(best, frame.camera, opts, len(names)):
+    refined = _checked(best, job.camera, opts, frame.sigma, timings)
+    if needs_restart(best, frame.camera) or _doubtful(refined, job.camera):
         t1 = time.perf_counter()
         if chosen.kind != tried[-1].kind:  # the database holds the other matching: redo the winner's
             clear_matches(db_path)
             match(chosen.kind)
-        best, more = restart(db_path, job.image_dir, work / f"sparse-{chosen.kind}-restarts", frame.camera, opts, best)
+        first = best
+        best, more = restart(db_path, job.image_dir, work / f"sparse-{chosen.kind}-restarts", frame.camera, opts, best,
+                             restart_deadline)
         attempts += more
         timings["mapping_restarts_s"] = time.perf_counter() - t1
+        if best is not first:
+            refined = _checked(best, job.camera, opts, frame.sigma, timings)
+    if best is not None and best.num_reg_images() < len(names):
+        t3 = time.perf_counter()
+        grown = register_leftovers(db_path, job.image_dir, work / "sparse-leftovers", frame.camera, opts, best, len(names),
+                                   deadline)
+        timings["mapping_leftovers_s"] = time.perf_counter() - t3
+        if grown is not best:
+            attempts.append(dict(attempt(grown, model_focal(best), "leftovers"), registered_before=best.num_reg_images()))
+            best, refined = grown, _checked(grown, job.camera, opts, frame.sigma, timings)
     label = f"sequential-{opts.overlap}" if chosen.kind == "sequential" else "exhaustive (sequential registered too few)"
     cam_record = _camera_record(job.camera, frame.sigma, attempts_in_source_frame(attempts, frame.sigma))
     if best is None:
         return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
                          verified_pairs=chosen.verified, timings_s=timings, camera=cam_record)
-    t2 = time.perf_counter()
-    cam_record.update(_refined_camera(best, job.camera, opts, frame.sigma))
-    timings["camera_checks_s"] = time.perf_counter() - t2
+    cam_record.update(refined)
     R = registered_rotations(best)
     return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
                      mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
                      verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record)
+
+
+def _checked(model, source: SourceCamera, opts: SfmOptions, sigma: float, timings: Dict[str, float]) -> Dict[str, Any]:
+    """:func:`_refined_camera` of ``model`` (empty without a model), its time added to
+    ``timings["camera_checks_s"]``."""
+    if model is None:
+        return {}
+    t = time.perf_counter()
+    refined = _refined_camera(model, source, opts, sigma)
+    timings["camera_checks_s"] = timings.get("camera_checks_s", 0.0) + time.perf_counter() - t
+    return refined
+
+
+def _doubtful(refined: Dict[str, Any], source: SourceCamera) -> bool:
+    """An unknown camera whose checks fail QA's camera judgement (:func:`builders.qa.camera_problem`)."""
+    if not refined or source.given:
+        return False
+    fit = CameraFit(False, refined["focal_refined_px"], CameraChecks.from_dict(refined["checks"]), source.distortion)
+    return camera_problem(fit) is not None
 
 
 def _camera_record(source: SourceCamera, sigma: float, attempts: List[Dict[str, Any]]) -> Dict[str, Any]:
