@@ -48,7 +48,7 @@ def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     return m
 
 
-def _rebundle_fixed(model, opts: SfmOptions, focal_px: float, distortion: bool, steps: int = 3):
+def _rebundle_fixed(model, opts: SfmOptions, focal_px: float, distortion: bool, steps: int = 2):
     """A copy of ``model`` re-adjusted with the focal *fixed*, moved to ``focal_px`` in
     ``steps`` geometric steps (each followed by bundle adjustment, so that the points follow the
     camera instead of landing behind it)."""
