@@ -10,7 +10,7 @@ from typing import Any
 __version__ = "0.1.0"
 
 from .errors import AcciturnError, AcciturnWarning, ReleaseError  # noqa: E402
-from .dataset import AcciTurnDataset, IndexSampler, load  # noqa: E402
+from .dataset import AcciTurnDataset, IndexSampler, ReadOptions, load  # noqa: E402
 from .release import Release, Selection, open_release  # noqa: E402
 
 
@@ -23,4 +23,4 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = ["__version__", "load", "download", "open_release", "Release", "ReleaseError", "AcciTurnDataset",
-           "IndexSampler", "Selection", "AcciturnError", "AcciturnWarning"]
+           "IndexSampler", "ReadOptions", "Selection", "AcciturnError", "AcciturnWarning"]

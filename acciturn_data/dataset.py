@@ -5,31 +5,40 @@ Filters are resolved on ``index.parquet`` before any shard is touched
 (:mod:`acciturn_data.release`); only the shards that hold selected samples are opened (or
 downloaded, for remote sources). Map-style access (``ds[i]``) reads one sample's members by
 their byte ranges; streaming (``iter(ds)``) reads each run of consecutive selected samples with
-one read. Every sample's bytes are checked against its sha256 in the index and every record
-against the sample schema, and errors name the shard and sample. Only JPEG, PNG and JSON
-members listed in the index are ever decoded.
+one read. Every sample's bytes are checked on every read against their checksum in the index
+(``sample_xxh3_128``, or ``sample_sha256`` in releases before schema 1.3.0; see
+:mod:`acciturn_data.hashing`) and every record against the sample schema, and errors name the
+shard and sample. Only JPEG, PNG and JSON members listed in the index are ever decoded.
+
+A dataset's read options live in one :class:`ReadOptions` (``ds.options``); streaming is a
+chain of small generators, as in WebDataset: read runs of adjacent samples → decode each
+sample → mix them in a shuffle buffer.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 import io
 import os
 import sys
 import tarfile
+import warnings
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import pyarrow as pa
 from PIL import Image, UnidentifiedImageError
 
-from .errors import ReleaseError, SelectionError
-from .format import INDEX, MEMBER_SUFFIX, SPLITS
-from .hashing import sha256_bytes
+from .errors import ConfigError, EmptySelectionWarning, ReleaseError, SelectionError
+from .format import (INDEX, INDEX_STORAGE_COLUMNS, MEMBER_SUFFIX, SAMPLE_SHA256, SAMPLE_XXH3_128, SPLITS,
+                     index_added_column_problems)
+from .hashing import sample_checksum_matches
 from .partition import clip_owner, part_number, run_starts, split_part
 from .release import Release, Selection, open_release, unheld_problem
-from .sample_fields import SampleFields
+from .sample_fields import Feature, SampleFields, sample_features
 from .schema import SchemaError, parse_record, record_errors
 from .sources import Source
 
@@ -66,11 +75,15 @@ def header_problem(block: "bytes | memoryview", name: str, size: int) -> Optiona
 @dataclass(frozen=True)
 class ReadOptions:
     """How a dataset reads its samples (the keyword options of :func:`load` other than the
-    source and the filters): ``shuffle``/``seed``/``shuffle_buffer`` (streaming order),
-    ``decode_mask``, ``transform`` (applied to each sample dict), ``validate_records``,
-    ``rank``/``world_size`` (None: torch.distributed or ``$RANK``/``$WORLD_SIZE``),
-    ``partition`` (``"sample"`` or ``"video"``), ``format`` (None or ``"torch"``) and
-    ``image_size`` (the letterbox size of ``format="torch"``)."""
+    source and the filters), stated once: :func:`load`'s signature and
+    :class:`AcciTurnDataset` take their names and defaults from here.
+
+    ``shuffle``/``seed``/``shuffle_buffer`` (streaming order), ``decode_mask``, ``transform``
+    (applied to each sample dict), ``validate_records``, ``rank``/``world_size`` (None:
+    torch.distributed or ``$RANK``/``$WORLD_SIZE``), ``partition`` (``"sample"`` or
+    ``"video"``), ``format`` (None or ``"torch"``) and ``image_size`` (the letterbox size of
+    ``format="torch"``). A value these do not allow raises
+    :class:`~acciturn_data.errors.ConfigError` when the options are made."""
 
     shuffle: bool = False
     seed: int = 0
@@ -84,11 +97,34 @@ class ReadOptions:
     format: Optional[str] = None
     image_size: int = 224
 
-    def check(self) -> None:
+    def __post_init__(self) -> None:
         if self.partition not in ("sample", "video"):
-            raise ValueError(f"partition must be 'sample' or 'video', not {self.partition!r}")
+            raise ConfigError(f"read options: partition must be 'sample' or 'video', not {self.partition!r}")
         if self.format not in (None, "torch"):
-            raise ValueError(f"format must be None or 'torch', not {self.format!r}")
+            raise ConfigError(f"read options: format must be None or 'torch', not {self.format!r}")
+        if isinstance(self.image_size, bool) or not isinstance(self.image_size, (int, np.integer)) or self.image_size < 1:
+            raise ConfigError(f"read options: image_size must be a positive integer, not {self.image_size!r}")
+        object.__setattr__(self, "image_size", int(self.image_size))
+
+    @classmethod
+    def names(cls) -> Tuple[str, ...]:
+        """The option names, in declaration order."""
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def updated(cls, base: Optional["ReadOptions"], settings: Dict[str, Any], where: str) -> "ReadOptions":
+        """``base`` (or the defaults) with ``settings`` (option name -> value) replaced; a name
+        that is no option raises ``TypeError`` naming ``where`` (e.g. ``"load()"``) and the options."""
+        unknown = sorted(set(settings) - set(cls.names()))
+        if unknown:
+            raise TypeError(f"{where} got an unexpected keyword argument {unknown[0]!r} "
+                            f"(read options are {', '.join(cls.names())})")
+        if base is None:
+            return cls(**settings)
+        return replace(base, **settings) if settings else base
+
+
+_OPTION_NAMES = frozenset(ReadOptions.names())
 
 
 class AcciTurnDataset:
@@ -104,29 +140,35 @@ class AcciTurnDataset:
     so every sample is seen exactly once per epoch across ranks and DataLoader workers. With
     ``shuffle`` the clip order is drawn from ``(seed, epoch)`` and samples are mixed in a
     buffer of ``shuffle_buffer`` drawn from ``(seed, epoch, part)``; call :meth:`set_epoch`.
+
+    The read options are one :class:`ReadOptions`, ``ds.options``; each is also readable as an
+    attribute (``ds.shuffle``, ``ds.format``, ...).
     """
+
+    options: ReadOptions
 
     def __init__(self, release: Release, rows: pa.Table, options: Optional[ReadOptions] = None, *,
                  selection: Optional[Dict[str, Any]] = None, **settings: Any) -> None:
-        """``options`` (or its fields as keyword ``settings``) say how samples are read."""
-        opts = options if options is not None else ReadOptions(**settings)
-        if options is not None and settings:
-            opts = replace(options, **settings)
-        opts.check()
-        for f in fields(ReadOptions):
-            setattr(self, f.name, getattr(opts, f.name))
-        self.image_size = int(self.image_size)
+        """``options`` (or the defaults), with any of its fields given as keyword ``settings``
+        replaced, say how samples are read."""
+        self.options = ReadOptions.updated(options, settings, "AcciTurnDataset()")
         self.selection: Dict[str, Any] = dict(selection or {})
         self.release = release
         self.rows = rows
         self._epoch = _SharedEpoch()
-        cols = rows.select(["key", "video_id", "frame_index", "shard", "sample_offset", "sample_size", "sample_sha256",
+        where = f"{release.files.describe()}/{INDEX}"
+        problems = index_added_column_problems(rows.schema, where)
+        if problems:
+            raise ReleaseError("; ".join(problems))
+        cols = rows.select(["key", "video_id", "frame_index", "shard", "sample_offset", "sample_size", SAMPLE_SHA256,
                             *(f"{m}_{what}" for m in MEMBER_SUFFIX for what in ("offset", "size"))]).to_pydict()
         self.keys: List[str] = cols["key"]
         self.video_ids: List[str] = cols["video_id"]
         self.frame_indices = np.asarray(cols["frame_index"], dtype=np.int64)
         self._shard: List[str] = cols["shard"]
-        self._span = (cols["sample_offset"], cols["sample_size"], cols["sample_sha256"])
+        # per sample: offset, size, sha256 and the fast checksum (None where the index has none)
+        fast = rows[SAMPLE_XXH3_128].to_pylist() if SAMPLE_XXH3_128 in rows.column_names else [None] * rows.num_rows
+        self._span = (cols["sample_offset"], cols["sample_size"], cols[SAMPLE_SHA256], fast)
         self._loc = {m: (cols[f"{m}_offset"], cols[f"{m}_size"]) for m in MEMBER_SUFFIX}
         self.shards = sorted(set(self._shard))
         self._checked = bytearray(len(self.keys))  # records already validated in this process
@@ -156,18 +198,31 @@ class AcciTurnDataset:
         return (f"AcciTurnDataset(source={self.release.files.describe()!r}, release='{self.release.name} "
                 f"{self.release.version}', split={self.selection.get('split')!r}, filters={filters}, "
                 f"samples={len(self)}, clips={len(set(self.video_ids))}"
-                + (f", format={self.format!r}" if self.format else "") + ")")
+                + (f", format={self.options.format!r}" if self.options.format else "") + ")")
+
+    def __getattr__(self, name: str) -> Any:
+        """The read options as attributes: ``ds.shuffle`` is ``ds.options.shuffle``."""
+        options = self.__dict__.get("options")
+        if options is not None and name in _OPTION_NAMES:
+            return getattr(options, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
-    def features(self) -> Dict[str, str]:
-        """What each field of a sample holds: type, shape, units and frame."""
-        if self.format == "torch":
-            return dict(FEATURES, **TORCH_FEATURES, image=TORCH_FEATURES["image"].format(size=self.image_size))
-        return dict(FEATURES)
+    def features(self) -> Dict[str, Feature]:
+        """What each field of a sample holds, as a :class:`~acciturn_data.sample_fields.Feature`
+        (kind, dtype, shape, nullable, unit, description) per field, for this dataset's format
+        (``format="torch"``: tensors, the image ``image_size`` square)."""
+        return sample_features(self.options.format, self.options.image_size)
 
-    def to_pandas(self) -> Any:
-        """The selected rows of ``index.parquet`` as a ``pandas.DataFrame`` (needs pandas)."""
-        return self.rows.to_pandas()
+    def to_pandas(self, *, storage_columns: bool = False) -> Any:
+        """The selected rows of ``index.parquet`` as a ``pandas.DataFrame`` (needs pandas): the
+        sample's fields (key, clip, frame, split, category, rotations, angles, calibration
+        error). ``storage_columns=True`` keeps the columns that say where a sample's bytes lie
+        and their checksums (``format.INDEX_STORAGE_COLUMNS``: shard, offsets, sizes, hashes)."""
+        rows = self.rows
+        if not storage_columns:
+            rows = rows.select([c for c in rows.column_names if c not in INDEX_STORAGE_COLUMNS])
+        return rows.to_pandas()
 
     def subset(self, positions: Sequence[int]) -> "AcciTurnDataset":
         """A dataset over the samples at ``positions`` (in that order), with the same options."""
@@ -176,10 +231,82 @@ class AcciTurnDataset:
             raise IndexError(f"positions out of range for {len(self)} samples")
         return AcciTurnDataset(self.release, self.rows.take(pa.array(idx)), self.options, selection=self.selection)
 
+    def filter(self, condition: Any = None, /, *, batched: bool = False, **equals: Any) -> "AcciTurnDataset":
+        """A dataset over the samples whose ``index.parquet`` row passes, in the same order and
+        with the same options; no shard is read.
+
+        ``condition`` is a function of one row (a dict of the index columns, e.g.
+        ``lambda row: row["cali_err_deg"] < 5``), with ``batched=True`` a function of all
+        rows at once (a dict of column name -> list) returning one truth value per row, or a
+        ``pyarrow.compute`` expression (``pc.field("azimuth_deg") > 0``). Keywords keep rows
+        whose column equals the value, or is one of the values given as a list, tuple or set
+        (``category="car"``, ``video_id=["a", "b"]``). Conditions and keywords combine with
+        *and*. A column the index does not have raises
+        :class:`~acciturn_data.errors.SelectionError` listing the columns; a filter that keeps
+        nothing warns (:class:`~acciturn_data.errors.EmptySelectionWarning`)."""
+        import pyarrow.compute as pc
+
+        columns = self.rows.column_names
+        unknown = sorted(set(equals) - set(columns))
+        if unknown:
+            raise SelectionError(f"filter(): no index column {unknown[0]!r}; the columns are {', '.join(columns)}")
+        keep = np.ones(len(self), dtype=bool)
+        for name, value in equals.items():
+            values = list(value) if isinstance(value, (list, tuple, set, frozenset)) else [value]
+            column = self.rows[name]
+            try:
+                wanted = pa.array(values, type=column.type)
+            except (pa.ArrowException, TypeError, ValueError) as exc:
+                raise SelectionError(f"filter(): {name}={value!r} is not a value of column {name} "
+                                     f"({column.type}): {exc}") from None
+            keep &= np.asarray(pc.fill_null(pc.is_in(column, value_set=wanted), False))
+        if isinstance(condition, pc.Expression):
+            numbered = self.rows.append_column("__position", pa.array(np.arange(len(self), dtype=np.int64)))
+            try:
+                kept = numbered.filter(condition)["__position"].to_numpy()
+            except (pa.ArrowException, KeyError, TypeError) as exc:
+                raise SelectionError(f"filter(): the expression cannot be evaluated on {INDEX} ({exc}); the "
+                                     f"columns are {', '.join(columns)}") from None
+            hit = np.zeros(len(self), dtype=bool)
+            hit[kept] = True
+            keep &= hit
+        elif callable(condition):
+            if batched:
+                got = np.asarray(condition(self.rows.to_pydict()), dtype=bool).reshape(-1)
+                if len(got) != len(self):
+                    raise SelectionError(f"filter(batched=True): the function gave {len(got)} values for {len(self)} rows")
+                keep &= got
+            else:
+                keep &= np.fromiter((bool(condition(row)) for row in self.rows.to_pylist()), dtype=bool, count=len(self))
+        elif condition is not None:
+            raise TypeError(f"filter(): the condition must be a function or a pyarrow.compute expression, not "
+                            f"{type(condition).__name__}")
+        if len(self) and not keep.any():
+            warnings.warn(f"filter() keeps none of the {len(self)} samples", EmptySelectionWarning, stacklevel=2)
+        return self.subset(np.flatnonzero(keep))
+
+    def with_format(self, format: Optional[str] = None, *, image_size: Optional[int] = None) -> "AcciTurnDataset":
+        """The same samples in another ``format`` (None: PIL images and arrays; ``"torch"``:
+        tensors, see :mod:`acciturn_data.torch`), ``image_size`` kept unless given; the epoch
+        and the records already parsed are shared with this dataset."""
+        settings: Dict[str, Any] = {"format": format}
+        if image_size is not None:
+            settings["image_size"] = image_size
+        view = type(self).__new__(type(self))
+        view.__dict__.update(self.__getstate__())
+        view.options = ReadOptions.updated(self.options, settings, "with_format()")
+        if "_sample_fields" in self.__dict__:
+            view._sample_fields = self._sample_fields
+        return view
+
     @property
-    def options(self) -> ReadOptions:
-        """How this dataset reads its samples (see :class:`ReadOptions`)."""
-        return ReadOptions(**{f.name: getattr(self, f.name) for f in fields(ReadOptions)})
+    def collate_fn(self) -> Callable[[Sequence[Any]], Any]:
+        """A ``collate_fn`` for ``torch.utils.data.DataLoader`` that batches this dataset's
+        samples in either format: :func:`acciturn_data.torch.collate` with this dataset's
+        ``image_size`` (imports torch)."""
+        from .torch import collate
+
+        return functools.partial(collate, image_size=self.options.image_size)
 
     def position(self, key: str) -> int:
         """Position of the sample whose key is ``key`` (``KeyError`` when it is not selected)."""
@@ -250,13 +377,15 @@ class AcciTurnDataset:
 
     def _sample_bytes(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> memoryview:
         """The sample's byte span (its members and the tar headers between them), checked
-        against ``sample_sha256``; ``buf`` is an already-read region starting at ``base``."""
+        against its checksums in the index (:func:`~acciturn_data.hashing.sample_checksum_matches`:
+        ``sample_xxh3_128``, else ``sample_sha256``); ``buf`` is an already-read region
+        starting at ``base``."""
         lo, size = self._span[0][i], self._span[1][i]
         shard = self._shard[i]
         data = memoryview(buf)[lo - base : lo - base + size] if buf is not None else memoryview(self._read(shard, lo, size))
         if len(data) != size:
             raise ReleaseError(f"{self._path(shard)}: truncated in sample {self.keys[i]}")
-        if sha256_bytes(data) != self._span[2][i]:
+        if not sample_checksum_matches(data, self._span[2][i], self._span[3][i]):
             if buf is not None:  # part of a longer read: read the sample again on its own
                 return self._sample_bytes(i)
             if shard not in self._repaired and self.release.repair(shard):
@@ -265,7 +394,9 @@ class AcciTurnDataset:
                 return self._sample_bytes(i)
             raise ReleaseError(
                 f"{self._path(shard)}: sample {self.keys[i]} (bytes {lo}-{lo + size}: "
-                f"{', '.join(self._member_names(i))}) does not match its sha256 in {INDEX} (corrupt shard)"
+                f"{', '.join(self._member_names(i))}) does not match its "
+                f"{SAMPLE_SHA256 if self._span[3][i] is None else f'{SAMPLE_XXH3_128} and {SAMPLE_SHA256}'} in {INDEX} "
+                "(corrupt shard)"
             )
         return data
 
@@ -307,7 +438,7 @@ class AcciTurnDataset:
             record = parse_record(self._member(i, "json", data) or b"", where)
         except SchemaError as exc:
             raise ReleaseError(str(exc)) from None
-        if self.validate_records and not self._checked[i]:
+        if self.options.validate_records and not self._checked[i]:
             errors = record_errors("sample", record, fast=True)
             if errors:
                 raise ReleaseError(f"{where} violates the sample schema: " + "; ".join(errors))
@@ -378,7 +509,7 @@ class AcciTurnDataset:
 
     def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
         key = self.keys[i]
-        data = self._sample_bytes(i, buf, base)  # sha256-checked on every read
+        data = self._sample_bytes(i, buf, base)  # checksum-checked on every read
         fields = self._fields()
         if not fields.parsed[i]:
             self._check_record(i, data, fields, buf, base)
@@ -391,18 +522,19 @@ class AcciTurnDataset:
         except (OSError, SyntaxError, ValueError) as exc:
             raise ReleaseError(f"{self._where(i, 'jpg')}: unreadable JPEG ({exc})") from None
         mask = None
-        if self.decode_mask and self._loc["mask"][0][i] is not None:
+        if self.options.decode_mask and self._loc["mask"][0][i] is not None:
             try:
                 mask = self._open_image(i, data, "mask", "PNG", image.size).convert("L")
             except (OSError, SyntaxError, ValueError) as exc:
                 raise ReleaseError(f"{self._where(i, 'mask')}: unreadable PNG ({exc})") from None
         sample = {"key": key, "image": image, "mask": mask, **fields.fields(i)}
-        if self.transform is not None:
-            sample = self.transform(sample)
-        if self.format == "torch":
+        options = self.options
+        if options.transform is not None:
+            sample = options.transform(sample)
+        if options.format == "torch":
             from .torch import to_torch
 
-            sample = to_torch(sample, self.image_size)
+            sample = to_torch(sample, options.image_size)
         return sample
 
     def __getitem__(self, i: Union[int, slice, str]) -> Any:
@@ -422,9 +554,9 @@ class AcciTurnDataset:
     def epoch_order(self) -> np.ndarray:
         """This epoch's sample order (positions into the selection), clips kept contiguous."""
         n = len(self)
-        if not self.shuffle or n == 0:
+        if not self.options.shuffle or n == 0:
             return np.arange(n)
-        rng = np.random.default_rng([self.seed, self.epoch])
+        rng = np.random.default_rng([self.options.seed, self.epoch])
         starts = run_starts(self.video_ids)
         bounds = np.r_[starts, n]
         order = rng.permutation(len(starts))
@@ -432,9 +564,9 @@ class AcciTurnDataset:
 
     def part(self) -> Tuple[np.ndarray, int]:
         """Positions this process reads this epoch, and the part's number (rank × workers + worker)."""
-        number, parts = part_number(self.rank, self.world_size)
+        number, parts = part_number(self.options.rank, self.options.world_size)
         order = self.epoch_order()
-        if self.partition == "sample":
+        if self.options.partition == "sample":
             return split_part(order, number, parts), number
         # whole clips per part: a clip goes to the part in which its first sample falls
         return order[clip_owner(np.asarray(self.video_ids)[order], parts) == number], number
@@ -456,28 +588,31 @@ class AcciTurnDataset:
         if run:
             yield shard, start, end, run
 
-    def __iter__(self) -> Iterator[Any]:
-        positions, number = self.part()
-        rng = np.random.default_rng([self.seed, self.epoch, number]) if self.shuffle else None
-        buffer: List[Any] = []
-        scratch = bytearray(0)  # this iteration's read buffer, reused from run to run
+    def _read_runs(self, positions: np.ndarray) -> Iterator[Tuple[memoryview, int, List[int]]]:
+        """Stage 1 of streaming: each run of ``positions`` read with one read, as (the bytes,
+        their offset in the shard, the run's positions). The bytes lie in one buffer reused
+        from run to run, so a consumer is done with a run before it asks for the next."""
+        scratch = bytearray(0)
         for shard, start, end, run in self._runs(positions):
             if len(scratch) < end - start:
                 scratch = bytearray(max(end - start, self._RUN_BYTES))
-            buf = self._read_into(shard, start, end - start, scratch)
+            yield self._read_into(shard, start, end - start, scratch), start, run
+
+    def _decode_runs(self, runs: Iterable[Tuple[memoryview, int, List[int]]]) -> Iterator[Any]:
+        """Stage 2 of streaming: every sample of each run, checked and decoded (see ``ds[i]``)."""
+        for buf, start, run in runs:
             for i in run:
-                sample = self._decode(i, buf, start)
-                if rng is None or self.shuffle_buffer <= 1:
-                    yield sample
-                    continue
-                buffer.append(sample)
-                if len(buffer) >= self.shuffle_buffer:
-                    j = int(rng.integers(len(buffer)))
-                    buffer[j], buffer[-1] = buffer[-1], buffer[j]
-                    yield buffer.pop()
-        if rng is not None:
-            rng.shuffle(buffer)
-        yield from buffer
+                yield self._decode(i, buf, start)
+
+    def __iter__(self) -> Iterator[Any]:
+        """Stream this process's part of the epoch: read runs → decode → shuffle buffer."""
+        positions, number = self.part()
+        samples = self._decode_runs(self._read_runs(positions))
+        options = self.options
+        if options.shuffle and options.shuffle_buffer > 1:
+            samples = shuffle_buffer(samples, options.shuffle_buffer,
+                                     np.random.default_rng([options.seed, self.epoch, number]))
+        yield from samples
 
     def stream(self) -> "AcciTurnDataset":
         """This dataset as a ``torch.utils.data.IterableDataset`` when torch is imported.
@@ -500,6 +635,21 @@ class AcciTurnDataset:
 
 
 _TORCH_STREAM_CLASSES: Dict[int, type] = {}
+
+
+def shuffle_buffer(samples: Iterable[Any], size: int, rng: np.random.Generator) -> Iterator[Any]:
+    """Stage 3 of streaming: ``samples`` mixed in a buffer of ``size`` (each new sample swaps
+    into a random place and the last one leaves, as WebDataset's ``shuffle``); the rest, shuffled,
+    at the end. Deterministic given ``rng``."""
+    buffer: List[Any] = []
+    for sample in samples:
+        buffer.append(sample)
+        if len(buffer) >= size:
+            j = int(rng.integers(len(buffer)))
+            buffer[j], buffer[-1] = buffer[-1], buffer[j]
+            yield buffer.pop()
+    rng.shuffle(buffer)
+    yield from buffer
 
 
 class _SharedEpoch:
@@ -529,39 +679,6 @@ class _SharedEpoch:
             self._value = state["shared"]
         else:
             self.__init__(state["epoch"])
-
-
-FEATURES: Dict[str, str] = {
-    "key": "str: <video_id>__<frame_index:06d>, unique in the release",
-    "video_id": "str: the clip",
-    "frame_index": "int: frame number in the source clip",
-    "category": "str: object category (e.g. car)",
-    "split": "str: train | val | test",
-    "image": "PIL.Image RGB: the object crop",
-    "mask": "PIL.Image L or None: object mask of the crop (255 = object), only with decode_mask=True",
-    "R_sfm": "float64 (3, 3): SfM rotation, camera-from-object, OpenCV axes, in the clip's own SfM frame",
-    "R_cali": "float64 (3, 3) or None: calibrated rotation R_sfm @ delta_R (calibrated releases)",
-    "R_gt": "float64 (3, 3) or None: ground-truth rotation (synthetic clips only)",
-    "K": "float64 (3, 3) or None: intrinsics of the crop, pixels",
-    "azimuth_deg": "float or None: azimuth of R_cali, degrees",
-    "elevation_deg": "float or None: elevation of R_cali, degrees",
-    "inplane_deg": "float or None: in-plane rotation of R_cali, degrees",
-    "cali_err_deg": "float or None: the clip's calibration error, degrees",
-    "bbox_xyxy": "4 floats: the crop's box in the source frame, pixels (x1, y1, x2, y2)",
-}
-TORCH_FEATURES: Dict[str, str] = {
-    "image": "torch.float32 (3, {size}, {size}): the crop letterboxed (longer side to {size}, zero-padded), values in [0, 1]",
-    "mask": "torch.bool (image_size, image_size), letterboxed like the image; absent without decode_mask=True",
-    "R_sfm": "torch.float64 (3, 3)",
-    "R_cali": "torch.float64 (3, 3); NaN when absent",
-    "R_gt": "torch.float64 (3, 3); NaN when absent",
-    "K": "torch.float64 (3, 3); NaN when absent (not adjusted to the letterbox)",
-    "azimuth_deg": "float; NaN when absent",
-    "elevation_deg": "float; NaN when absent",
-    "inplane_deg": "float; NaN when absent",
-    "cali_err_deg": "float; NaN when absent",
-    "bbox_xyxy": "torch.float64 (4,)",
-}
 
 
 def _reduce_stream(view: AcciTurnDataset) -> Tuple[Callable[..., Any], Tuple[Dict[str, Any]]]:
@@ -643,18 +760,10 @@ def load(
     version: Optional[str] = None,
     categories: Optional[Sequence[str]] = None,
     video_ids: Optional[Sequence[str]] = None,
-    shuffle: bool = False,
-    seed: int = 0,
-    shuffle_buffer: int = 1000,
-    decode_mask: bool = False,
-    transform: Optional[Callable[[Dict[str, Any]], Any]] = None,
-    validate_records: bool = True,
-    rank: Optional[int] = None,
-    world_size: Optional[int] = None,
-    partition: str = "sample",
-    format: Optional[str] = None,
-    image_size: int = 224,
     selection: Optional[Selection] = None,
+    options: Optional[ReadOptions] = None,
+    transfer: Optional[Any] = None,
+    **read_options: Any,
 ) -> AcciTurnDataset:
     """Select samples of a release and return a dataset over them:
     ``load(source, split="train", max_cali_err=None, *, ...)``.
@@ -676,17 +785,25 @@ def load(
     holding selected samples are ever opened or fetched.
     ``shuffle`` (default False, as for :class:`IndexSampler`) shuffles the streaming order.
     ``selection`` (a :class:`~acciturn_data.release.Selection`) may stand for ``split``,
-    ``max_cali_err``, ``categories`` and ``video_ids`` together.
+    ``max_cali_err``, ``categories`` and ``video_ids`` together. ``transfer`` (a
+    :class:`~acciturn_data.transfer.TransferConfig`) sets a remote source's network settings
+    (cache, offline, deadlines, size limits); by default they come from the environment.
     ``format="torch"`` returns samples that ``torch.utils.data.default_collate`` can batch (see
     :func:`acciturn_data.torch.to_torch`; the image letterboxed to ``image_size``), applied after
     ``transform``.
+    The read options are the fields of :class:`ReadOptions` (``shuffle``, ``seed``,
+    ``shuffle_buffer``, ``decode_mask``, ``transform``, ``validate_records``, ``rank``,
+    ``world_size``, ``partition``, ``format``, ``image_size``), given as keywords, as
+    ``options=ReadOptions(...)``, or both (the keywords replace those fields); this function's
+    signature lists them with ReadOptions' defaults.
     """
     split, max_cali_err, source = _positional(args, split, max_cali_err, source)
+    read = ReadOptions.updated(options, read_options, "load()")
     if selection is None:
         selection = Selection("train" if split is _UNSET else split, max_cali_err, categories, video_ids)
     elif split is not _UNSET or any(v is not None for v in (max_cali_err, categories, video_ids)):
         raise TypeError("load(): give either selection= or split/max_cali_err/categories/video_ids, not both")
-    release = open_release(source, version=version)
+    release = open_release(source, version=version, transfer=transfer)
     rows = release.select(selection)
     what = ", ".join(f"{k}={v!r}" for k, v in selection.as_dict().items() if v is not None) or "split=None"
     problem = unheld_problem(release, rows, what)
@@ -694,6 +811,17 @@ def load(
         raise ReleaseError(problem)
     if hasattr(release.files, "select"):  # remote sources fetch only the selected samples
         release.files.select(rows)
-    options = ReadOptions(shuffle, seed, shuffle_buffer, decode_mask, transform, validate_records, rank, world_size,
-                          partition, format, image_size)
-    return AcciTurnDataset(release, rows, options, selection=selection.as_dict())
+    return AcciTurnDataset(release, rows, read, selection=selection.as_dict())
+
+
+def _signature_with_options(function: Callable[..., Any]) -> inspect.Signature:
+    """``function``'s signature with its ``**read_options`` spelt out as the keyword-only
+    fields of :class:`ReadOptions`, their defaults and types taken from it."""
+    sig = inspect.signature(function)
+    params = [p for p in sig.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    params += [inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default, annotation=f.type)
+               for f in fields(ReadOptions)]
+    return sig.replace(parameters=params)
+
+
+load.__signature__ = _signature_with_options(load)  # type: ignore[attr-defined]

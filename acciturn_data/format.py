@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import pyarrow as pa
 
@@ -43,7 +43,6 @@ _ID = re.compile(r"^[A-Za-z0-9_-]{1,80}$")
 # a 3×3 rotation, row-major, float64
 MATRIX = pa.list_(pa.list_(pa.float64(), 3), 3)
 # ``index.parquet``: one row per sample, sorted by (split, video_id, frame_index)
-
 INDEX_SCHEMA = pa.schema(
     [
         ("key", pa.string()),
@@ -55,6 +54,7 @@ INDEX_SCHEMA = pa.schema(
         ("sample_offset", pa.int64()),
         ("sample_size", pa.int64()),
         ("sample_sha256", pa.string()),
+        ("sample_xxh3_128", pa.string()),
         ("jpg_offset", pa.int64()),
         ("jpg_size", pa.int64()),
         ("json_offset", pa.int64()),
@@ -69,6 +69,26 @@ INDEX_SCHEMA = pa.schema(
         ("cali_err_deg", pa.float64()),
     ]
 )
+
+# index columns added in a later minor schema version (column -> the version): an index written
+# before lacks them, and a reader treats a missing one as a column of nulls
+INDEX_ADDED_COLUMNS = {"sample_xxh3_128": "1.3.0"}
+# the index's per-sample checksums: sha256 (always there) and the fast xxh3-128 (since 1.3.0)
+SAMPLE_SHA256 = "sample_sha256"
+SAMPLE_XXH3_128 = "sample_xxh3_128"
+# index columns that say where a sample's bytes lie and what they hash to (storage, not the
+# sample's fields): the shard, the span's and members' offsets and sizes, the checksums
+INDEX_STORAGE_COLUMNS = ("shard", "sample_offset", "sample_size", SAMPLE_SHA256, SAMPLE_XXH3_128,
+                         *(f"{member}_{what}" for member in MEMBER_SUFFIX for what in ("offset", "size")))
+
+
+def index_added_column_problems(schema: pa.Schema, where: str) -> List[str]:
+    """Problems with the columns of :data:`INDEX_ADDED_COLUMNS` that an index has: each one
+    present must have the type :data:`INDEX_SCHEMA` gives it (``where`` names the file)."""
+    return [f"{where}: column {name} is {schema.field(name).type}, the format says {INDEX_SCHEMA.field(name).type}"
+            for name in INDEX_ADDED_COLUMNS
+            if name in schema.names and not schema.field(name).type.equals(INDEX_SCHEMA.field(name).type)]
+
 
 # ``videos.parquet``: one row per clip, failed and rejected clips included
 VIDEO_SCHEMA = pa.schema(

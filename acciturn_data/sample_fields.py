@@ -3,16 +3,19 @@ as arrays; what only a sample's JSON record holds (``R_gt``, ``K``, ``bbox_xyxy`
 the record the first time this process reads it and kept.
 
 The index and the records are both covered by checksums (the index by the manifest, each record
-by its sample's sha256, which is checked on every read), so a record read again is the same
-record; the first read of each checks that the record and the index agree, field by field.
+by its sample's checksum in the index, which is checked on every read), so a record read again
+is the same record; the first read of each checks that the record and the index agree, field by field.
 Memory per selected sample and process: about 150 bytes for the index fields (arrays; split and
 category as codes; the clip ids are the dataset's own list; measured on 200,000 rows) and 176
 bytes reserved for the record-only fields, committed only for samples read.
 Matrices are ``(3, 3)`` float64, camera-from-object (docs/conventions.md); angles in degrees.
+
+:func:`sample_features` describes each field of a sample as a typed :class:`Feature`.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -151,8 +154,28 @@ class SampleFields:
     def image_size(self, i: int) -> Optional[Tuple[int, int]]:
         """(width, height) that sample ``i``'s record gives for its crop, once the record was
         kept; None when the record has no usable size."""
-        w, h = self.size[i]
-        return (int(w), int(h)) if w > 0 and h > 0 else None
+        size = self._views()["size"]
+        w, h = size[i, 0], size[i, 1]
+        return (w, h) if w > 0 and h > 0 else None
+
+    def _views(self) -> Dict[str, Any]:
+        """Memoryviews of the per-sample arrays, whose items index as Python numbers without a
+        numpy scalar in between (the same memory; made on first use, never pickled)."""
+        views = self.__dict__.get("_memoryviews")
+        if views is None:
+            views = {name: (memoryview(values), memoryview(valid)) for name, (values, valid) in self.numbers.items()}
+            views.update((f"{name}_valid", memoryview(valid)) for name, (_, valid) in self.matrices.items())
+            views.update((f"{name}_has", memoryview(has)) for name, has in self.record_has.items())
+            views.update((f"{name}_codes", memoryview(codes)) for name, (codes, _) in self.codes.items())
+            views["frame_index"] = memoryview(self.frame_index)
+            views["size"] = memoryview(self.size)
+            self._memoryviews = views
+        return views
+
+    def __getstate__(self) -> Dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_memoryviews", None)
+        return state
 
     def _text(self, i: int) -> Dict[str, Any]:
         out: Dict[str, Any] = {"video_id": self.video_ids[i], "frame_index": int(self.frame_index[i])}
@@ -182,13 +205,94 @@ class SampleFields:
         self.parsed[i] = 1
 
     def fields(self, i: int) -> Dict[str, Any]:
-        """Sample ``i``'s fields other than key, image and mask (fresh arrays: callers may modify them)."""
-        out = self._text(i)
+        """Sample ``i``'s fields other than key, image and mask (fresh arrays: callers may modify
+        them), in the order of :data:`FEATURES`. Called on every read, so it reads the arrays
+        through :meth:`_views`."""
+        views = self._views()
+        split_values, category_values = self.codes["split"][1], self.codes["category"][1]
+        out: Dict[str, Any] = {"video_id": self.video_ids[i], "frame_index": views["frame_index"][i],
+                               "split": split_values[views["split_codes"][i]],
+                               "category": category_values[views["category_codes"][i]]}
         for name in INDEX_MATRICES:
-            values, valid = self.matrices[name]
-            out[name] = values[i].copy() if valid[i] else None
+            out[name] = self.matrices[name][0][i].copy() if views[f"{name}_valid"][i] else None
         for name in RECORD_MATRICES:
-            out[name] = self.record_matrices[name][i].copy() if self.record_has[name][i] else None
-        out.update((name, self._number(name, i)) for name in INDEX_NUMBERS)
-        out["bbox_xyxy"] = self.bbox[i].tolist() if self.record_has["bbox_xyxy"][i] else None
+            out[name] = self.record_matrices[name][i].copy() if views[f"{name}_has"][i] else None
+        for name in INDEX_NUMBERS:
+            values, valid = views[name]
+            out[name] = values[i] if valid[i] else None
+        out["bbox_xyxy"] = self.bbox[i].tolist() if views["bbox_xyxy_has"][i] else None
         return out
+
+
+@dataclass(frozen=True)
+class Feature:
+    """What one field of a sample holds (``ds.features[name]``).
+
+    ``kind``: ``"value"`` (a scalar), ``"array"`` (a numpy array), ``"list"`` (a list of
+    numbers), ``"image"`` (a PIL image) or ``"tensor"`` (a torch tensor). ``dtype``: the
+    element type as numpy/torch name it (``"string"`` for text, ``"uint8"`` for image pixels).
+    ``shape``: the array shape, ``None`` for a scalar; ``None`` inside it for a size that varies
+    (image height and width). ``nullable``: the field may be ``None``. ``unit``: ``"deg"``,
+    ``"px"``, ``"rotation"`` or ``"-"``. ``description``: what it means (frames, conventions).
+    ``str(feature)`` is a one-line summary, and ``text in feature`` searches it."""
+
+    kind: str
+    dtype: str
+    shape: Optional[Tuple[Optional[int], ...]]
+    nullable: bool
+    unit: str
+    description: str
+
+    def __str__(self) -> str:
+        shape = "" if self.shape is None else " (" + ", ".join("?" if d is None else str(d) for d in self.shape) + ")"
+        return f"{self.kind} {self.dtype}{shape}{' or None' if self.nullable else ''}: {self.description}"
+
+    def __contains__(self, text: str) -> bool:
+        return text in str(self)
+
+
+_ROTATION = "camera-from-object, OpenCV axes"
+FEATURES: Dict[str, Feature] = {
+    "key": Feature("value", "string", None, False, "-", "<video_id>__<frame_index:06d>, unique in the release"),
+    "image": Feature("image", "uint8", (None, None, 3), False, "-", "PIL.Image RGB: the object crop"),
+    "mask": Feature("image", "uint8", (None, None), True, "-",
+                    "PIL.Image L: object mask of the crop (255 = object); None without decode_mask=True or a mask"),
+    "video_id": Feature("value", "string", None, False, "-", "the clip"),
+    "frame_index": Feature("value", "int64", None, False, "-", "frame number in the source clip"),
+    "split": Feature("value", "string", None, False, "-", "train | val | test"),
+    "category": Feature("value", "string", None, False, "-", "object category (e.g. car)"),
+    "R_sfm": Feature("array", "float64", (3, 3), False, "rotation", f"SfM rotation, {_ROTATION}, in the clip's own SfM frame"),
+    "R_cali": Feature("array", "float64", (3, 3), True, "rotation",
+                      f"calibrated rotation R_sfm @ delta_R, {_ROTATION} (calibrated releases)"),
+    "R_gt": Feature("array", "float64", (3, 3), True, "rotation", f"ground-truth rotation, {_ROTATION} (synthetic clips only)"),
+    "K": Feature("array", "float64", (3, 3), True, "px", "intrinsics of the crop, pixels"),
+    "azimuth_deg": Feature("value", "float64", None, True, "deg", "azimuth of R_cali, degrees"),
+    "elevation_deg": Feature("value", "float64", None, True, "deg", "elevation of R_cali, degrees"),
+    "inplane_deg": Feature("value", "float64", None, True, "deg", "in-plane rotation of R_cali, degrees"),
+    "cali_err_deg": Feature("value", "float64", None, True, "deg",
+                            "the clip's calibration error, degrees (NaN: not calibrated)"),
+    "bbox_xyxy": Feature("list", "float64", (4,), True, "px", "the crop's box in the source frame, pixels (x0, y0, x1, y1)"),
+}
+
+
+def sample_features(format: Optional[str] = None, image_size: int = 224) -> Dict[str, Feature]:
+    """The :class:`Feature` of every field of a sample in ``format`` (None: PIL images and numpy
+    arrays; ``"torch"``: what :func:`acciturn_data.torch.to_torch` gives, the image letterboxed
+    to ``image_size``), in the sample dict's order. A fresh dict: callers may modify it."""
+    if format != "torch":
+        return dict(FEATURES)
+    s = int(image_size)
+    out = dict(FEATURES)
+    out["image"] = Feature("tensor", "float32", (3, s, s), False, "-",
+                           f"the crop letterboxed (longer side to {s}, zero-padded), values in [0, 1]")
+    out["mask"] = Feature("tensor", "bool", (s, s), False, "-",
+                          "object mask letterboxed like the image; the key is absent without decode_mask=True or a mask")
+    for name in ("R_sfm", "R_cali", "R_gt", "K"):
+        note = "" if name == "R_sfm" else "; NaN when absent"
+        note += " (not adjusted to the letterbox)" if name == "K" else ""
+        out[name] = replace(FEATURES[name], kind="tensor", nullable=False, description=FEATURES[name].description + note)
+    for name in ("azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg"):
+        out[name] = replace(FEATURES[name], nullable=False, description=FEATURES[name].description + "; NaN when absent")
+    out["bbox_xyxy"] = replace(FEATURES["bbox_xyxy"], kind="tensor", nullable=False,
+                               description=FEATURES["bbox_xyxy"].description + "; NaN when absent")
+    return out

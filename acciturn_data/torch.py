@@ -7,6 +7,10 @@ both documented loaders work with torch's default collate::
     DataLoader(ds, batch_size=32, sampler=IndexSampler(len(ds), rank, world, shuffle=True))
     DataLoader(ds.stream(), batch_size=32, num_workers=2)
 
+Samples in the default format (PIL images, ``None`` for what is absent) batch with
+:func:`collate` (``DataLoader(ds, collate_fn=ds.collate_fn)``), which applies :func:`to_torch`
+to each and then the default collate.
+
 Crops differ in size, so the image is letterboxed: resized so that its longer side is
 ``image_size`` and zero-padded (centred) to ``image_size × image_size``; values are float32 in
 [0, 1], channels first (what ``torchvision.transforms.functional.to_tensor`` gives), not
@@ -22,13 +26,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 import torch
 from PIL import Image
 
-__all__ = ["letterbox", "image_to_tensor", "to_torch", "hub_weights_file", "torchvision_state_dict"]
+__all__ = ["letterbox", "image_to_tensor", "to_torch", "collate", "hub_weights_file", "torchvision_state_dict"]
 
 _MATRICES = ("R_sfm", "R_cali", "R_gt", "K")
 _FLOATS = ("azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
@@ -77,6 +81,20 @@ def to_torch(sample: Any, image_size: int = 224) -> Any:
         out["bbox_xyxy"] = torch.full((4,), math.nan, dtype=torch.float64) if box is None else torch.as_tensor(
             np.asarray(box, dtype=np.float64))
     return out
+
+
+def collate(batch: Sequence[Any], image_size: int = 224) -> Any:
+    """A batch of samples in either format (PIL images and arrays, or ``format="torch"``) as
+    ``torch.utils.data.default_collate`` batches them after :func:`to_torch`: images
+    ``(B, 3, S, S)`` letterboxed to ``image_size``, matrices ``(B, 3, 3)`` (NaN where absent),
+    numbers as float64 tensors, text as lists. Masks are batched when every sample has one and
+    left out otherwise (a batch mixing samples with and without masks has no mask)."""
+    from torch.utils.data import default_collate
+
+    samples = [to_torch(sample, image_size) for sample in batch]
+    if samples and all(isinstance(s, dict) for s in samples) and not all("mask" in s for s in samples):
+        samples = [{k: v for k, v in s.items() if k != "mask"} for s in samples]
+    return default_collate(samples)
 
 
 def hub_weights_file(weights: Any) -> Path:

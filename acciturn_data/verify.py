@@ -8,9 +8,11 @@ files (links, devices, GNU or PAX sparse files) or whose names repeat (plain Web
 would serve a different copy), members the index does not know, records that break the schema
 (or are JSON no reader should accept: nested too deeply, huge integers) or disagree with the
 index (NaN agrees with NaN), index rotations that are not rotations, and crops or masks whose
-image headers give another size than the record. Shard members are only hashed, parsed as
-JSON (``.json``) or read up to their image header (``.jpg``, ``.mask.png``; no pixel is
-decoded): nothing in a shard is ever unpickled or executed, and no byte range from the index
+image headers give another size than the record. Each sample's span is checked against both of
+its checksums in the index: ``sample_sha256`` and, where the index has it (schema 1.3.0 on),
+the fast ``sample_xxh3_128`` that the loader checks on every read. Shard members are only
+hashed, parsed as JSON (``.json``) or read up to their image header (``.jpg``,
+``.mask.png``; no pixel is decoded): nothing in a shard is ever unpickled or executed, and no byte range from the index
 is read before it is checked. A folder that calls itself a download (``download.json``) is
 checked for what it holds, not for what it says it holds
 (:func:`~acciturn_data.release.download_holdings`).
@@ -28,13 +30,14 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
-from .format import INDEX, MANIFEST, MEMBER_SUFFIX, STAGING_FILES, VIDEOS, UnsafePathError, check_rel_path
+from .format import (INDEX, MANIFEST, MEMBER_SUFFIX, SAMPLE_SHA256, SAMPLE_XXH3_128, STAGING_FILES, VIDEOS,
+                     UnsafePathError, check_rel_path, index_added_column_problems)
 from .errors import ReleaseError
 from .release import Release, download_holdings, index_faults, open_release
 from .sources import LocalFiles
 from .sample_fields import INDEX_MATRICES, matrix_column, rotation_faults, rotation_problem
 from .schema import SchemaError, parse_record, record_errors, schema_errors
-from .hashing import sha256_bytes, sha256_file
+from .hashing import sha256_bytes, sha256_file, xxh3_128_bytes
 
 _INDEX_FIELDS = ("key", "video_id", "frame_index", "split", "category", "R_sfm", "R_cali",
                  "azimuth_deg", "elevation_deg", "inplane_deg", "cali_err_deg")
@@ -111,7 +114,8 @@ def _unlisted_files(release: Release) -> List[str]:
 
 def _check_rows(path: str, rows: List[dict], members: Dict[str, List[Tuple[int, int]]], tar_broken: bool) -> List[str]:
     """Every sample of one shard: its members exist where the index says, its span matches its
-    sha256, its record is JSON, follows the sample schema and agrees with the index."""
+    sha256 and its xxh3-128 (where the row has one), its record is JSON, follows the sample
+    schema and agrees with the index."""
     problems = []
     with open(path, "rb") as f:
         for row in rows:
@@ -127,11 +131,15 @@ def _check_rows(path: str, rows: List[dict], members: Dict[str, List[Tuple[int, 
                                     f"the tar holds it at {o}+{s}")
             f.seek(row["sample_offset"])
             span = f.read(row["sample_size"])
-            if sha256_bytes(span) != row["sample_sha256"]:
+            if sha256_bytes(span) != row[SAMPLE_SHA256]:
                 if not missing:
                     problems.append(f"{path}: sample {row['key']} ({', '.join(names.values())}) "
                                     f"does not match its sha256 in {INDEX}")
                 continue
+            fast = row.get(SAMPLE_XXH3_128)
+            if fast is not None and xxh3_128_bytes(span) != fast:
+                problems.append(f"{path}: sample {row['key']} matches its sha256 but not its {SAMPLE_XXH3_128} "
+                                f"{fast!r} in {INDEX} (the index's fast checksum is wrong)")
             start = row["json_offset"] - row["sample_offset"]
             name = names["json"]
             try:
@@ -237,6 +245,10 @@ def verify_release(source: Union[str, os.PathLike]) -> List[str]:
     where = f"{release.files.describe()}/{INDEX}"
     index_problems, unreadable = index_faults(release.index, release.manifest, where)
     problems += index_problems
+    added = index_added_column_problems(release.index.schema, where)
+    if added:
+        problems += added
+        unreadable = np.ones(release.index.num_rows, bool)
     if not unreadable.all():
         problems += _rotation_problems(release.index, unreadable, where)
     rows = release.index.to_pylist() if not unreadable.all() else []

@@ -26,7 +26,7 @@ from PIL import Image
 
 from . import __version__, so3
 from .atomic import canonical_json, write_atomic
-from .hashing import sha256_bytes, sha256_file
+from .hashing import sha256_bytes, sha256_file, xxh3_128_bytes
 from .outputs import PARTIAL_MARKER, check_output, recover_release, remove_ours, replace_release
 from .format import (INDEX, INDEX_SCHEMA, MANIFEST, MEMBER_SUFFIX, SPLITS, VIDEO_SCHEMA, VIDEOS, check_id, sample_key,
                      shard_name)
@@ -142,13 +142,14 @@ class _ShardSet:
         offset = self.tar.offset - -(-len(data) // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
         return {"offset": offset, "size": len(data)}
 
-    def span_sha256(self, start: int, end: int) -> str:
-        """sha256 of bytes [start, end) already written to the current shard."""
+    def span_checksums(self, start: int, end: int) -> Tuple[str, str]:
+        """sha256 and xxh3-128 (hex) of bytes [start, end) already written to the current shard."""
         assert self.tar is not None
         self.tar.fileobj.flush()
         with open(self.root / self.name, "rb") as f:
             f.seek(start)
-            return sha256_bytes(f.read(end - start))
+            data = f.read(end - start)
+        return sha256_bytes(data), xxh3_128_bytes(data)
 
     def close(self) -> None:
         if self.tar is not None:
@@ -261,7 +262,7 @@ def _write_sample(shards: _ShardSet, video: VideoEntry, frame: FrameSample) -> D
     start = loc["jpg"]["offset"]
     last = loc.get("mask", loc["json"])
     row["sample_offset"], row["sample_size"] = start, last["offset"] + last["size"] - start
-    row["sample_sha256"] = shards.span_sha256(start, start + row["sample_size"])
+    row["sample_sha256"], row["sample_xxh3_128"] = shards.span_checksums(start, start + row["sample_size"])
     for member in MEMBER_SUFFIX:
         m = loc.get(member)
         row[f"{member}_offset"] = None if m is None else m["offset"]

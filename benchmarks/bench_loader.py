@@ -1,9 +1,17 @@
 """Loader throughput and bytes read, as ratios against baselines measured in the same run.
 
-Throughput (decoded samples per second, best of --repeats, single process and a 2-worker
-torch DataLoader) of acciturn_data streaming and map-style loading against
+Throughput (decoded samples per second, single process and a 2-worker torch DataLoader) of
+acciturn_data streaming and map-style loading against
   (a) the ceiling: Pillow decoding the same JPEG bytes from memory in a tight loop, and
   (b) Hugging Face ``datasets`` streaming the same shards (``load_dataset("webdataset")``).
+Every reader runs once per round, rounds interleaved, so each ratio is also taken between
+neighbours in time. Single-process ratios to the ceiling are also measured *paired per
+shard* (about 140 samples, some 60 ms): the ceiling over a shard's JPEGs and the reader over
+the same shard's samples, right after each other, in alternating order; a round's ratio is the
+ceiling's time over the reader's, summed over shards (a second estimate, on chunks whose JPEGs
+fit the CPU caches, where the whole-release rounds do not). Every acciturn_data read is checked: against ``sample_xxh3_128`` in the
+release written by this library, and against ``sample_sha256`` in the same release with that
+column removed (what a release written before schema 1.3.0 holds), measured next to it.
 Bytes read (``rchar`` of /proc/self/io, everything from opening the release to the last
 sample) for ``max_cali_err=7`` against the bytes of the qualifying samples' members.
 
@@ -15,37 +23,66 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, Dict, Iterable
+from typing import Callable, Dict, Iterable, List
 
 import numpy as np
+import pyarrow.parquet as pq
 from PIL import Image
 
 import acciturn_data
+from acciturn_data.format import INDEX, MANIFEST, SAMPLE_XXH3_128
+from acciturn_data.hashing import sha256_file
 from acciturn_data.testing import make_release
 
 
-def best_rates(runs: Dict[str, Callable[[], int]], repeats: int) -> Dict[str, float]:
-    """Best samples/s of each run over ``repeats`` rounds; rounds interleave the runs so that
-    machine load drifts affect all of them alike. Also, under ``<name>_ratio``, the median over
-    rounds of each run's rate divided by the first run's (the ceiling's) rate *in the same round*:
-    a ratio of neighbours in time, which drifts of the machine's speed between rounds (a shared
-    virtual machine) do not bias the way a ratio of two bests can be."""
-    best = {name: 0.0 for name in runs}
-    ratios: Dict[str, list] = {name: [] for name in runs}
+def rounds(runs: Dict[str, Callable[[], int]], repeats: int) -> Dict[str, List[float]]:
+    """Samples/s of each run in each of ``repeats`` rounds; a round runs every run once, in
+    order, so that drifts of the machine's speed (a shared virtual machine) affect neighbours
+    alike."""
+    rates: Dict[str, List[float]] = {name: [] for name in runs}
     for _ in range(repeats):
-        rates = {}
         for name, run in runs.items():
             t = time.perf_counter()
             n = run()
-            rates[name] = n / (time.perf_counter() - t)
-            best[name] = max(best[name], rates[name])
-        first = next(iter(runs))
-        for name in runs:
-            ratios[name].append(rates[name] / rates[first])
-    return {**best, **{f"{name}_ratio": float(np.median(r)) for name, r in ratios.items()}}
+            rates[name].append(n / (time.perf_counter() - t))
+    return rates
+
+
+def summary(rates: Dict[str, List[float]], ceiling: str, suffix: str) -> Dict[str, float]:
+    """Per run (named ``<run><suffix>``): the best rate; ``_ratio``, the median over rounds of
+    its rate over the ceiling's in the same round; ``_ratio_min``, the lowest of those;
+    ``_ratio_of_bests``, best over best."""
+    out: Dict[str, float] = {}
+    top = max(rates[ceiling])
+    for name, values in rates.items():
+        per_round = np.asarray(values) / np.asarray(rates[ceiling])
+        out[f"{name}{suffix}"] = max(values)
+        out[f"{name}{suffix}_ratio"] = float(np.median(per_round))
+        out[f"{name}{suffix}_ratio_min"] = float(per_round.min())
+        out[f"{name}{suffix}_ratio_of_bests"] = max(values) / top
+    return out
+
+
+def paired(pairs: Dict[str, List[tuple]], repeats: int) -> Dict[str, List[float]]:
+    """Per reader, per round: the ceiling's time over the reader's, both summed over chunks,
+    where each chunk is a ``(ceiling, reader)`` pair of calls run right after each other
+    (which goes first alternates), so both see the same moment of a drifting machine."""
+    out: Dict[str, List[float]] = {name: [] for name in pairs}
+    for r in range(repeats):
+        for name, chunks in pairs.items():
+            spent = [0.0, 0.0]
+            for k, (ceiling, reader) in enumerate(chunks):
+                order = ((0, ceiling), (1, reader)) if (r + k) % 2 == 0 else ((1, reader), (0, ceiling))
+                for slot, run in order:
+                    t = time.perf_counter()
+                    run()
+                    spent[slot] += time.perf_counter() - t
+            out[name].append(spent[0] / spent[1])
+    return out
 
 
 def rchar() -> int:
@@ -84,10 +121,26 @@ def _count(it: Iterable) -> int:
     return sum(1 for _ in it)
 
 
-def throughput(root: Path, repeats: int) -> Dict[str, float]:
+def without_fast_checksums(root: Path, out: Path) -> Path:
+    """A copy of the release at ``root`` whose index lacks ``sample_xxh3_128`` (as one written
+    before schema 1.3.0), its manifest entry for the index updated."""
+    shutil.copytree(root, out)
+    table = pq.read_table(out / INDEX)
+    pq.write_table(table.drop_columns([SAMPLE_XXH3_128]), out / INDEX)
+    manifest = json.loads((out / MANIFEST).read_text())
+    for entry in manifest["files"]:
+        if entry["path"] == INDEX:
+            entry["size"], entry["sha256"] = (out / INDEX).stat().st_size, sha256_file(out / INDEX)
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    return out
+
+
+def throughput(root: Path, old_root: Path, repeats: int) -> Dict[str, float]:
     from torch.utils.data import DataLoader
 
     ds = acciturn_data.load(split=None, source=root, transform=_size)
+    old = acciturn_data.load(split=None, source=old_root, transform=_size)
+    assert ds.rows[SAMPLE_XXH3_128].null_count == 0 and SAMPLE_XXH3_128 not in old.rows.column_names
     blobs = [ds.raw(i)["jpg"] for i in range(len(ds))]
     shards = sorted(str(p) for p in (root / "shards").glob("*.tar"))
 
@@ -109,21 +162,53 @@ def throughput(root: Path, repeats: int) -> Dict[str, float]:
 
     hf_ds = _hf_stream(shards).map(lambda s: {"size": list(s["jpg"].size)}, remove_columns=["jpg", "json", "mask.png"])
     cold = acciturn_data.load(split=None, source=root, transform=_size)
-    r = best_rates({"stream_1p_first_pass": lambda: _count(cold), "ceiling_1p_first": ceiling}, 1)
-    r.update(best_rates({
-        "ceiling_1p": ceiling,
-        "stream_1p": lambda: _count(ds),
-        "map_1p": lambda: _count(ds[i] for i in range(len(ds))),
-    }, repeats))
-    r.update(best_rates({"ceiling_1p_hf": ceiling, "hf_1p": hf}, repeats))
-    r.update(best_rates({
-        "ceiling_2w": loader(_JpegBytes(blobs)),
-        "stream_2w": loader(ds.stream()),
-        "map_2w": loader(ds),
-    }, repeats))
-    r.update(best_rates({"ceiling_2w_hf": loader(_JpegBytes(blobs)), "hf_2w": loader(hf_ds)}, repeats))
+    r = summary(rounds({"ceiling": ceiling, "stream_first_pass": lambda: _count(cold)}, 1), "ceiling", "_first")
+    _count(ds), _count(old)  # the rounds measure later passes: records parsed and checked once per process
+    one = rounds({
+        "ceiling": ceiling,
+        "stream": lambda: _count(ds),
+        "map": lambda: _count(ds[i] for i in range(len(ds))),
+        "stream_sha256": lambda: _count(old),
+        "hf": hf,
+    }, repeats)
+    two = rounds({
+        "ceiling": loader(_JpegBytes(blobs)),
+        "stream": loader(ds.stream()),
+        "map": loader(ds),
+        "hf": loader(hf_ds),
+    }, repeats)
+    by_shard = {}
+    for shard in ds.shards:
+        part, part_old = ds.filter(shard=shard), old.filter(shard=shard)
+        jpegs = [blobs[ds.position(k)] for k in part.keys]
+        _count(part), _count(part_old), [part[i] for i in range(len(part))]  # records parsed before timing
+        by_shard[shard] = (jpegs, part, part_old)
+
+    def decode(jpegs) -> Callable[[], int]:
+        def run() -> int:
+            for b in jpegs:
+                im = Image.open(io.BytesIO(b))
+                im.load()
+            return len(jpegs)
+        return run
+
+    pairs = {
+        "stream": [(decode(j), (lambda p=p: _count(p))) for j, p, _ in by_shard.values()],
+        "map": [(decode(j), (lambda p=p: _count(p[i] for i in range(len(p))))) for j, p, _ in by_shard.values()],
+        "stream_sha256": [(decode(j), (lambda q=q: _count(q))) for j, _, q in by_shard.values()],
+    }
+    for name, ratios in paired(pairs, repeats).items():
+        r[f"{name}_1p_paired"], r[f"{name}_1p_paired_min"] = float(np.median(ratios)), float(min(ratios))
+    r["shards"] = len(by_shard)
+    r.update(summary(one, "ceiling", "_1p"))
+    r.update(summary(two, "ceiling", "_2w"))
+    for key, rates in (("1p", one), ("2w", two)):
+        lead = np.asarray(rates["stream"]) / np.asarray(rates["hf"])
+        r[f"stream_over_hf_{key}_min"], r[f"stream_over_hf_{key}_median"] = float(lead.min()), float(np.median(lead))
     r["samples"] = len(ds)
+    r["repeats"] = repeats
     r["mean_jpeg_bytes"] = float(np.mean([len(b) for b in blobs]))
+    r["mean_span_bytes"] = float(np.mean(ds.rows["sample_size"].to_numpy()))
     return r
 
 
@@ -154,7 +239,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = make_release(Path(tmp) / "throughput", videos=args.videos, frames=args.frames, image_size=224,
                             textured=True, splits=["train"] * args.videos, shard_target_bytes=4 << 20)
-        tp = throughput(root, args.repeats)
+        old_root = without_fast_checksums(root, Path(tmp) / "throughput-sha256")
+        tp = throughput(root, old_root, args.repeats)
         # 50 clips with noise rising to 70°: about 10% of clips calibrate within 7°
         sel_root = make_release(Path(tmp) / "selective", videos=50, frames=40, image_size=224, textured=True,
                                 splits=["train"] * 50, max_noise_deg=70.0, shard_target_bytes=2 << 20, seed=1)
@@ -162,19 +248,34 @@ def main() -> int:
     result = {"throughput_samples_per_s": tp, "bytes_read_max_cali_err_7": br}
     (out / "loader.json").write_text(json.dumps(result, indent=2))
     lines = [
-        f"samples: {tp['samples']}, mean JPEG {tp['mean_jpeg_bytes'] / 1024:.1f} KiB (224x224)",
-        "| reader | 1 process (samples/s) | ratio to ceiling: of bests, median per round | 2 workers (samples/s) | "
-        "ratio to ceiling: of bests, median per round |",
+        f"samples: {tp['samples']}, mean JPEG {tp['mean_jpeg_bytes'] / 1024:.1f} KiB, mean span "
+        f"{tp['mean_span_bytes'] / 1000:.1f} KB (224x224), {tp['repeats']} rounds",
+        "| reader | 1 process (samples/s) | ratio to ceiling: median per round, lowest round, of bests | "
+        "2 workers (samples/s) | ratio to ceiling: median per round, lowest round, of bests |",
         "|---|---|---|---|---|",
     ]
-    for name, key in [("Pillow decode loop (ceiling)", "ceiling"), ("acciturn_data streaming", "stream"),
-                      ("acciturn_data map-style", "map"), ("HF datasets streaming", "hf")]:
-        a, b = tp[f"{key}_1p"], tp[f"{key}_2w"]
-        ra, rb = tp[f"{key}_1p_ratio"], tp[f"{key}_2w_ratio"]
-        lines.append(f"| {name} | {a:.0f} | {a / tp['ceiling_1p']:.2f}, {ra:.2f} | {b:.0f} | {b / tp['ceiling_2w']:.2f}, {rb:.2f} |")
-    lines.append(f"| acciturn_data streaming, first pass (records schema-checked) | {tp['stream_1p_first_pass']:.0f} | "
-                 f"{tp['stream_1p_first_pass'] / tp['ceiling_1p_first']:.2f} (to a ceiling pass run next to it) | | |")
+    for name, key in [("Pillow decode loop (ceiling)", "ceiling"), ("acciturn_data streaming (xxh3-128 per read)", "stream"),
+                      ("acciturn_data map-style (xxh3-128 per read)", "map"),
+                      ("acciturn_data streaming, release without xxh3 (sha256 per read)", "stream_sha256"),
+                      ("HF datasets streaming", "hf")]:
+        cells = []
+        for run in ("1p", "2w"):
+            if f"{key}_{run}" not in tp:
+                cells += ["", ""]
+                continue
+            cells += [f"{tp[f'{key}_{run}']:.0f}", f"{tp[f'{key}_{run}_ratio']:.3f}, {tp[f'{key}_{run}_ratio_min']:.3f}, "
+                      f"{tp[f'{key}_{run}_ratio_of_bests']:.3f}"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines.append(f"| acciturn_data streaming, first pass (records schema-checked) | {tp['stream_first_pass_first']:.0f} | "
+                 f"{tp['stream_first_pass_first_ratio']:.3f} (to a ceiling pass run next to it) | | |")
     lines.append("")
+    lines.append(f"paired per shard ({tp['shards']} shards), single process, ratio to the ceiling: median over rounds, "
+                 f"lowest round: " + "; ".join(f"{label} {tp[f'{key}_1p_paired']:.3f}, {tp[f'{key}_1p_paired_min']:.3f}"
+                                               for label, key in (("streaming", "stream"), ("map-style", "map"),
+                                                                  ("streaming, sha256 per read", "stream_sha256"))))
+    lines.append(f"acciturn streaming over HF datasets streaming, per round: 1 process lowest {tp['stream_over_hf_1p_min']:.2f}x "
+                 f"(median {tp['stream_over_hf_1p_median']:.2f}x); 2 workers lowest {tp['stream_over_hf_2w_min']:.2f}x "
+                 f"(median {tp['stream_over_hf_2w_median']:.2f}x)")
     lines.append(f"max_cali_err=7: {br['videos_qualifying_share']:.0%} of clips qualify, {br['samples']} samples; "
                  f"bytes read {br['bytes_read']} vs qualifying member bytes {br['qualifying_bytes']}: ratio {br['ratio']:.3f} "
                  f"(vs the samples' tar spans {br['span_bytes']}: {br['ratio_to_spans']:.3f})")

@@ -6,6 +6,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from acciturn_data.hashing import xxh3_128_bytes
 from acciturn_data.testing import make_release
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
@@ -67,6 +68,10 @@ def reseal(root: Path, index_updates=None):
             for (key, col), value in index_updates.items():
                 if row["key"] == key:
                     row[col] = value
+                    if col == "sample_sha256" and row.get("sample_xxh3_128") is not None:  # of the bytes as they are now
+                        with open(root / row["shard"], "rb") as f:
+                            f.seek(row["sample_offset"])
+                            row["sample_xxh3_128"] = xxh3_128_bytes(f.read(row["sample_size"]))
         pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), root / "index.parquet")
     manifest = json.loads((root / "manifest.json").read_text())
     listed = {e["path"] for e in manifest["files"]}

@@ -43,8 +43,8 @@ RELEASES = {
 }
 RECORDED = Path(__file__).parent / "data" / "release_content.json"
 FLOAT_TOL = 1e-9
-# Byte positions and checksums follow the length of each float's text, so they are machine-dependent.
-_POSITION = ("_offset", "_size", "_sha256")
+# Byte positions and checksums follow the length and digits of each float's text, so they are machine-dependent.
+_POSITION = ("_offset", "_size", "_sha256", "_xxh3_128")
 
 
 def _sha256(data: bytes) -> str:
