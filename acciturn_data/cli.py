@@ -5,27 +5,36 @@ parser and sets its handler (``func``). The library's own are listed in :data:`C
 packages add theirs through the ``acciturn.commands`` entry-point group (``builders`` adds
 ``build``, ``calibrate`` and ``experiment``), which keeps ``acciturn_data`` free of imports
 from the heavier packages. Handlers parse and call library functions; torch and the other heavy
-imports happen inside them, so ``acciturn --help`` imports no torch.
+imports happen inside them, so ``acciturn --help`` imports no torch. A command line that names
+a command loads only that command's registration (``acciturn info REL`` never imports the
+builders); ``acciturn --help`` and an unknown command load every registration, which is why
+each registering module keeps its own imports light.
 
 Names: ``SOURCE`` is a release (a folder, an ``http(s)://`` mirror or ``hf://datasets/OWNER/NAME``);
 commands whose subject is the release take it as the first argument (``info``, ``verify``,
 ``download``; ``$ACCITURN_SOURCE`` when left out), the others as ``--release SOURCE``.
 
 Errors: a user mistake prints one line, ``acciturn CMD: error: ...``, and exits with status 2;
-``--debug`` (anywhere on the line) shows the traceback instead.
+``--debug`` (anywhere on the line) shows the traceback instead. A warning raised while a
+command runs prints as one line too, ``acciturn CMD: warning: ...`` (``--debug``: Python's own
+format, with the source line). Progress bars go to stderr (:mod:`acciturn_data.progress`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import sys
+import warnings
 from importlib.metadata import EntryPoint, entry_points
-from typing import Any, Dict, List, NoReturn, Optional
+from pathlib import Path
+from typing import Any, Dict, Iterator, List, NoReturn, Optional, Sequence
 
 from . import __version__
-from .errors import AcciturnError, ConfigError
+from .errors import AcciturnError, AcciturnWarning, ConfigError, MissingDataError, SelectionError
+from .summary import release_summary
 
 EXIT_USER_ERROR = 2
 
@@ -45,42 +54,42 @@ def _source(args: argparse.Namespace) -> str:
     return source
 
 
-def release_summary(source: str) -> str:
-    """What ``acciturn info`` prints about release ``source``: name and version, counts per
-    split, clips by status and, when calibrated, the histogram of the calibration errors."""
-    from collections import Counter
-
-    from .loader import open_release
-
-    release = open_release(source)
-    m = release.manifest
-    parent = m.get("parent")
-    lines = [f"{m['name']} {m['version']} (schema {m['schema_version']}, written by acciturn-data {m['library_version']})",
-             f"calibrated: {m['calibrated']}   categories: {', '.join(m['categories']) or '-'}"
-             + (f"   parent: {parent['name']} {parent['version']}" if parent else ""),
-             f"{'split':<8}{'videos':>8}{'samples':>10}{'shards':>8}"]
-    lines += [f"{split:<8}{info['videos']:>8}{info['samples']:>10}{info['shards']:>8}" for split, info in m["splits"].items()]
-    statuses = Counter(release.videos.column("status").to_pylist())
-    lines.append("clips by status: " + ", ".join(f"{s}={statuses[s]}" for s in sorted(statuses)))
-    if m["calibrated"]:
-        from .baseline.calibrate import cali_err_histogram
-
-        hist = cali_err_histogram(release)
-        lines.append("calibration error per clip (deg; < 10 is well calibrated, > 25 usually a front/back confusion):")
-        lines += [f"  [{lo:>3}, {hi:>3})  {n:>5}  {'#' * int(n)}" for lo, hi, n in zip(hist.edges[:-1], hist.edges[1:], hist.counts)]
-        lines.append(f"  clips with cali_err_deg <= 7: {hist.at_most(7)} of {len(hist.errors)}")
-    return "\n".join(lines)
-
-
 def _cmd_info(args: argparse.Namespace) -> int:
     print(release_summary(_source(args)))
     return 0
+
+
+def _is_url(source: str) -> bool:
+    return "://" in source
+
+
+def _holdings_note(release: Any) -> Optional[str]:
+    """What a download folder that verify checked does not hold (None for a whole release), from
+    :func:`~acciturn_data.release.download_holdings`: the holdings verify itself went by."""
+    from .release import download_holdings
+
+    held = download_holdings(release)
+    if held is None or not (held.absent or held.partial):
+        return None
+    absent = sorted(held.absent)
+    whole = [s for s in release.index.column("shard").to_pylist() if s not in held.partial and s not in held.absent]
+    n_held = len(whole) + sum(len(keys) for keys in held.partial.values())  # what verify checked: all but the absent
+    note = (f"a partial download: holds {n_held} of {release.index.num_rows} samples; not held: {len(absent)} shard(s) "
+            "not downloaded")
+    if absent:
+        note += f" ({', '.join(absent[:3])}{', ...' if len(absent) > 3 else ''})"
+    if held.partial:
+        note += f", the other samples of {len(held.partial)} partial shard(s)"
+    return note
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
     from .verify import verify_release
 
     source = _source(args)
+    if not _is_url(source) and not Path(source).is_dir():  # no release to check: a mistake, as for `info`
+        raise MissingDataError(f"{source}: no such release directory" if not Path(source).exists()
+                               else f"{source}: is a file, not a release directory")
     problems = verify_release(source)
     for p in problems:
         print(p, file=sys.stderr)
@@ -88,11 +97,9 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         print(f"FAILED: {len(problems)} problem(s) in {source}", file=sys.stderr)
         return 1
     from .loader import open_release
-    from .ranged import view_holdings
 
-    holdings = view_holdings(open_release(source))
-    held = f" ({'; '.join(holdings.notes)})" if holdings is not None and holdings.notes else ""
-    print(f"OK: {source}: every checksum, member and record verified{held}")
+    note = _holdings_note(open_release(source))
+    print(f"OK: {source}: every checksum, member and record verified" + (f" ({note})" if note else ""))
     return 0
 
 
@@ -128,15 +135,21 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_download(args: argparse.Namespace) -> int:
-    import warnings
-
+    from .errors import EmptySelectionWarning
     from .loader import open_release
     from .downloads import download
+    from .transfer import TransferConfig
 
-    out = download(_source(args), split=args.split, max_cali_err=args.max_cali_err, version=args.version, dest=args.dest,
-                   whole_shards=args.whole_shards)
+    transfer = TransferConfig(offline=True if args.offline else None)  # the environment, read once, and the flags
+    try:  # a filter that selects nothing is a mistake here: nothing would be fetched, and nothing is written
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", EmptySelectionWarning)
+            out = download(_source(args), split=args.split, max_cali_err=args.max_cali_err, version=args.version,
+                           dest=args.dest, whole_shards=args.whole_shards, transfer=transfer)
+    except EmptySelectionWarning as exc:
+        raise SelectionError(f"{exc}; nothing downloaded") from None
     release = open_release(out)
-    with warnings.catch_warnings():  # download() has already warned about an empty selection
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rows = release.select(split=args.split, max_cali_err=args.max_cali_err)
     shards = len(set(rows.column("shard").to_pylist()))
@@ -161,8 +174,13 @@ def _cmd_publish(args: argparse.Namespace) -> int:
 
     staged = publish(args.release, args.repo, dry_run=args.dry_run, out=args.out, private=args.private,
                      overwrite=args.overwrite)
-    verb = "staged (dry run, nothing uploaded)" if args.dry_run else f"uploaded to hf://datasets/{args.repo}"
-    print(f"{verb}: {staged}")
+    if not args.dry_run:
+        print(f"uploaded to hf://datasets/{args.repo}: {staged}")
+    elif args.out:
+        print(f"staged (dry run, nothing uploaded): {staged}")
+    else:
+        print(f"staged (dry run, nothing uploaded) in a temporary folder: {staged} (--out DIR stages elsewhere; "
+              f"remove it when done: rm -rf {staged})")
     return 0
 
 
@@ -216,6 +234,8 @@ def _register_download(sub: Any) -> None:
     p.add_argument("--version", default=None, help="the release version to fetch (default: the source's)")
     p.add_argument("--dest", default=None, metavar="DIR", help="local release folder (default: in the cache)")
     p.add_argument("--whole-shards", action="store_true", help="fetch whole shards, not only the selected samples")
+    p.add_argument("--offline", action="store_true",
+                   help="fetch nothing: make the folder from the cache only (as ACCITURN_OFFLINE=1)")
     p.set_defaults(func=_cmd_download)
 
 
@@ -223,8 +243,9 @@ def _register_publish(sub: Any) -> None:
     p = sub.add_parser("publish", help="upload a release to the Hub with card, croissant.json and citation")
     p.add_argument("release", metavar="SOURCE", help="the local release folder to publish")
     p.add_argument("--repo", required=True, type=_repo_id, metavar="OWNER/NAME", help="the Hub dataset repo")
-    p.add_argument("--dry-run", action="store_true", help="write the staged folder only")
-    p.add_argument("--out", default=None, metavar="DIR", help="staging folder (default: <release>.publish)")
+    p.add_argument("--dry-run", action="store_true", help="write the staged folder only (and print where)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="staging folder (default: <release>.publish; with --dry-run a new temporary folder)")
     p.add_argument("--private", action="store_true", help="create the Hub repo as private")
     p.add_argument("--overwrite", action="store_true", help="replace a staging folder written earlier")
     p.set_defaults(func=_cmd_publish)
@@ -252,13 +273,31 @@ def commands() -> List[EntryPoint]:
     return own + installed
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _named_command(argv: Sequence[str], names: Sequence[str]) -> Optional[str]:
+    """The command ``argv`` names (its first argument that is not an option), when it is one of
+    ``names``; None otherwise (no command, ``--help``, an unknown name)."""
+    for arg in argv:
+        if arg in ("-h", "--help", "--version"):
+            return None
+        if not arg.startswith("-"):
+            return arg if arg in names else None
+    return None
+
+
+def build_parser(argv: Optional[Sequence[str]] = None) -> argparse.ArgumentParser:
+    """The ``acciturn`` parser. With ``argv`` naming a command, only that command is registered
+    (its module alone is imported); otherwise every command is, for ``--help`` and for the
+    list of choices an unknown command is told."""
     parser = _Parser(prog="acciturn", description="Accidental Turntables dataset tools")
     parser.add_argument("--version", action="version", version=f"acciturn-data {__version__}",
                         help="print the library version and exit")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for ep in commands():
+    registrations = commands()
+    chosen = _named_command(argv, [ep.name for ep in registrations]) if argv is not None else None
+    for ep in registrations:
+        if chosen is not None and ep.name != chosen:
+            continue
         ep.load()(sub)
         if ep.name not in sub.choices:
             raise RuntimeError(f"{ep.group} entry point {ep.name} = {ep.value} did not add the command {ep.name!r}")
@@ -287,10 +326,32 @@ def _one_line(exc: BaseException) -> str:
     return lines[0] if lines else type(exc).__name__
 
 
-def main(argv: Optional[List[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+@contextlib.contextmanager
+def _warnings_as_lines(command: str) -> Iterator[None]:
+    """While a command runs, print each warning as one line on stderr,
+    ``acciturn CMD: warning: MESSAGE`` (a warning that is not the library's also names its
+    category), instead of Python's format with the file, line and source line."""
+    def show(message: Any, category: type, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+        text = " ".join(part.strip() for part in str(message).splitlines() if part.strip())
+        kind = "" if issubclass(category, AcciturnWarning) else f" ({category.__name__})"
+        print(f"acciturn {command}: warning: {text}{kind}", file=file or sys.stderr)
+
+    saved = warnings.showwarning
+    warnings.showwarning = show
     try:
-        return int(args.func(args) or 0)
+        yield
+    finally:
+        warnings.showwarning = saved
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
+    try:
+        if args.debug:
+            return int(args.func(args) or 0)
+        with _warnings_as_lines(args.command):
+            return int(args.func(args) or 0)
     except BrokenPipeError:  # the reader went away (e.g. `acciturn info | head`)
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1

@@ -3,12 +3,15 @@ content-addressed cache of :mod:`acciturn_data.remote`.
 
 The folder's files are symbolic links to cached blobs (whole shards) or to partial shards
 (only the selected samples, fetched by Range; :mod:`acciturn_data.ranged`), beside the
-release's own manifest and tables and a ``download.json`` record. An update is assembled next
-to the old folder and swapped in atomically (:mod:`acciturn_data.outputs`).
+release's own manifest and tables and a ``download.json`` record (:func:`download_record`
+writes it; :func:`acciturn_data.ranged.view_holdings` reads it). An update is assembled next
+to the old folder and swapped in atomically (:mod:`acciturn_data.outputs`). Every network
+setting is the one :class:`~acciturn_data.transfer.TransferConfig` a call is given or builds.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 from contextlib import contextmanager
@@ -23,12 +26,23 @@ from .format import INDEX, MANIFEST, VIDEOS, UnsafePathError, join_inside
 from .hashing import sha256_bytes
 from .outputs import PARTIAL_MARKER, check_output, recover_release, release_problem, remove_ours, replace_release
 from .release import Selection, open_release
-from .ranged import DOWNLOAD_RECORD, download_record, held_spans
-from .remote import RemoteFiles, Transfer, file_transfer
-from .sources import LocalFiles
-from .transfer import DownloadError, blob_ok, cache_dir, check_file_size
+from .ranged import DOWNLOAD_RECORD, RECORD_FORMAT, held_spans
+from .remote import RemoteFiles
+from .sources import LocalFiles, resolve_files
+from .transfer import DownloadError, TransferConfig, blob_ok, file_transfer
 
-__all__ = ["download", "FolderFiles"]
+__all__ = ["download", "download_record", "FolderFiles", "TransferConfig"]
+
+
+def download_record(links: Dict[str, Path]) -> bytes:
+    """The :data:`~acciturn_data.ranged.DOWNLOAD_RECORD` of a download folder whose shards link
+    to ``links`` (release path -> blob or partial shard): which shards it holds whole and which
+    in part (with their samples' keys)."""
+    shards: Dict[str, Any] = {}
+    for rel, target in sorted(links.items()):
+        held = held_spans(target)
+        shards[rel] = {"held": "whole"} if held is None else {"held": "partial", "keys": [s.key for s in held]}
+    return json.dumps({"format": RECORD_FORMAT, "version": 1, "files": shards}, indent=1, sort_keys=True).encode()
 
 
 def _view_problem(folder: Path) -> Optional[str]:
@@ -47,16 +61,16 @@ def _view_problem(folder: Path) -> Optional[str]:
 
 
 @contextmanager
-def _folder_lock(folder: Path) -> Iterator[None]:
+def _folder_lock(folder: Path, cache: Path) -> Iterator[None]:
     """Exclusive lock on ``folder`` (an existing directory) between processes, taken on the
-    directory itself so nothing is written for it (``flock``; a lock file in the cache where
+    directory itself so nothing is written for it (``flock``; a lock file in ``cache`` where
     ``flock`` is unavailable)."""
     try:
         import fcntl
     except ImportError:  # not POSIX
         key = sha256_bytes(str(folder.resolve()).encode())[:32]
-        (cache_dir() / "locks").mkdir(parents=True, exist_ok=True)
-        with FileLock(str(cache_dir() / "locks" / f"folder-{key}.lock")):
+        (cache / "locks").mkdir(parents=True, exist_ok=True)
+        with FileLock(str(cache / "locks" / f"folder-{key}.lock")):
             yield
         return
     fd = os.open(folder, os.O_RDONLY)
@@ -112,6 +126,7 @@ def download(
     dest: Optional["str | os.PathLike"] = None,
     whole_shards: bool = False,
     selection: Optional[Selection] = None,
+    transfer: Optional[TransferConfig] = None,
 ) -> Path:
     """Fetch the manifest and index of a release, then only the samples the filter selects.
 
@@ -137,26 +152,32 @@ def download(
     written, and a failed download leaves no folder of its own behind. The filters are those of
     :class:`~acciturn_data.release.Selection` (``selection=`` stands for all four); here
     ``split=None`` (all splits) is the default.
+
+    ``transfer``: the network settings of this call (a
+    :class:`~acciturn_data.transfer.TransferConfig`: the cache, retries, deadlines, size limits,
+    the offline switch); None builds one from the environment now. Either way the settings are
+    fixed for the whole call.
     """
     if selection is None:
         selection = Selection(split, max_cali_err, categories, video_ids)
     elif any(v is not None for v in (split, max_cali_err, categories, video_ids)):
         raise TypeError("download(): give either selection= or split/max_cali_err/categories/video_ids, not both")
-    release = open_release(source, version=version)
+    transfer = TransferConfig.of(transfer)
+    release = open_release(resolve_files(source, version, transfer), version=version)
     local_source = release.files.root if isinstance(release.files, LocalFiles) else None
     if local_source is not None:
-        release.files = FolderFiles(local_source)
+        release.files = FolderFiles(local_source, transfer)
     rows = release.select(selection)
     shards = sorted(set(rows.column("shard").to_pylist()))
     for rel in shards:
-        check_file_size(f"{release.files.describe()}/{rel}", release.file_entry(rel)["size"])
-    out = Path(dest) if dest is not None else cache_dir() / "releases" / release.name / release.version
-    inputs = [p for p in (local_source, cache_dir() / "blobs") if p is not None]
+        transfer.check_file_size(f"{release.files.describe()}/{rel}", release.file_entry(rel)["size"])
+    out = Path(dest) if dest is not None else transfer.cache / "releases" / release.name / release.version
+    inputs = [p for p in (local_source, transfer.cache / "blobs") if p is not None]
     check_output(out, "release", overwrite=True, inputs=inputs, owner=_view_problem)
     created = [p for p in [out.parent, *out.parent.parents] if not p.exists()]
     try:
         for _ in range(_ROUNDS):
-            done = _download_once(release, rows, shards, out, inputs, ranged=not whole_shards)
+            done = _download_once(release, rows, shards, out, inputs, ranged=not whole_shards, transfer=transfer)
             if done is not None:
                 return done
         raise DownloadError(f"{out}: other downloads into it changed it {_ROUNDS} times while this one ran; "
@@ -173,7 +194,8 @@ def download(
 _ROUNDS = 20  # tries to commit while concurrent downloads into the same folder commit first
 
 
-def _download_once(release: Any, rows: Any, shards: List[str], out: Path, inputs: List, ranged: bool) -> Optional[Path]:
+def _download_once(release: Any, rows: Any, shards: List[str], out: Path, inputs: List, ranged: bool,
+                   transfer: TransferConfig) -> Optional[Path]:
     """Fetch ``rows`` and what ``out`` holds now, and commit the view; None when another download
     changed ``out`` in between so that committing would lose what it added (the caller tries again)."""
     remote = isinstance(release.files, RemoteFiles)
@@ -191,7 +213,7 @@ def _download_once(release: Any, rows: Any, shards: List[str], out: Path, inputs
         return out  # nothing to write (works on a read-only folder)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        with _folder_lock(out.parent):
+        with _folder_lock(out.parent, transfer.cache):
             return _commit(out, release, blobs, inputs)
     except PermissionError as exc:
         raise DownloadError(f"{out}: cannot write the release folder ({exc})") from None
@@ -272,9 +294,11 @@ class FolderFiles(RemoteFiles):
     as :class:`~acciturn_data.sources.LocalFiles` joins them (nothing outside the folder)."""
 
     network = False
+    transport = staticmethod(file_transfer)  # type: ignore[assignment]
 
-    def __init__(self, root: Path) -> None:
-        super().__init__("folder", [str(root)])
+    def __init__(self, root: Path, transfer: Optional[TransferConfig] = None) -> None:
+        super().__init__(transfer)
+        self.bases = [str(root)]
         self.local = LocalFiles(Path(root))
 
     def describe(self) -> str:
@@ -282,9 +306,6 @@ class FolderFiles(RemoteFiles):
 
     def manifest_bytes(self) -> bytes:
         return self.local.manifest_bytes()
-
-    def _transport(self) -> Transfer:
-        return file_transfer
 
     def _locations(self, rel: str, sha256: Optional[str] = None) -> List[Tuple[str, str]]:
         return [(self.describe(), str(self.local.fetch(rel, sha256)))]

@@ -23,7 +23,7 @@ from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Seque
 import numpy as np
 
 from . import so3
-from .errors import ConfigError
+from .config import from_dict
 from .hashing import seed_from_text
 from .partition import group_positions, part_number, split_part
 
@@ -47,23 +47,11 @@ class PairOptions:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "pairs") -> "PairOptions":
-        """Options from a JSON object; an unknown key or a value of the wrong type raises
-        :class:`~acciturn_data.errors.ConfigError` (a ``ValueError``) naming ``where`` and the key (missing keys keep their defaults)."""
-        if isinstance(data, PairOptions):
-            return data
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"{where}: expected a JSON object of {', '.join(cls.keys())}, got {type(data).__name__}")
-        bad = sorted(set(data) - set(cls.keys()))
-        if bad:
-            raise ConfigError(f"{where}: unknown key(s) {bad}; keys are {', '.join(sorted(cls.keys()))}")
-        for key, value in data.items():
-            integer = key in ("min_gap", "max_gap", "pairs_per_video")
-            ok = (value is None and key in ("max_gap", "pairs_per_video")) or (
-                not isinstance(value, bool) and isinstance(value, int if integer else (int, float)))
-            if not ok:
-                raise ConfigError(f"{where}: {key}={value!r}: expected {'an integer' if integer else 'a number'}"
-                                 + (" or null" if key in ("max_gap", "pairs_per_video") else ""))
-        return cls(**data)
+        """Options from a JSON object, checked by :func:`acciturn_data.config.from_dict`: an
+        unknown key or a value of the wrong type raises
+        :class:`~acciturn_data.errors.ConfigError` (a ``ValueError``) naming ``where`` and the
+        key (``pairs.min_gap``); missing keys keep their defaults."""
+        return from_dict(cls, data, where)
 
     @classmethod
     def keys(cls) -> Tuple[str, ...]:

@@ -15,7 +15,9 @@ from __future__ import annotations
 import datetime
 import json
 import os
+import re
 import shutil
+import tempfile
 import warnings
 from pathlib import Path
 from typing import Any, Dict, Optional
@@ -224,17 +226,24 @@ def publish(
     private: bool = False,
     overwrite: bool = False,
 ) -> Path:
-    """Stage the release with its metadata (see :func:`stage`; default folder
-    ``<release>.publish``) and, unless ``dry_run``, upload it to the dataset repo ``repo`` and
-    tag the commit ``v<version>``. Returns the staging folder."""
+    """Stage the release with its metadata (see :func:`stage`) and, unless ``dry_run``, upload it
+    to the dataset repo ``repo`` and tag the commit ``v<version>``. Returns the staging folder:
+    ``out``; without it ``<release>.publish`` next to the release, or for a ``dry_run`` a new
+    temporary folder (``acciturn-publish-NAME-VERSION-*`` in :func:`tempfile.gettempdir`,
+    which the caller removes), so that a dry run leaves nothing next to the release."""
     release = open_release(release_dir)
+    if out is None and dry_run:
+        label = re.sub(r"[^A-Za-z0-9._-]", "_", f"{release.name}-{release.version}")[:80]  # never a path
+        out = tempfile.mkdtemp(prefix=f"acciturn-publish-{label}-")
     staged = stage(release_dir, repo, out or Path(release_dir).with_name(Path(release_dir).name + ".publish"),
                    overwrite=overwrite)
     if dry_run:
         return staged
     from huggingface_hub import HfApi
 
-    api = HfApi(endpoint=os.environ.get("HF_ENDPOINT") or None, token=token)
+    from .transfer import TransferConfig
+
+    api = HfApi(endpoint=TransferConfig().hf_endpoint or None, token=token)
     api.create_repo(repo, repo_type="dataset", exist_ok=True, private=private)
     info = api.upload_folder(repo_id=repo, repo_type="dataset", folder_path=str(staged),
                              commit_message=f"{release.name} {release.version}")

@@ -2,24 +2,27 @@
 
 A selection over a remote release names, per shard, the byte spans of its samples
 (``sample_offset``, ``sample_size`` and ``sample_sha256`` in ``index.parquet``). Those spans are
-sorted and coalesced into *runs*: neighbouring spans whose gap is at most ``$ACCITURN_RANGE_GAP``
-bytes (default 1 MiB) are fetched by one request, and no run grows past ``$ACCITURN_RANGE_MAX``
-bytes (default 16 MiB; a single larger sample is one run). Up to ``$ACCITURN_RANGE_CONNECTIONS``
+sorted and coalesced into *runs*: neighbouring spans whose gap is at most ``range_gap``
+bytes (default 1 MiB) are fetched by one request, and no run grows past ``range_max``
+bytes (default 16 MiB; a single larger sample is one run). Up to ``range_connections``
 runs (default 4) are in flight at once. When the runs would cover at least
-``$ACCITURN_RANGE_WHOLE`` (default 0.5) of a shard's bytes the whole shard is fetched instead.
+``range_whole`` (default 0.5) of a shard's bytes the whole shard is fetched instead. These are
+fields of :class:`~acciturn_data.transfer.TransferConfig` (``ACCITURN_RANGE_GAP``,
+``ACCITURN_RANGE_MAX``, ``ACCITURN_RANGE_CONNECTIONS``, ``ACCITURN_RANGE_WHOLE``); every function
+here that needs one takes ``config`` (None: a config built from the environment at the call).
 
 Each sample is hashed as its bytes arrive and written only when it matches its
 ``sample_sha256``; a run that brings a wrong sample is rejected from that sample on and fetched
 again (once more from the same mirror, then from the next). A cut transfer resumes at the first
 sample not yet verified, within the same call or a later one; a failed fetch that verified no
-sample keeps no partial file. Shards listed beyond ``$ACCITURN_MAX_FILE_BYTES`` are refused
+sample keeps no partial file. Shards listed beyond ``max_file_bytes`` are refused
 before any file is made.
 
 A *partial shard* is a sparse file of the shard's full size in which only the verified samples'
 bytes are written, each at the same offset as in the shard; everything else is a hole that reads
 as zeros (tar headers included, so a tar reader sees an empty archive, never unverified bytes).
 The loader therefore reads it by the index's offsets like a whole shard. Cache layout (under
-:func:`acciturn_data.remote.cache_dir`)::
+``TransferConfig.cache_dir``)::
 
     ranged/<shard sha256>/<set key>/<shard sha256>   the sparse file (named like the shard's blob)
     ranged/<shard sha256>/<set key>/held.json        which samples it holds
@@ -32,7 +35,8 @@ partial shard holding every wanted sample is used as it is, online and offline.
 
 A folder written by ``acciturn download`` records in :data:`DOWNLOAD_RECORD` which shards it
 holds whole and which in part (with the keys of their samples); shards it does not list are not
-held. :func:`view_holdings` reads that record for ``acciturn verify``.
+held. :func:`acciturn_data.downloads.download_record` writes that record, :func:`view_holdings`
+reads it (for ``acciturn verify`` and the loader, which never import the downloader).
 """
 
 from __future__ import annotations
@@ -52,44 +56,17 @@ from filelock import FileLock
 
 from .hashing import new_sha256, sha256_bytes
 from .format import MANIFEST, UnsafePathError, check_rel_path
-from .transfer import (ChecksumError, DownloadError, Retry, cache_dir, check_file_size, is_offline, summary,
-                       transfer_deadline_s)
+from .transfer import ChecksumError, DownloadError, RangeNotSupported, Retry, TransferConfig, summary
 from .atomic import read_json_dict, write_atomic
 
 DOWNLOAD_RECORD = "download.json"
 HELD = "held.json"
 _HELD_FORMAT = "acciturn-partial-shard"
-_RECORD_FORMAT = "acciturn-download"
-
-
-def range_gap() -> int:
-    """Largest gap in bytes between two selected samples that one request still covers
-    (``$ACCITURN_RANGE_GAP``, default 1 MiB)."""
-    return int(os.environ.get("ACCITURN_RANGE_GAP", 1 << 20))
-
-
-def range_max() -> int:
-    """Largest run in bytes (``$ACCITURN_RANGE_MAX``, default 16 MiB)."""
-    return max(1, int(os.environ.get("ACCITURN_RANGE_MAX", 16 << 20)))
-
-
-def range_connections() -> int:
-    """Runs fetched at once (``$ACCITURN_RANGE_CONNECTIONS``, default 4)."""
-    return max(1, int(os.environ.get("ACCITURN_RANGE_CONNECTIONS", 4)))
-
-
-def whole_fraction() -> float:
-    """Share of a shard's bytes the runs may cover before the whole shard is fetched instead
-    (``$ACCITURN_RANGE_WHOLE``, default 0.5)."""
-    return float(os.environ.get("ACCITURN_RANGE_WHOLE", 0.5))
+RECORD_FORMAT = "acciturn-download"  # the "format" of a DOWNLOAD_RECORD
 
 
 class RangeFallbackWarning(UserWarning):
     """A mirror does not serve byte ranges: whole shards are fetched instead."""
-
-
-class RangeNotSupported(DownloadError):
-    """A mirror answered a Range request with the whole body (it does not serve byte ranges)."""
 
 
 class RangeCorrupt(ChecksumError):
@@ -130,11 +107,15 @@ def spans_by_shard(rows: Any) -> Dict[str, Tuple[Span, ...]]:
     return {shard: tuple(sorted(spans, key=lambda s: s.offset)) for shard, spans in out.items()}
 
 
-def plan_runs(spans: Iterable[Span], gap: Optional[int] = None, max_run: Optional[int] = None) -> List[Run]:
+def plan_runs(spans: Iterable[Span], gap: Optional[int] = None, max_run: Optional[int] = None,
+              config: Optional[TransferConfig] = None) -> List[Run]:
     """Coalesce spans into runs: a span joins the run before it when the gap between them is at
-    most ``gap`` bytes and the run stays within ``max_run`` bytes."""
-    gap = range_gap() if gap is None else gap
-    max_run = range_max() if max_run is None else max_run
+    most ``gap`` bytes and the run stays within ``max_run`` bytes (defaults: ``config``'s
+    ``range_gap`` and ``range_max``)."""
+    if gap is None or max_run is None:
+        config = TransferConfig.of(config)
+        gap = config.range_gap if gap is None else gap
+        max_run = config.range_max if max_run is None else max_run
     runs: List[Run] = []
     for span in sorted(spans, key=lambda s: s.offset):
         last = runs[-1] if runs else None
@@ -146,15 +127,16 @@ def plan_runs(spans: Iterable[Span], gap: Optional[int] = None, max_run: Optiona
     return runs
 
 
-def ranged_bytes(spans: Iterable[Span]) -> int:
+def ranged_bytes(spans: Iterable[Span], config: Optional[TransferConfig] = None) -> int:
     """Bytes the runs for ``spans`` transfer."""
-    return sum(r.end - r.start for r in plan_runs(spans))
+    return sum(r.end - r.start for r in plan_runs(spans, config=config))
 
 
-def wants_whole(spans: Sequence[Span], shard_size: int) -> bool:
+def wants_whole(spans: Sequence[Span], shard_size: int, config: Optional[TransferConfig] = None) -> bool:
     """True when fetching the whole shard is the better choice (the runs would cover at least
-    :func:`whole_fraction` of it)."""
-    return ranged_bytes(spans) >= whole_fraction() * shard_size
+    ``config.range_whole`` of it)."""
+    config = TransferConfig.of(config)
+    return ranged_bytes(spans, config) >= config.range_whole * shard_size
 
 
 def set_key(shard_sha256: str, spans: Iterable[Span]) -> str:
@@ -165,8 +147,9 @@ def set_key(shard_sha256: str, spans: Iterable[Span]) -> str:
     return h.hexdigest()[:32]
 
 
-def store_dir() -> Path:
-    return cache_dir() / "ranged"
+def store_dir(config: Optional[TransferConfig] = None) -> Path:
+    """Where the cache of ``config`` keeps partial shards."""
+    return TransferConfig.of(config).cache / "ranged"
 
 
 def _read_held(folder: Path, sha256: str, size: Optional[int]) -> Optional[Dict[Tuple[int, int, str], Span]]:
@@ -192,8 +175,9 @@ def held_spans(path: "str | os.PathLike") -> Optional[List[Span]]:
     return None if held is None else sorted(held.values(), key=lambda s: s.offset)
 
 
-def _partials(sha256: str, size: Optional[int]) -> Iterable[Tuple[Path, Dict[Tuple[int, int, str], Span]]]:
-    folder = store_dir() / sha256
+def _partials(sha256: str, size: Optional[int],
+              config: Optional[TransferConfig]) -> Iterable[Tuple[Path, Dict[Tuple[int, int, str], Span]]]:
+    folder = store_dir(config) / sha256
     try:
         entries = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
     except OSError:
@@ -204,14 +188,16 @@ def _partials(sha256: str, size: Optional[int]) -> Iterable[Tuple[Path, Dict[Tup
             yield entry / sha256, held
 
 
-def find_partial(sha256: str, size: Optional[int], spans: Sequence[Span]) -> Optional[Path]:
-    """A finished partial shard of ``sha256`` that holds every one of ``spans``, else None."""
+def find_partial(sha256: str, size: Optional[int], spans: Sequence[Span],
+                 config: Optional[TransferConfig] = None) -> Optional[Path]:
+    """A finished partial shard of ``sha256`` in the cache of ``config`` that holds every one
+    of ``spans``, else None."""
     want = {(s.offset, s.size, s.sha256) for s in spans}
-    exact = store_dir() / sha256 / set_key(sha256, spans)
+    exact = store_dir(config) / sha256 / set_key(sha256, spans)
     held = _read_held(exact, sha256, size)
     if held is not None and want <= held.keys():
         return exact / sha256
-    for path, held in _partials(sha256, size):
+    for path, held in _partials(sha256, size, config):
         if want <= held.keys():
             return path
     return None
@@ -235,10 +221,11 @@ def bad_spans(path: "str | os.PathLike", spans: Sequence[Span]) -> List[Span]:
         os.close(fd)
 
 
-def remove_partial(path: "str | os.PathLike") -> None:
-    """Delete the partial shard at ``path`` (a file in the ``ranged/`` store) and its folder."""
+def remove_partial(path: "str | os.PathLike", config: Optional[TransferConfig] = None) -> None:
+    """Delete the partial shard at ``path`` (a file in the ``ranged/`` store of ``config``'s
+    cache) and its folder."""
     path = Path(path)
-    if store_dir().resolve() in path.resolve().parents:
+    if store_dir(config).resolve() in path.resolve().parents:
         shutil.rmtree(path.parent, ignore_errors=True)
 
 
@@ -291,8 +278,8 @@ class _RunSink:
 class _Runs:
     """Fetch runs of one shard from its mirrors into an open partial file."""
 
-    def __init__(self, fd: int, readers: Sequence[Tuple[str, RangeReader]], name: str) -> None:
-        self.fd, self.readers, self.name = fd, list(readers), name
+    def __init__(self, fd: int, readers: Sequence[Tuple[str, RangeReader]], name: str, config: TransferConfig) -> None:
+        self.fd, self.readers, self.name, self.config = fd, list(readers), name, config
         self.no_range: Set[str] = set()
         self.errors: List[str] = []
         self.corrupt = 0
@@ -307,12 +294,12 @@ class _Runs:
         """True when every span of ``run`` is in the file."""
         pending: Deque[Span] = deque(run.spans)
         for mirror, reader in self.readers:
-            retry, second_chance = Retry(), False
+            retry, second_chance = Retry(self.config), False
             while pending and mirror not in self.no_range:
                 start, end = pending[0].offset, max(s.end for s in pending)
                 sink = _RunSink(self.fd, pending, self.name)
                 try:
-                    reader(start, end, sink, time.monotonic() + transfer_deadline_s(end - start))
+                    reader(start, end, sink, time.monotonic() + self.config.deadline(end - start))
                     if pending:
                         raise ConnectionError(f"the answer ended before byte {pending[0].end}")
                 except RangeNotSupported as exc:
@@ -335,37 +322,39 @@ class _Runs:
     def fetch_all(self, runs: Sequence[Run]) -> bool:
         if len(runs) <= 1:
             return all(self.fetch(r) for r in runs)
-        with ThreadPoolExecutor(max_workers=min(range_connections(), len(runs))) as pool:
+        with ThreadPoolExecutor(max_workers=min(self.config.range_connections, len(runs))) as pool:  # type: ignore[type-var]
             return all(list(pool.map(self.fetch, runs)))
 
 
 def fetch_partial(rel: str, sha256: str, size: int, spans: Sequence[Span],
                   readers: Sequence[Tuple[str, RangeReader]], *, name: str,
-                  offline: Optional[bool] = None) -> Optional[Path]:
+                  offline: Optional[bool] = None, config: Optional[TransferConfig] = None) -> Optional[Path]:
     """The partial shard of ``rel`` (whole-shard ``sha256`` and ``size``) holding ``spans``,
     fetched with Range requests from ``readers`` (one per mirror, tried in order) where the
     cache does not hold them yet. Returns None when the mirrors do not serve byte ranges
     (the caller fetches the whole shard); raises :class:`DownloadError` /
     :class:`ChecksumError` naming the shard, the samples and every mirror's answer otherwise
     (one line), and :class:`~acciturn_data.transfer.TooLargeError` before creating anything
-    when ``size`` is beyond :func:`~acciturn_data.transfer.max_file_bytes`. ``offline``
-    (default :func:`~acciturn_data.transfer.is_offline`) refuses to fetch."""
-    found = find_partial(sha256, size, spans)
+    when ``size`` is beyond ``config.max_file_bytes``. ``offline`` (default
+    ``config.offline``) refuses to fetch. ``config``: the transfer settings (None: built from
+    the environment now)."""
+    config = TransferConfig.of(config)
+    found = find_partial(sha256, size, spans, config)
     if found is not None:
         return found
-    check_file_size(name, size)
-    if is_offline() if offline is None else offline:
-        raise DownloadError(f"offline: {name}: the cache {cache_dir()} holds neither the shard nor a partial copy with "
+    config.check_file_size(name, size)
+    if config.offline if offline is None else offline:
+        raise DownloadError(f"offline: {name}: the cache {config.cache} holds neither the shard nor a partial copy with "
                             f"its {len(spans)} selected samples (e.g. {spans[0].key})")
     key = set_key(sha256, spans)
-    root = cache_dir()
+    root = config.cache
     try:
         for sub in ("partial", "locks", f"ranged/{sha256}"):
             (root / sub).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DownloadError(f"{name}: cannot write to the cache {root} ({exc})") from None
     with FileLock(str(root / "locks" / f"ranged-{sha256}-{key}.lock")):
-        found = find_partial(sha256, size, spans)  # another process finished it while we waited
+        found = find_partial(sha256, size, spans, config)  # another process finished it while we waited
         if found is not None:
             return found
         work = root / "partial" / f"ranged-{sha256}-{key}"
@@ -379,9 +368,9 @@ def fetch_partial(rel: str, sha256: str, size: int, spans: Sequence[Span],
                     raise DownloadError(f"{name}: cannot make a partial shard of {size} bytes in {work} "
                                         f"({exc.strerror or exc})") from None
             missing = [s for s in spans if not _span_ok(fd, s)]  # resume: verified samples stay
-            missing = _copy_from_partials(fd, sha256, size, missing)
-            runs = _Runs(fd, readers, name)
-            if not runs.fetch_all(plan_runs(missing)):
+            missing = _copy_from_partials(fd, sha256, size, missing, config)
+            runs = _Runs(fd, readers, name, config)
+            if not runs.fetch_all(plan_runs(missing, config=config)):
                 discard = not any(_span_ok(fd, s) for s in spans)
                 if runs.no_range:
                     return None
@@ -391,15 +380,15 @@ def fetch_partial(rel: str, sha256: str, size: int, spans: Sequence[Span],
             os.close(fd)
             if discard:
                 work.unlink(missing_ok=True)
-        return _finish(work, sha256, key, rel, size, spans)
+        return _finish(work, sha256, key, rel, size, spans, config)
 
 
-def _copy_from_partials(fd: int, sha256: str, size: int, missing: List[Span]) -> List[Span]:
+def _copy_from_partials(fd: int, sha256: str, size: int, missing: List[Span], config: TransferConfig) -> List[Span]:
     """Copy wanted samples that other partial shards of the same shard hold (checked again as
     they are copied); returns the spans still missing."""
     if not missing:
         return missing
-    for path, held in _partials(sha256, size):
+    for path, held in _partials(sha256, size, config):
         have = [s for s in missing if (s.offset, s.size, s.sha256) in held]
         if not have:
             continue
@@ -420,10 +409,11 @@ def _copy_from_partials(fd: int, sha256: str, size: int, missing: List[Span]) ->
     return missing
 
 
-def _finish(work: Path, sha256: str, key: str, rel: str, size: int, spans: Sequence[Span]) -> Path:
+def _finish(work: Path, sha256: str, key: str, rel: str, size: int, spans: Sequence[Span],
+            config: TransferConfig) -> Path:
     """Move a completed partial file into the store with its ``held.json`` (caller holds the lock)."""
-    final = store_dir() / sha256 / key
-    tmp = store_dir() / sha256 / f".{key}.{os.getpid()}.tmp"
+    final = store_dir(config) / sha256 / key
+    tmp = store_dir(config) / sha256 / f".{key}.{os.getpid()}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     os.replace(work, tmp / sha256)
@@ -437,16 +427,6 @@ def _finish(work: Path, sha256: str, key: str, rel: str, size: int, spans: Seque
 
 
 # -- the record of a download folder -----------------------------------------------------------
-
-def download_record(links: Dict[str, Path]) -> bytes:
-    """The :data:`DOWNLOAD_RECORD` of a download folder whose shards link to ``links``
-    (release path -> blob or partial shard): which shards it holds whole and which in part."""
-    shards: Dict[str, Any] = {}
-    for rel, target in sorted(links.items()):
-        held = held_spans(target)
-        shards[rel] = {"held": "whole"} if held is None else {"held": "partial", "keys": [s.key for s in held]}
-    return json.dumps({"format": _RECORD_FORMAT, "version": 1, "files": shards}, indent=1, sort_keys=True).encode()
-
 
 @dataclass
 class Holdings:
@@ -484,7 +464,7 @@ def view_holdings(release: Any) -> Optional[Holdings]:
     record = Path(root) / DOWNLOAD_RECORD
     meta = read_json_dict(record)
     problems: List[str] = []
-    files = meta.get("files") if meta is not None and meta.get("format") == _RECORD_FORMAT else None
+    files = meta.get("files") if meta is not None and meta.get("format") == RECORD_FORMAT else None
     if not isinstance(files, dict):
         problems.append(f"{record}: not a download record of acciturn")
         files = {}

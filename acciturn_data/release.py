@@ -23,7 +23,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .errors import EmptySelectionWarning, NotCalibratedError, ReleaseError, SelectionError
-from .format import INDEX, INDEX_SCHEMA, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path
+from .format import (INDEX, INDEX_SCHEMA, MANIFEST, SPLITS, VIDEOS, UnsafePathError, check_rel_path,
+                     index_added_column_problems)
 from .hashing import sha256_bytes
 from .schema import SchemaError, check_schema_version, validate
 from .sources import LocalFiles, Source, resolve_files
@@ -260,10 +261,17 @@ def unheld_problem(release: Release, rows: pa.Table, what: str) -> Optional[str]
             "(acciturn download SOURCE ... --dest FOLDER) or select what it holds")
 
 
-def max_table_bytes() -> int:
-    """Largest ``index.parquet`` / ``videos.parquet`` a release may have, in bytes
-    (``$ACCITURN_MAX_INDEX_BYTES``, default 1 GiB); checked against the manifest before reading."""
-    return int(os.environ.get("ACCITURN_MAX_INDEX_BYTES", 1 << 30))
+def max_table_bytes(files: Any = None) -> int:
+    """Largest ``index.parquet`` / ``videos.parquet`` a release may have, in bytes: the
+    ``max_index_bytes`` of the source's :class:`~acciturn_data.transfer.TransferConfig` (a local
+    folder: one built from the environment, ``$ACCITURN_MAX_INDEX_BYTES``, default 1 GiB);
+    checked against the manifest before reading."""
+    config = getattr(files, "transfer", None)
+    if config is None:
+        from .transfer import TransferConfig
+
+        config = TransferConfig()
+    return int(config.max_index_bytes)
 
 
 def read_parquet_bytes(data: bytes, where: str) -> pa.Table:
@@ -339,6 +347,9 @@ def index_faults(index: pa.Table, manifest: Dict[str, Any], where: str = INDEX) 
                 for c in _INDEX_COLUMNS if not index.schema.field(c).type.equals(INDEX_SCHEMA.field(c).type)]
     if mistyped:
         return [f"{where}: column type(s) differ from the format: " + "; ".join(mistyped)], np.ones(index.num_rows, bool)
+    added = index_added_column_problems(index.schema, where)
+    if added:
+        return added, np.ones(index.num_rows, bool)
     problems = []
     nulls = [c for c in _INDEX_NOT_NULL if index[c].null_count]
     if nulls:
@@ -383,7 +394,8 @@ def index_faults(index: pa.Table, manifest: Dict[str, Any], where: str = INDEX) 
     return problems, unreadable
 
 
-def open_release(source: Source = None, version: Optional[str] = None, *, check_index: bool = True) -> Release:
+def open_release(source: Source = None, version: Optional[str] = None, *, check_index: bool = True,
+                 transfer: Optional["TransferConfig"] = None) -> Release:
     """Open a release from a directory or a remote source and check its manifest.
 
     The manifest must follow the manifest schema at the library's major version (every path in
@@ -392,9 +404,10 @@ def open_release(source: Source = None, version: Optional[str] = None, *, check_
     keys, byte ranges outside their shard or members outside their sample is refused (see
     :func:`index_problems`). ``version`` selects a version on a remote source (see
     :mod:`acciturn_data.remote`) and must match the manifest's. A local folder replaced while
-    it is opened (``acciturn download`` swaps in an update) is opened again.
+    it is opened (``acciturn download`` swaps in an update) is opened again. ``transfer``
+    (:class:`~acciturn_data.transfer.TransferConfig`) sets the network limits of a remote source.
     """
-    files = resolve_files(source, version)
+    files = resolve_files(source, version, transfer)
     for attempt in range(3):
         raw = files.manifest_bytes()
         try:
@@ -427,8 +440,9 @@ def _open(files: Any, raw: bytes, version: Optional[str], check_index: bool) -> 
     tables = []
     for rel in (INDEX, VIDEOS):
         entry = release.file_entry(rel)
-        if entry["size"] > max_table_bytes():
-            raise ReleaseError(f"{where}: {rel} is {entry['size']} bytes, more than the limit of {max_table_bytes()} "
+        limit = max_table_bytes(files)
+        if entry["size"] > limit:
+            raise ReleaseError(f"{where}: {rel} is {entry['size']} bytes, more than the limit of {limit} "
                                "(ACCITURN_MAX_INDEX_BYTES)")
         path = release.fetch(rel)
         actual_size = path.stat().st_size

@@ -5,8 +5,10 @@ A *source* gives a release's bytes to the reader (:mod:`acciturn_data.release`):
 ``fetch(rel, sha256, size)`` (a local path holding file ``rel``; remote sources download and
 check it first). Remote sources may also offer ``repair(rel, sha256, size)`` (refetch a
 corrupt cached copy) and ``select(rows)`` (fetch only the byte ranges of selected samples).
-:class:`LocalFiles` reads a folder; :class:`acciturn_data.remote.RemoteFiles` reads
-``http(s)://`` mirrors and ``hf://`` repositories, and is imported only for such a source.
+:class:`LocalFiles` reads a folder; :class:`acciturn_data.remote.MirrorFiles` reads
+``http(s)://`` mirrors and :class:`acciturn_data.remote.HubFiles` ``hf://`` repositories
+(imported only for such a source), each with the
+:class:`~acciturn_data.transfer.TransferConfig` it was made with.
 Nothing here imports the reader, the dataset or any writer.
 """
 
@@ -14,10 +16,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Optional, Protocol, Sequence, Union, runtime_checkable
+from typing import TYPE_CHECKING, Any, Optional, Protocol, Sequence, Union, runtime_checkable
 
 from .errors import ReleaseError
 from .format import INDEX, MANIFEST, UnsafePathError, join_inside
+
+if TYPE_CHECKING:
+    from .transfer import TransferConfig
 
 __all__ = ["Source", "ReleaseFiles", "LocalFiles", "resolve_files"]
 
@@ -66,19 +71,23 @@ class LocalFiles:
 
 
 
-Source = Union[str, os.PathLike, Sequence[str], None]
+Source = Union[str, os.PathLike, Sequence[str], ReleaseFiles, None]
 
 
-def resolve_files(source: Source, version: Optional[str] = None) -> Any:
+def resolve_files(source: Source, version: Optional[str] = None, transfer: Optional["TransferConfig"] = None) -> Any:
     """The source object for ``source``: a folder (:class:`LocalFiles`), an ``http(s)://`` or
-    ``hf://`` address or a list of mirrors (:class:`~acciturn_data.remote.RemoteFiles`, at
-    ``version`` where given); ``None`` reads ``$ACCITURN_SOURCE``."""
+    ``hf://`` address or a list of mirrors (:func:`acciturn_data.remote.remote_files`, at
+    ``version`` where given, with the network settings ``transfer``, None: read from the
+    environment now); ``None`` reads ``$ACCITURN_SOURCE``. A source object (a
+    :class:`ReleaseFiles`, e.g. ``remote_files(url, transfer=...)``) is returned as it is."""
+    if isinstance(source, ReleaseFiles):
+        return source
     if source is None:
         source = os.environ.get("ACCITURN_SOURCE")
         if not source:
             raise ReleaseError("no source given and ACCITURN_SOURCE is not set")
     if isinstance(source, (list, tuple)) or "://" in os.fspath(source):
-        from .remote import RemoteFiles  # the remote client is only loaded when needed
+        from .remote import remote_files  # the remote client is only loaded when needed
 
-        return RemoteFiles.for_source(source if isinstance(source, (list, tuple)) else os.fspath(source), version)
+        return remote_files(source if isinstance(source, (list, tuple)) else os.fspath(source), version, transfer)
     return LocalFiles(Path(os.fspath(source)).expanduser())

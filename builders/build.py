@@ -2,7 +2,8 @@
 
 Work folder (default ``<out>.work``): ``state.json`` (the configuration's sha256 and each clip's
 status), one folder per clip (see :mod:`builders.pipeline`), ``sources/`` for rendered recipe
-clips, and ``report/`` (``build_report.json``/``.md`` and plots). A killed build resumes where
+clips, ``report/`` (``build_report.json``/``.md`` and plots) and, for ``acciturn build``, ``build.log``
+(what pycolmap and the child processes print). A killed build resumes where
 it stopped: clips with a ``result.json`` are not redone, an unfinished clip is started over,
 and the release is rewritten from the results, so it is byte-identical to an uninterrupted
 build (SfM runs single-threaded per clip with a fixed seed for that reason; parallelism comes
@@ -37,27 +38,28 @@ import socket
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional
-
-from tqdm import tqdm
+from typing import TYPE_CHECKING, Any, Dict, Iterator, List, Optional
 
 import filelock
 
-from acciturn_data.errors import AcciturnError
+from acciturn_data.errors import AcciturnError, ConfigError
 from acciturn_data.atomic import canonical_json, read_json_dict, write_json_atomic
 from acciturn_data.hashing import sha256_bytes
 from acciturn_data.outputs import OutputError, check_output
+from acciturn_data.progress import bar as progress_bar
 from acciturn_data.writer import VideoEntry, write_release
 
 from .clips import Clip, read_clip_list
-from .pipeline import BuildConfig, process_clip
 from .process import die_with_parent
-from .records import frame_sample
+
+if TYPE_CHECKING:  # the per-clip pipeline (scipy, pycolmap) is imported when a build runs, not by `acciturn --help`
+    from .pipeline import BuildConfig
 
 RECIPES_DIR = Path(__file__).resolve().parent / "recipes"
 STATE_FILE = "state.json"
 LOCK_FILE = "build.lock"
 HOLDER_FILE = "build.lock.json"
+LOG_FILE = "build.log"  # native output of `acciturn build` (pycolmap, child processes)
 
 
 def _recipe_clips(recipe: Dict[str, Any], work: Path, clips_file: Optional[str]) -> List[Clip]:
@@ -66,8 +68,8 @@ def _recipe_clips(recipe: Dict[str, Any], work: Path, clips_file: Optional[str])
 
         clips = []
         withheld = recipe.get("intrinsics", "given") == "withheld"  # build as for a web video: K unknown
-        for spec_d in tqdm(recipe["synthetic"], desc="rendering", unit="clip", disable=None):
-            spec = SyntheticClipSpec(**{k: v for k, v in spec_d.items() if k != "split"})
+        for i, spec_d in enumerate(progress_bar(recipe["synthetic"], desc="rendering", unit="clip")):
+            spec = SyntheticClipSpec.from_dict(spec_d, f"synthetic[{i}]")
             folder = work / "sources" / spec.clip_id
             if not (folder / "meta.json").exists():
                 render_clip(spec, folder)
@@ -99,6 +101,8 @@ def load_recipe(name_or_path: str) -> Optional[Dict[str, Any]]:
 
 
 def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor: str) -> None:
+    from .pipeline import process_clip
+
     pending = [c for c in clips if not (work / c.clip_id / "result.json").exists()]
     state_path = work / STATE_FILE
 
@@ -107,7 +111,7 @@ def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor
         state["clips"][result["clip_id"]] = {"status": result["status"], "reason": result.get("reason")}
         write_json_atomic(state_path, state, indent=1)
 
-    bar = tqdm(total=len(clips), initial=len(clips) - len(pending), desc="clips", unit="clip", disable=None)
+    bar = progress_bar(total=len(clips), initial=len(clips) - len(pending), desc="clips", unit="clip")
     if executor == "ray":
         import ray
 
@@ -135,6 +139,8 @@ def _run(clips: List[Clip], work: Path, cfg: BuildConfig, workers: int, executor
 
 
 def _entries(clips: List[Clip], work: Path) -> List[VideoEntry]:
+    from .records import frame_sample
+
     entries = []
     for c in clips:
         r = json.loads((work / c.clip_id / "result.json").read_text())
@@ -164,13 +170,16 @@ def _entries(clips: List[Clip], work: Path) -> List[VideoEntry]:
 
 
 def build(source: str, out: "str | Path", *, workers: int = 1, executor: str = "local", work: Optional["str | Path"] = None,
-          clips_file: Optional[str] = None, stage1_config: Optional[str] = None, overwrite: bool = False) -> Path:
+          clips_file: Optional[str] = None, stage1_config: Optional[str] = None, overwrite: bool = False,
+          native_log: bool = False) -> Path:
     """Build a release from a recipe name/file or a clip list; returns the release path.
 
     ``out`` must be new, empty, or (with ``overwrite``) a release this library wrote; the work
     folder must be new, empty, or a work folder of ours (resumed when its configuration matches,
     started over with ``overwrite`` when it does not). Neither may be inside or above an input
-    or each other. One build at a time holds the work folder (:func:`work_lock`).
+    or each other. One build at a time holds the work folder (:func:`work_lock`). With
+    ``native_log`` what native code and child processes print (pycolmap's log lines) and Python
+    warnings go to ``<work>/build.log`` (:data:`LOG_FILE`), while progress bars stay on the terminal.
     """
     out = Path(out)
     work = Path(work) if work else out.with_name(out.name + ".work")
@@ -185,14 +194,21 @@ def build(source: str, out: "str | Path", *, workers: int = 1, executor: str = "
     check_output(work, "work", resume=True, owner=_work_problem, inputs=list_files)
     if clips_file and not recipe.get("synthetic"):  # a bad clip list fails before the work folder exists
         check_output(out, "release", overwrite=overwrite, inputs=[c.path for c in read_clip_list(clips_file)])
-    cfg = BuildConfig.from_dict(recipe.get("config", {}))
+    from .pipeline import BuildConfig
+
+    cfg = BuildConfig.from_dict(recipe.get("config", {}), f"{source}: config")
     if "corrupt" in recipe:  # a bad setting fails before any work
         from .corrupt import check_spec
 
         check_spec(recipe["corrupt"], source)
     work.mkdir(parents=True, exist_ok=True)
     with work_lock(work):
-        return _build_locked(recipe, out, work, cfg, workers, executor, clips_file, stage1_config, overwrite)
+        if not native_log:
+            return _build_locked(recipe, out, work, cfg, workers, executor, clips_file, stage1_config, overwrite)
+        from .terminal import native_output_to
+
+        with native_output_to(work / LOG_FILE, append=True):
+            return _build_locked(recipe, out, work, cfg, workers, executor, clips_file, stage1_config, overwrite)
 
 
 def _overlap(a: Path, b: Path) -> bool:
@@ -208,7 +224,7 @@ def _work_problem(work: Path) -> Optional[str]:
     return "is not an acciturn build work folder (no state.json written by acciturn build)"
 
 
-_WORK_NAMES = {STATE_FILE, "sources", "report", "stage1", "corruption.json", "release-uncalibrated", "release-uncalibrated.partial",
+_WORK_NAMES = {STATE_FILE, LOG_FILE, "sources", "report", "stage1", "corruption.json", "release-uncalibrated", "release-uncalibrated.partial",
                ".release-uncalibrated.replaced-by-acciturn"}
 
 
@@ -321,13 +337,41 @@ def _calibrated(entries, work: Path, out: Path, name: str, version: str, config:
     return calibrate_with_checkpoint(str(raw), out, ckpt, version=None, overwrite=overwrite)
 
 
+def recipe_names() -> List[str]:
+    """The names of the shipped recipes (``builders/recipes/*.json``), sorted."""
+    return sorted(p.stem for p in RECIPES_DIR.glob("*.json"))
+
+
+def check_source(source: str) -> None:
+    """Refuse a build source that is neither a shipped recipe, a recipe file nor a clip list on
+    disk, with one line listing the shipped recipes (:class:`ConfigError`)."""
+    if Path(source).exists() or (RECIPES_DIR / f"{source}.json").is_file():
+        return
+    raise ConfigError(f"{source}: no such recipe or clip list; the shipped recipes are {', '.join(recipe_names())} "
+                      "(or give a recipe .json file, or a clip list .csv / .jsonl)")
+
+
+def _positive(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{value!r} is not a whole number of at least 1")
+    return n
+
+
 def register(sub: Any) -> None:
     """``acciturn build`` (entry point ``acciturn.commands``)."""
     p = sub.add_parser("build", help="build a release from a clip list or a recipe (synthetic-mini, acciturn-cars-v1)")
     p.add_argument("source", help="recipe name or .json file, or a clip list (.csv / .jsonl)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--executor", choices=["local", "ray"], default="local")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="release folder to write (new or empty; a release written earlier is replaced with --overwrite)")
+    p.add_argument("--workers", type=_positive, default=1, metavar="N",
+                   help="clips processed at the same time (processes, or Ray tasks with --executor ray; default 1)")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="local: a process pool of --workers on this machine (default); ray: one Ray task per clip "
+                        "(a cluster when RAY_ADDRESS is set)")
     p.add_argument("--work", default=None, help="work folder (default <out>.work)")
     p.add_argument("--clips", default=None, help="clip list for recipes that need one")
     p.add_argument("--stage1-config", default=None, help="train stage 1 and calibrate (config name or file)")
@@ -335,11 +379,13 @@ def register(sub: Any) -> None:
                    help="replace a release written earlier at --out (and start over a work folder of another configuration)")
 
     def run(args: argparse.Namespace) -> int:
+        check_source(args.source)
+        work = Path(args.work or Path(args.out).with_name(Path(args.out).name + ".work"))
         release = build(args.source, args.out, workers=args.workers, executor=args.executor, work=args.work,
-                        clips_file=args.clips, stage1_config=args.stage1_config, overwrite=args.overwrite)
-        report = Path(args.work or Path(args.out).with_name(Path(args.out).name + ".work")) / "report" / "build_report.md"
+                        clips_file=args.clips, stage1_config=args.stage1_config, overwrite=args.overwrite, native_log=True)
+        report = work / "report" / "build_report.md"
         print(report.read_text())
-        print(f"release: {release}\nreport: {report}")
+        print(f"release: {release}\nreport: {report}\nnative log (pycolmap, child processes): {work / LOG_FILE}")
         return 0
 
     p.set_defaults(func=run)

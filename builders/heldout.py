@@ -38,12 +38,12 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 from PIL import Image, ImageFilter
-from tqdm import tqdm
 
 from acciturn_data import so3
 from acciturn_data.atomic import write_atomic
 from acciturn_data.hashing import sha256_bytes
 from acciturn_data.outputs import OutputError
+from acciturn_data.progress import bar as progress_bar
 
 from . import procedural
 from .synthetic import intrinsics, render_views
@@ -60,7 +60,7 @@ def _view_rows(split: str, base: int, n_images: int, views: int, category: str, 
     K = intrinsics(size, fov_deg)
     rows: List[Dict[str, Any]] = []
     n_instances = -(-n_images // views)
-    bar = tqdm(total=n_images, desc=f"rendering {split}", unit="image", disable=None)
+    bar = progress_bar(total=n_images, desc=f"rendering {split}", unit="image")
     for k in range(n_instances):
         inst_seed = base + k
         nv = min(views, n_images - len(rows))

@@ -26,6 +26,7 @@ from PIL import Image
 
 from acciturn_data import so3
 from acciturn_data.atomic import write_atomic
+from acciturn_data.config import from_dict
 
 from . import segment
 from .clips import IMAGE_SUFFIXES, Clip, iter_frames
@@ -52,11 +53,12 @@ class BuildConfig:
     jpeg_quality: int = 95
 
     @classmethod
-    def from_dict(cls, d: Dict[str, Any]) -> "BuildConfig":
-        d = dict(d)
-        sfm = SfmOptions(**d.pop("sfm", {}))
-        qa = QAOptions(**d.pop("qa", {}))
-        return cls(**d, sfm=sfm, qa=qa)
+    def from_dict(cls, d: Dict[str, Any], where: str = "config") -> "BuildConfig":
+        """A recipe's ``config`` object, every key and value type checked (with the nested
+        ``sfm`` and ``qa`` objects) by :func:`acciturn_data.config.from_dict`: a misspelt or
+        mistyped key raises :class:`~acciturn_data.errors.ConfigError` naming ``where`` and the
+        dotted key (``config.sfm.overlapp: unknown key; did you mean 'overlap'?``)."""
+        return from_dict(cls, d, where)
 
 
 def _segment(clip: Clip, frames, names, cfg: BuildConfig):

@@ -34,12 +34,13 @@ import json
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from PIL import Image, ImageFilter
 
 from acciturn_data.atomic import write_atomic
+from acciturn_data.config import from_dict
 
 from . import procedural
 from .intrinsics import intrinsics_from_fov
@@ -95,6 +96,16 @@ class SyntheticClipSpec:
     category: str = ""
     radius: float = 0.6  # circle of motion "roundabout"
     heading: float = 0.0  # added to the yaw only (not to a roundabout's position angle)
+
+    @classmethod
+    def from_dict(cls, data: Dict[str, Any], where: str = "synthetic clip") -> "SyntheticClipSpec":
+        """A clip of a recipe's ``synthetic`` list (its ``split`` key, which says where the clip
+        goes and not how it is rendered, left out), every key and value type checked by
+        :func:`acciturn_data.config.from_dict`: a problem raises
+        :class:`~acciturn_data.errors.ConfigError` naming ``where`` and the key."""
+        if isinstance(data, dict):
+            data = {k: v for k, v in data.items() if k != "split"}
+        return from_dict(cls, data, where)
 
     def __post_init__(self) -> None:
         proc = procedural.parse(self.mesh)

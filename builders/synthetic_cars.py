@@ -23,11 +23,16 @@ A recipe file may name the generator instead of listing clips::
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
+import typing
 from dataclasses import asdict, replace
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
+
+from acciturn_data.config import from_dict
+from acciturn_data.errors import ConfigError
 
 from . import procedural
 from .synthetic import SyntheticClipSpec, fit_distance
@@ -120,25 +125,39 @@ def recipe(n_instances: int = 150, frames: int = 60, seed: int = 0, *, category:
 GENERATORS = {"synthetic-cars": recipe}
 
 
+# the recipe's own keys, which a generator entry does not set
+_RECIPE_KEYS = ("name", "version", "config", "stage1")
+
+
+def generator_settings(fn: Any) -> type:
+    """The settings of generator ``fn`` as a frozen dataclass: one field per parameter a
+    ``generator`` entry may give (all but the recipe's own keys), with the parameter's
+    annotation and default, so that :func:`acciturn_data.config.from_dict` checks an entry."""
+    hints = typing.get_type_hints(fn)
+    fields = [(p.name, hints.get(p.name, Any), dataclasses.field(default_factory=lambda d=p.default: d))
+              for p in inspect.signature(fn).parameters.values() if p.name not in _RECIPE_KEYS]
+    return dataclasses.make_dataclass(f"{fn.__name__}_generator", fields, frozen=True)
+
+
 def expand_recipe(recipe_file: Dict[str, Any], source: str = "recipe") -> Dict[str, Any]:
     """A recipe whose ``generator`` entry names a generator, with its ``synthetic`` clips
     generated; other keys of the file (name, version, license, config, stage1) win over the
     generator's. A recipe without ``generator`` is returned unchanged. ``source`` names the
-    file in error messages."""
+    file in error messages: an unknown generator, an unknown or mistyped parameter
+    (:func:`acciturn_data.config.from_dict` against :func:`generator_settings`, with a
+    did-you-mean) or a value the generator refuses is one
+    :class:`~acciturn_data.errors.ConfigError` (a ``ValueError``) naming ``source``."""
     gen = recipe_file.get("generator")
     if gen is None:
         return recipe_file
     if not isinstance(gen, dict) or gen.get("name") not in GENERATORS:
         known = ", ".join(sorted(GENERATORS))
-        raise ValueError(f"{source}: 'generator' must be an object with a name out of {known}, got {gen!r}")
+        raise ConfigError(f"{source}: 'generator' must be an object with a name out of {known}, got {gen!r}")
     fn = GENERATORS[gen["name"]]
-    allowed = [p for p in inspect.signature(fn).parameters if p not in ("name", "version", "config", "stage1")]
-    unknown = sorted(set(gen) - set(allowed) - {"name"})
-    if unknown:
-        raise ValueError(f"{source}: generator {gen['name']} has no parameter {unknown[0]!r}; it takes {', '.join(allowed)}")
+    settings = from_dict(generator_settings(fn), {k: v for k, v in gen.items() if k != "name"}, f"{source}: generator")
     try:
-        out = fn(**{k: v for k, v in gen.items() if k != "name"})
+        out = fn(**{f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)})
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{source}: generator {gen['name']}: {exc}") from None
+        raise ConfigError(f"{source}: generator {gen['name']}: {exc}") from None
     out.update({k: v for k, v in recipe_file.items() if k not in ("generator", "synthetic")})
     return out

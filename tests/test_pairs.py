@@ -119,9 +119,9 @@ def test_pair_options_from_json_checks_keys_and_types():
     assert PairOptions.from_dict({"pairs_per_video": 4}) == PairOptions(pairs_per_video=4)
     assert PairOptions.from_dict(PairOptions().to_dict()) == PairOptions()
     assert list(PairOptions().to_dict()) == ["min_gap", "max_gap", "min_angle_deg", "max_angle_deg", "pairs_per_video"]
-    with pytest.raises(ConfigError, match=r"pairs: unknown key\(s\) \['gap'\]"):
+    with pytest.raises(ConfigError, match=r"pairs\.gap: unknown key"):
         PairOptions.from_dict({"gap": 1})
-    with pytest.raises(ConfigError, match=r"pairs: min_gap='2': expected an integer"):
+    with pytest.raises(ConfigError, match=r"pairs\.min_gap: expected an integer, got '2'"):
         PairOptions.from_dict({"min_gap": "2"})
-    with pytest.raises(ConfigError, match=r"max_angle_deg=None: expected a number$"):
+    with pytest.raises(ConfigError, match=r"pairs\.max_angle_deg: expected a number, got None$"):
         PairOptions.from_dict({"max_angle_deg": None})

@@ -1,7 +1,6 @@
 """Procedural cars and aeroplanes: determinism, the documented object frame (checked on real
 TinyRenderer renders), the synthetic-cars recipe, and static-background masks and crops on it."""
 
-import hashlib
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -20,13 +19,9 @@ from builders.segment import static_background  # noqa: E402
 from builders.synthetic import SyntheticClipSpec, fit_distance, intrinsics, render_clip, render_views  # noqa: E402
 from builders.synthetic_cars import (HELDOUT_TEST_BASE, TRAIN_SEED_LIMIT, clip_specs, expand_recipe,  # noqa: E402
                                      recipe)
+from helpers import file_hashes  # noqa: E402
 
 RECIPES = Path(__file__).resolve().parents[1] / "builders" / "recipes"
-
-
-def _hashes(root):
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(Path(root).rglob("*")) if p.is_file()}
 
 
 def test_instances_are_deterministic_and_vary():
@@ -97,7 +92,7 @@ def test_turntable_ground_truth_matches_the_frame_and_is_deterministic(tmp_path)
                              deg_per_frame=60.0, start_azimuth=10.0, elevation=20.0, image_size=128, noise=3.0, seed=2)
     assert spec.category == "car"
     out = render_clip(spec, tmp_path / "a")
-    assert _hashes(out) == _hashes(render_clip(spec, tmp_path / "b"))
+    assert file_hashes(out) == file_hashes(render_clip(spec, tmp_path / "b"))
     meta = json.loads((out / "meta.json").read_text())
     R, t, K = np.asarray(meta["R_gt"]), np.asarray(meta["t_gt"]), np.asarray(meta["K"])
     a, e, th = so3.matrix_to_euler(R, degrees=True)
@@ -159,7 +154,7 @@ def test_recipe_is_deterministic_and_sized_by_its_parameters():
     assert {c["mesh"] for c in other["synthetic"]}.isdisjoint({c["mesh"] for c in a["synthetic"]})
     planes = recipe(3, frames=10, category="airplane")
     assert planes["name"] == "synthetic-airplanes" and {c["category"] for c in planes["synthetic"]} == {"airplane"}
-    with pytest.raises(ValueError, match="synthetic-cars.json: generator synthetic-cars has no parameter 'instances'"):
+    with pytest.raises(ValueError, match=r"synthetic-cars\.json: generator\.instances: unknown key; did you mean 'n_instances'"):
         expand_recipe({"generator": {"name": "synthetic-cars", "instances": 3}}, "synthetic-cars.json")
     with pytest.raises(ValueError, match="name out of synthetic-cars"):
         expand_recipe({"generator": {"name": "synthetic-boats"}})
