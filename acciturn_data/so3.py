@@ -141,11 +141,13 @@ def matrix_to_6d(R: np.ndarray) -> np.ndarray:
 
 
 def euler_to_matrix(
-    azimuth: np.ndarray, elevation: np.ndarray, inplane: np.ndarray, degrees: bool = False
+    azimuth: np.ndarray, elevation: np.ndarray, inplane: np.ndarray, *, degrees: bool
 ) -> np.ndarray:
     """PASCAL3D+ viewpoint to camera-from-object rotation in OpenCV axes.
 
     ``R = diag(1, -1, -1) @ Rz(inplane) @ Rx(elevation - π/2) @ Rz(-azimuth)``.
+    ``degrees`` has no default: every caller says whether the angles are degrees (``True``, the
+    unit of every ``*_deg`` field and of ``acciturn eval``) or radians (``False``).
     """
     a, e, t = (np.asarray(v, dtype=np.float64) for v in (azimuth, elevation, inplane))
     if degrees:

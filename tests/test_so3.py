@@ -31,7 +31,7 @@ def test_paper_test_vector():
 
 def test_euler_matches_independent_composition(rng):
     a, e, t = rng.uniform(-np.pi, np.pi, 50), rng.uniform(-np.pi / 2, np.pi / 2, 50), rng.uniform(-np.pi, np.pi, 50)
-    for ai, ei, ti, R in zip(a, e, t, so3.euler_to_matrix(a, e, t)):
+    for ai, ei, ti, R in zip(a, e, t, so3.euler_to_matrix(a, e, t, degrees=False)):
         ref = np.diag([1, -1, -1]) @ Rotation.from_euler("ZXZ", [ti, ei - np.pi / 2, -ai]).as_matrix()
         np.testing.assert_allclose(R, ref, atol=1e-12)
 
@@ -41,9 +41,9 @@ def test_euler_round_trip_and_ranges(rng):
     a, e, t = so3.matrix_to_euler(R)
     assert np.all((a >= -np.pi) & (a < np.pi) & (t >= -np.pi) & (t < np.pi))
     assert np.all((e >= -np.pi / 2 - 1e-12) & (e <= np.pi / 2 + 1e-12))
-    np.testing.assert_allclose(so3.euler_to_matrix(a, e, t), R, atol=1e-10)
+    np.testing.assert_allclose(so3.euler_to_matrix(a, e, t, degrees=False), R, atol=1e-10)
     a0, e0, t0 = rng.uniform(-3, 3, 100), rng.uniform(-1.5, 1.5, 100), rng.uniform(-3, 3, 100)
-    a1, e1, t1 = so3.matrix_to_euler(so3.euler_to_matrix(a0, e0, t0))
+    a1, e1, t1 = so3.matrix_to_euler(so3.euler_to_matrix(a0, e0, t0, degrees=False))
     np.testing.assert_allclose(np.stack([a1, e1, t1]), np.stack([a0, e0, t0]), atol=1e-9)
 
 
@@ -58,7 +58,7 @@ def test_euler_gimbal_poles(elevation):
 def test_pascal_camera_looks_at_object_from_azimuth_zero():
     # a = e = θ = 0: the camera sits on the object's -y side looking along +y, and the
     # object's up axis (+z) points up in the image (-y in OpenCV axes).
-    R = so3.euler_to_matrix(0, 0, 0)
+    R = so3.euler_to_matrix(0, 0, 0, degrees=False)
     np.testing.assert_allclose(R @ np.array([0, 0, 1.0]), [0, -1, 0], atol=1e-12)
     np.testing.assert_allclose(R @ np.array([0, 1.0, 0]), [0, 0, 1], atol=1e-12)
 
