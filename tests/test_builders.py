@@ -15,7 +15,6 @@ pytest.importorskip("pycolmap")
 pytest.importorskip("pybullet")
 
 from acciturn_data import so3  # noqa: E402
-from acciturn_data.hashing import sha256_file  # noqa: E402
 from builders.build import build  # noqa: E402
 from builders.clips import Clip, iter_frames, read_clip_list  # noqa: E402
 from builders.crops import drop_reason, make_crop  # noqa: E402
@@ -24,11 +23,7 @@ from builders.segment import static_background  # noqa: E402
 from builders.synthetic import SyntheticClipSpec, render_clip  # noqa: E402
 
 from conftest import REALDATA  # noqa: E402
-
-
-def _hashes(root):
-    return {p.relative_to(root).as_posix(): sha256_file(p)
-            for p in sorted(Path(root).rglob("*")) if p.is_file()}
+from helpers import file_hashes  # noqa: E402
 
 
 def test_clip_list_csv_and_jsonl(tmp_path):
@@ -105,7 +100,7 @@ def rendered(tmp_path_factory):
 def test_render_is_deterministic_and_ground_truth_is_a_turntable(rendered, tmp_path):
     again = render_clip(SyntheticClipSpec("r", mesh="box", texture="photo:chelsea", background="photo:rocket", frames=24,
                                           image_size=160, motion="roundabout", deg_per_frame=6.0, seed=1), tmp_path / "r")
-    assert _hashes(rendered) == _hashes(again)
+    assert file_hashes(rendered) == file_hashes(again)
     R = np.asarray(json.loads((rendered / "meta.json").read_text())["R_gt"])
     steps = so3.angle_of(so3.relative(R[1:], R[:-1]))
     np.testing.assert_allclose(steps, 6.0, atol=1e-6)
@@ -195,13 +190,13 @@ def test_killed_build_resumes_to_the_same_release_and_ray_matches(tmp_path):
     done = sorted(p.parent.name for p in work.glob("*/result.json"))
     assert 1 <= len(done) < 3, done
     resumed = build(str(recipe), tmp_path / "killed")
-    assert _hashes(ref) == _hashes(resumed)
+    assert file_hashes(ref) == file_hashes(resumed)
     ray = pytest.importorskip("ray")
     try:
         via_ray = build(str(recipe), tmp_path / "ray", executor="ray", workers=2)
     finally:
         ray.shutdown()
-    assert _hashes(ref) == _hashes(via_ray)
+    assert file_hashes(ref) == file_hashes(via_ray)
 
 
 def test_synthetic_textured_accuracy(tmp_path):
@@ -233,6 +228,7 @@ def test_low_texture_is_accurate_or_rejected(tmp_path):
             assert r["reason"]
 
 
+@pytest.mark.slow  # 1.5-3 minutes; templeSparseRing without intrinsics stays in the default suite
 @pytest.mark.skipif(not (REALDATA / "middlebury" / "templeRing").is_dir(), reason="../shared/realdata not present")
 def test_temple_ring_real_photographs(tmp_path):
     from builders.intrinsics import source_camera

@@ -4,9 +4,6 @@ verify, with a real HTTP server on 127.0.0.1 playing the hostile mirror."""
 
 import hashlib
 import json
-import os
-import subprocess
-import sys
 
 import pyarrow.parquet as pq
 import pytest
@@ -16,6 +13,7 @@ from acciturn_data import ReleaseError
 from acciturn_data.format import UnsafePathError, check_rel_path, join_inside
 from acciturn_data.schema import schema_errors
 from acciturn_data.testing import make_release
+from helpers import run_cli
 from http_server import FileServer
 from acciturn_data.verify import verify_release
 
@@ -61,11 +59,6 @@ def _intact(h):
     assert victim.read_bytes() == PRECIOUS and victim.stat().st_ino == h["inode"]
 
 
-def _cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "acciturn_data.cli", *args], capture_output=True, text=True,
-                          timeout=120, env={**os.environ, **(env or {})})
-
-
 def _one_line_error(res, bad):
     assert res.returncode == 2, res.stdout + res.stderr
     assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
@@ -78,7 +71,7 @@ def test_download_never_writes_outside_dest(hostile):
     with FileServer(h["root"]) as srv:
         # the hostile mirror answers the escaping URL with the shard's bytes (their sha256 is listed)
         srv.extra[h["bad"]] = srv.extra[h["bad"].lstrip("/")] = h["shard"]  # the server folds a leading '//'
-        res = _cli("download", srv.url, "--dest", str(dest), env={"ACCITURN_CACHE": str(h["tmp"] / "cache")})
+        res = run_cli("download", srv.url, "--dest", str(dest), env={"ACCITURN_CACHE": str(h["tmp"] / "cache")})
     _one_line_error(res, h["bad"])
     _intact(h)
     assert not dest.exists()
@@ -87,7 +80,7 @@ def test_download_never_writes_outside_dest(hostile):
 def test_publish_dry_run_never_deletes_outside(hostile):
     h = hostile
     out = h["tmp"] / "pub" / "staged"
-    res = _cli("publish", str(h["root"]), "--repo", "acciturn/hostile", "--dry-run", "--out", str(out))
+    res = run_cli("publish", str(h["root"]), "--repo", "acciturn/hostile", "--dry-run", "--out", str(out))
     _one_line_error(res, h["bad"])
     _intact(h)
 
@@ -123,7 +116,7 @@ def test_verify_names_the_bad_path(hostile):
     problems = verify_release(h["root"])
     assert any(h["bad"] in p and "unsafe path" in p for p in problems), problems
     _intact(h)
-    res = _cli("verify", str(h["root"]))
+    res = run_cli("verify", str(h["root"]))
     assert res.returncode != 0 and h["bad"] in res.stderr and "Traceback" not in res.stderr
 
 

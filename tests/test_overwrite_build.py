@@ -5,8 +5,6 @@ a release recording the failed clip, which is all these tests need.
 """
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +14,7 @@ from PIL import Image
 import acciturn_data
 from acciturn_data.outputs import OutputError
 from builders.build import build
+from helpers import run_cli
 
 
 def _clips(tmp_path: Path, clip_id: str = "c1") -> Path:
@@ -29,7 +28,7 @@ def _clips(tmp_path: Path, clip_id: str = "c1") -> Path:
 
 
 def _cli(*args):
-    res = subprocess.run([sys.executable, "-m", "acciturn_data.cli", "build", *map(str, args)], capture_output=True, text=True)
+    res = run_cli("build", *args)
     return res.returncode, res.stderr.strip()
 
 

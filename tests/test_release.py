@@ -16,19 +16,15 @@ import acciturn_data
 from acciturn_data import ReleaseError, so3
 from acciturn_data.testing import make_release
 from acciturn_data.verify import verify_release
-
-
-def _hashes(root):
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(Path(root).rglob("*")) if p.is_file()}
+from helpers import file_hashes
 
 
 def test_release_is_byte_for_byte_deterministic(tmp_path):
     a = make_release(tmp_path / "a", videos=5, frames=6, seed=9)
     b = make_release(tmp_path / "b", videos=5, frames=6, seed=9)
-    assert _hashes(a) == _hashes(b)
+    assert file_hashes(a) == file_hashes(b)
     c = make_release(tmp_path / "c", videos=5, frames=6, seed=10)
-    assert _hashes(a) != _hashes(c)
+    assert file_hashes(a) != file_hashes(c)
 
 
 def test_layout_and_tar_metadata(release):

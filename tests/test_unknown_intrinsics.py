@@ -79,36 +79,42 @@ def _camera(given=False, **checks):
     return CameraFit(given, 300.0, CameraChecks(**{"fov_deg": 45.0, "focal_at_bound": False, **checks}))
 
 
-def test_camera_qa_reasons():
-    assert camera_reason(_camera(focal_perturb_turn_change=0.001, turn_per_frame_deg=3.0)) is None
-    assert "pinned at a bound" in camera_reason(_camera(focal_at_bound=True))
-    assert "implausible field of view" in camera_reason(_camera(fov_deg=152.0))
-    assert "implausible field of view" in camera_reason(_camera(fov_deg=3.0))
-    assert "do not determine the focal" in camera_reason(_camera(focal_perturb_turn_change=0.2, turn_per_frame_deg=3.0))
-    assert "ends 15% away" in camera_reason(_camera(focal_perturb_turn_change=0.0, focal_perturb_focal_change=0.15,
-                                                    turn_per_frame_deg=3.0))
-    # a clip that hardly turns: the relative change of a tiny turn is noise, not evidence
-    assert camera_reason(_camera(focal_perturb_turn_change=0.5, turn_per_frame_deg=0.1)) is None
-    assert "given intrinsics disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.6,
-                                                                given_focal_free_error_gain=0.1,
-                                                                given_focal_free_turn_change=0.2))
-    # a free focal that moves but explains the images hardly better is no evidence against the given one
-    assert camera_reason(_camera(given=True, given_focal_free_ratio=1.4, given_focal_free_error_gain=0.002,
-                                 given_focal_free_turn_change=0.026)) is None
-    assert camera_reason(_camera(given=True, given_focal_free_ratio=2.9, given_focal_free_error_gain=0.03,
-                                 given_focal_free_turn_change=0.01)) is None
-    assert "disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.7, given_focal_free_error_gain=0.06,
-                                               given_focal_free_turn_change=0.01))
-    assert "could not be checked" in camera_reason(_camera(given=True, given_focal_free_ratio=1.1,
-                                                           given_focal_free_error_gain=-2000.0))
-    # a sphere: the free focal drifts on a flat cost and the turn follows it; no evidence against the given one
-    assert camera_reason(_camera(given=True, given_focal_free_ratio=1.52, given_focal_free_error_gain=0.005,
-                                 given_focal_free_turn_change=0.08)) is None
-    # weak evidence in the error, but the rotations move with the focal: reject
-    assert "disagree" in camera_reason(_camera(given=True, given_focal_free_ratio=1.97, given_focal_free_error_gain=0.028,
-                                               given_focal_free_turn_change=0.054))
-    assert camera_reason(_camera(given=True, given_focal_free_ratio=1.1)) is None
-    assert camera_reason(_camera(given=True, fov_deg=150.0)) is None  # a given camera is not second-guessed by FOV
+CAMERA_CASES = [  # (given, checks, expected substring of the reason or None, what the case is)
+    (False, dict(focal_perturb_turn_change=0.001, turn_per_frame_deg=3.0), None, "a determined focal"),
+    (False, dict(focal_at_bound=True), "pinned at a bound", "a focal at COLMAP's bound"),
+    (False, dict(fov_deg=152.0), "implausible field of view", "too wide"),
+    (False, dict(fov_deg=3.0), "implausible field of view", "too narrow"),
+    (False, dict(focal_perturb_turn_change=0.2, turn_per_frame_deg=3.0), "do not determine the focal", "turn follows the focal"),
+    (False, dict(focal_perturb_turn_change=0.0, focal_perturb_focal_change=0.15, turn_per_frame_deg=3.0), "ends 15% away",
+     "the focal does not come back"),
+    (False, dict(focal_perturb_turn_change=0.5, turn_per_frame_deg=0.1), None,
+     "a clip that hardly turns: the relative change of a tiny turn is noise, not evidence"),
+    (True, dict(given_focal_free_ratio=1.6, given_focal_free_error_gain=0.1, given_focal_free_turn_change=0.2),
+     "given intrinsics disagree", "a given focal the images move"),
+    (True, dict(given_focal_free_ratio=1.4, given_focal_free_error_gain=0.002, given_focal_free_turn_change=0.026), None,
+     "a free focal that moves but explains the images hardly better"),
+    (True, dict(given_focal_free_ratio=2.9, given_focal_free_error_gain=0.03, given_focal_free_turn_change=0.01), None,
+     "a large move on a flat cost with the same turn"),
+    (True, dict(given_focal_free_ratio=1.7, given_focal_free_error_gain=0.06, given_focal_free_turn_change=0.01), "disagree",
+     "a move that explains the images clearly better"),
+    (True, dict(given_focal_free_ratio=1.1, given_focal_free_error_gain=-2000.0), "could not be checked",
+     "bundle adjustment diverged"),
+    (True, dict(given_focal_free_ratio=1.52, given_focal_free_error_gain=0.005, given_focal_free_turn_change=0.08), None,
+     "a sphere: the free focal drifts on a flat cost and the turn follows it"),
+    (True, dict(given_focal_free_ratio=1.97, given_focal_free_error_gain=0.028, given_focal_free_turn_change=0.054), "disagree",
+     "weak evidence in the error, but the rotations move with the focal"),
+    (True, dict(given_focal_free_ratio=1.1), None, "a given focal within 25%"),
+    (True, dict(fov_deg=150.0), None, "a given camera is not second-guessed by its field of view"),
+]
+
+
+@pytest.mark.parametrize("given,checks,expected,case", CAMERA_CASES, ids=[c[3] for c in CAMERA_CASES])
+def test_camera_qa_reasons(given, checks, expected, case):
+    reason = camera_reason(_camera(given=given, **checks))
+    if expected is None:
+        assert reason is None, (case, reason)
+    else:
+        assert reason is not None and expected in reason, (case, reason)
 
 
 def test_step_halves_that_disagree_are_rejected():

@@ -1,0 +1,33 @@
+"""Helpers shared by the test files: file hashes of a folder, the CLI in a subprocess, and the
+smallest training configuration that runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+from acciturn_data.hashing import sha256_file
+
+# the smallest baseline run: a few steps of a random-init ResNet-18 on 32 px crops
+TINY_TRAIN: Dict[str, Any] = {"backbone": "resnet18", "init": "random", "image_size": 32, "batch_size": 4,
+                              "num_workers": 0, "epochs": 1, "steps_per_epoch": 3, "checkpoint_every": 0, "lr": 1e-3}
+
+
+def tiny_train(**changes: Any) -> Dict[str, Any]:
+    """:data:`TINY_TRAIN` with ``changes``."""
+    return {**TINY_TRAIN, **changes}
+
+
+def file_hashes(root: "str | os.PathLike") -> Dict[str, str]:
+    """sha256 of every file below ``root``, by path relative to it (POSIX separators)."""
+    return {p.relative_to(root).as_posix(): sha256_file(p) for p in sorted(Path(root).rglob("*")) if p.is_file()}
+
+
+def run_cli(*args: Any, env: Optional[Dict[str, str]] = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``acciturn ARGS`` (``python -m acciturn_data.cli``) in a fresh process, output captured as
+    text; ``env`` adds to the current environment."""
+    return subprocess.run([sys.executable, "-m", "acciturn_data.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, **(env or {})})
