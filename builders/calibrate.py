@@ -23,7 +23,6 @@ import numpy as np
 
 from acciturn_data import load, open_release, so3
 from acciturn_data.errors import ConfigError
-from acciturn_data.eval.formats import PredictionFormatError
 from acciturn_data.hashing import sha256_bytes, sha256_file
 from acciturn_data.partition import group_positions
 from acciturn_data.outputs import check_output
@@ -71,6 +70,8 @@ def calibrate_release(
     ds = load(split=None, source=source)
     missing = [k for k in ds.keys if k not in predictions]
     if missing:
+        from acciturn_data.eval.formats import PredictionFormatError
+
         raise PredictionFormatError(f"predictions for {source}", [f"no prediction for sample {k}" for k in missing])
     by_video = group_positions(ds.video_ids)
     R_sfm_all = ds.R_sfm()

@@ -21,11 +21,14 @@ The result names every corrupted clip with its kind and parameters (:func:`corru
 the build writes it to ``<work>/corruption.json`` and into the release's build config
 (``manifest.json`` → ``build.config.corruption``), which calibrated versions of the release
 keep. ``R_gt`` is never touched. The same entries and settings give the same result.
+:func:`corrupt_release` writes a corrupted copy of an existing (uncalibrated) release, e.g. one of
+:func:`acciturn_data.testing.make_release`, for the same study on other images.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -135,3 +138,32 @@ def corrupt_entries(entries: List[VideoEntry], spec: Optional[Mapping[str, Any]]
         plan[e.video_id].update(params)
         out.append(replace(e, frames=[replace(f, R_sfm=r) for f, r in zip(e.frames, R_new)]))
     return out, {"settings": settings, "eligible": eligible, "clips": plan}
+
+
+def corrupt_release(source: str, out_dir: "str | Path", spec: Mapping[str, Any], *,
+                    overwrite: bool = False) -> Tuple[Path, Dict[str, Any]]:
+    """Write a copy of release ``source`` to ``out_dir`` with the clips that :func:`corrupt_entries`
+    draws under ``spec`` corrupted (their ``R_sfm`` only; images, masks and ``R_gt`` are kept),
+    named ``<name>-corrupted``, uncalibrated, with the record in its build config
+    (``manifest.json`` → ``build.config.corruption``); returns the path and the record.
+    ``out_dir`` follows :func:`acciturn_data.outputs.check_output`."""
+    from acciturn_data import load, open_release
+    from acciturn_data.outputs import check_output
+    from acciturn_data.partition import group_positions
+    from acciturn_data.writer import write_release
+
+    from .records import clip_fields, release_frames
+
+    settings = check_spec(spec, source=str(source))
+    check_output(out_dir, "release", overwrite=overwrite, inputs=[source] if Path(str(source)).exists() else [])
+    release = open_release(source)
+    ds = load(split=None, source=source)
+    groups = group_positions(ds.video_ids)
+    entries = [VideoEntry(**clip_fields(v), frames=release_frames(ds, groups[v["video_id"]]) if v["status"] == "ok" else [])
+               for v in release.videos.to_pylist()]
+    entries, record = corrupt_entries(entries, settings)
+    config = {k: v for k, v in release.manifest["build"]["config"].items() if k != "calibration"}
+    path = write_release(out_dir, entries, name=f"{release.name}-corrupted", version=release.version,
+                         build_config=dict(config, corruption=record), license=release.manifest.get("license"),
+                         overwrite=overwrite)
+    return Path(path), record

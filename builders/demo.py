@@ -25,10 +25,11 @@ import acciturn_data
 from acciturn_data import so3
 from acciturn_data.verify import verify_release
 from acciturn_data.atomic import read_json_dict
+from acciturn_data.errors import AcciturnError
 from acciturn_data.partition import group_positions
-from acciturn_data.outputs import OWNERS, OutputError, check_output
+from acciturn_data.outputs import OWNERS, check_output
 
-from .build import RECIPES_DIR, STATE_FILE, BuildLocked, _reset_work, _work_problem, build, work_lock
+from .build import RECIPES_DIR, STATE_FILE, _reset_work, _work_problem, build, work_lock
 from .terminal import folder_size, log_problem, native_output_to
 
 DEMO_ENTRIES = ("release", "release.partial", ".release.replaced-by-acciturn", "work", "demo.log")
@@ -38,6 +39,8 @@ GOOD_CALI_ERR_DEG = 7.0
 
 def _demo_problem(out: Path) -> Optional[str]:
     """None when ``out`` holds only what an earlier demo wrote (its release, work folder and log)."""
+    if out.is_symlink() or not out.is_dir():
+        return "is a file, not a folder"
     for entry in sorted(out.iterdir()):
         if entry.name not in DEMO_ENTRIES:
             return f"is not demo output (it holds {entry.name})"
@@ -52,7 +55,7 @@ def _demo_problem(out: Path) -> Optional[str]:
 def prepare_output(out: Path) -> None:
     """Make ``out`` ready for a fresh demo: new, empty, or an earlier demo's output, whose work
     folder is cleared (its release is replaced atomically by the build); anything else raises
-    :class:`OutputError` and nothing is touched."""
+    :class:`~acciturn_data.outputs.OutputError` and nothing is touched."""
     check_output(out, "demo", resume=True, owner=_demo_problem)
     work = out / "work"
     if work.exists():
@@ -60,22 +63,42 @@ def prepare_output(out: Path) -> None:
             _reset_work(work, read_json_dict(work / STATE_FILE) or {})
 
 
+def demo_scale_note(n_train_clips: int) -> str:
+    """What the demo's calibration errors mean at its scale: stage 1 trained on ``n_train_clips``
+    clips memorises them, so their ``cali_err_deg`` measures that fit, not whether their SfM is
+    right; ``make bench-method`` measures the filter at a scale where it carries signal."""
+    clips = f"{n_train_clips} training clip{'s' if n_train_clips != 1 else ''}"
+    return (f"demo: at demo scale these calibration errors say little about SfM quality: stage 1 trained on only {clips}\n"
+            "      and memorises each of them, so a low cali_err_deg on a training clip means the network fits that\n"
+            "      clip, not that its SfM is right (a test clip is calibrated by a network that never saw it, so its\n"
+            "      error is larger). Whether cali_err_deg tells wrong SfM from right is measured by `make bench-method`\n"
+            "      (clips with corrupted SfM, docs/benchmarks.md, \"Method experiment\").")
+
+
 def _mb(n: int) -> str:
     return f"{n / 1e6:.1f} MB"
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
+    """``python -m builders.demo [--out DIR] [--workers N]`` (what ``make demo`` runs). A mistake
+    (an ``--out`` that is a file or a foreign folder, a build holding the work folder) prints one
+    line, ``demo: error: ...``, and exits with status 2; ``--debug`` shows the traceback."""
+    parser = argparse.ArgumentParser(prog="python -m builders.demo", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="demo-out", help="demo folder; an earlier demo's output there is replaced")
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=2, help="clips built at the same time (default 2)")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     args = parser.parse_args(argv)
     out = Path(args.out)
     try:
         prepare_output(out)
         out.mkdir(parents=True, exist_ok=True)
         return _run(out, args.workers)
-    except (OutputError, BuildLocked) as exc:
-        print(f"demo: error: {exc}", file=sys.stderr)
+    except (AcciturnError, OSError, ValueError) as exc:
+        if args.debug:
+            raise
+        text = " ".join(line.strip() for line in (str(exc) or type(exc).__name__).splitlines() if line.strip())
+        print(f"demo: error: {text}", file=sys.stderr)
         return 2
 
 
@@ -121,11 +144,13 @@ def _run(out: Path, workers: int) -> int:
     print("\n  SfM err: median error of the clip's SfM relative rotations R_i R_jᵀ against the renders' ground truth\n"
           "           (degrees; under 2° is a good reconstruction).\n"
           "  cali err: cali_err_deg, the mean angle between the stage-1 network's pose of each frame and the clip's\n"
-          f"           SfM pose after the best single rotation per clip; ≤ {GOOD_CALI_ERR_DEG:.0f}° marks a clean clip "
-          "(the paper trains stage 2\n"
-          "           on those), above 25° is typically a front/rear confusion. A test clip is calibrated by a network\n"
-          "           that never saw it, so its error is larger.")
+          "           SfM pose after the best single rotation per clip (degrees). With a stage-1 network trained on\n"
+          f"           many clips, ≤ {GOOD_CALI_ERR_DEG:.0f}° marks a clean clip (the paper trains stage 2 on those) and "
+          "above 25° is\n"
+          "           typically a front/rear confusion.")
+    n_train = sum(1 for v in good if v["split"] == "train")
     print(f"\ndemo: {len(within)} of {len(good)} posed clips have cali_err_deg ≤ {GOOD_CALI_ERR_DEG:.0f}°")
+    print(demo_scale_note(n_train))
     for split in ("train", "test"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

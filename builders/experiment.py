@@ -23,7 +23,16 @@ and the plots ``error_cdf.png`` (held-out error CDFs), ``acc_vs_max_cali_err.png
 ``build/``, ``heldout/``, ``stage1/``, ``release-calibrated/``, ``stage2-*/``, ``eval/``).
 A rerun with the same settings resumes after the last finished step; with other settings and
 ``--overwrite`` it redoes only the steps the change reaches (a new stage-2 setting keeps the
-build, the held-out images and stage 1); any other non-empty folder is refused.
+build, the held-out images and stage 1); any other non-empty folder is refused. What each step
+reads and writes is one table, :data:`STEP_TABLE`; ``STEPS`` and the folder's entries derive from it.
+
+``--size axes`` (and ``axes-tiny``, its smoke run) runs the same steps on another domain
+(``"domain": "axes"`` in the settings): the build is the fixture's axis drawings
+(:func:`acciturn_data.testing.make_release`, where stage 1 carries its frame over to new clips)
+with the training clips corrupted by :func:`builders.corrupt.corrupt_release`, and the held-out
+set a release of new clips, scored like the val split (one global rotation from half of its
+clips, errors on the other half). It tests the calibration filter apart from the
+representation problem of the cars.
 
 Angles are degrees; rotations camera-from-object in OpenCV axes (docs/conventions.md).
 """
@@ -35,6 +44,7 @@ import json
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -44,6 +54,9 @@ from tqdm import tqdm
 from acciturn_data.atomic import read_json_dict, write_atomic
 from acciturn_data.partition import group_positions
 from acciturn_data.outputs import OutputError, check_output
+from acciturn_data.progress import bar as progress_bar
+
+from .experiment_report import REPORT_FILES, auroc, threshold_tag, write_report  # noqa: F401 (auroc: importable from here too)
 
 MARKER = "experiment.json"
 THRESHOLDS: Tuple[Optional[float], ...] = (None, 30.0, 15.0, 7.0)
@@ -75,18 +88,60 @@ SIZES: Dict[str, Dict[str, Any]] = {
                              epochs=10, num_workers=8, pairs={"pairs_per_video": 400}),
               "stage2": dict(_TRAIN_COMMON, backbone="resnet50", init="imagenet", image_size=224, batch_size=32, lr=1e-4,
                              epochs=20, num_workers=8, flip=True, max_inplane_deg=15.0)},
+    # the calibration filter where stage 1 is known to carry its frame over to new clips: the
+    # fixture's axis drawings (acciturn_data.testing.make_release) instead of rendered cars, the
+    # same corruption of the training clips' SfM rotations, a held-out release of new clips
+    "axes-tiny": {"domain": "axes",
+                  "recipe": dict(videos=10, frames=8, image_size=32, seed=3, textured=False, val_every=5),
+                  "corrupt": {"share": 0.4, "seed": 0},
+                  "heldout": dict(videos=4, frames=8, image_size=32, seed=1003, textured=False),
+                  "stage1": dict(_TRAIN_COMMON, image_size=32, batch_size=8, epochs=1, steps_per_epoch=3,
+                                 pairs={"pairs_per_video": 8}),
+                  "stage2": dict(_TRAIN_COMMON, image_size=32, batch_size=8, epochs=1, steps_per_epoch=3, flip=False,
+                                 max_inplane_deg=0.0)},
+    "axes": {"domain": "axes",
+             "recipe": dict(videos=40, frames=24, image_size=64, seed=3, textured=False, val_every=5),
+             "corrupt": {"share": 0.3, "seed": 0},
+             "heldout": dict(videos=12, frames=24, image_size=64, seed=1003, textured=False),
+             "stage1": dict(_TRAIN_COMMON, image_size=32, batch_size=32, epochs=5, pairs={"pairs_per_video": 96}),
+             "stage2": dict(_TRAIN_COMMON, image_size=32, batch_size=32, epochs=8, flip=False, max_inplane_deg=0.0)},
 }
-STEPS = ("build", "heldout", "stage1", "calibrate", *(f"stage2-{'none' if t is None else int(t)}" for t in THRESHOLDS),
-         "evaluate", "report")
-_ENTRIES = {MARKER, "experiment.log", "recipe.json", "release", "release.partial", ".release.replaced-by-acciturn", "build", "heldout",
-            "heldout.partial", "stage1", "release-calibrated", "release-calibrated.partial",
-            ".release-calibrated.replaced-by-acciturn", "eval", "val", "report.json", "report.md", "error_cdf.png",
-            "acc_vs_max_cali_err.png", "cali_err_hist.png", "azimuth.png",
-            *(f"stage2-{'none' if t is None else int(t)}" for t in THRESHOLDS)}
+DOMAINS = ("cars", "axes")
 
 
-def _tag(t: Optional[float]) -> str:
-    return "none" if t is None else f"{int(t)}"
+@dataclass(frozen=True)
+class Step:
+    """One step of the experiment: the settings sections and earlier steps whose results it
+    reads, and the entries it writes in the experiment folder (removed when it is redone)."""
+
+    name: str
+    sections: Tuple[str, ...] = ()
+    inputs: Tuple[str, ...] = ()
+    outputs: Tuple[str, ...] = ()
+
+
+def _stage2_steps(thresholds: Sequence[Optional[float]]) -> Tuple[Step, ...]:
+    return tuple(Step(f"stage2-{threshold_tag(t)}", ("stage2",), ("calibrate",), (f"stage2-{threshold_tag(t)}",))
+                 for t in thresholds)
+
+
+# the one table of steps, in the order they run; everything else about steps is derived from it
+STEP_TABLE: Tuple[Step, ...] = (
+    Step("build", ("domain", "recipe", "corrupt"), (), ("recipe.json", "release", "release.partial",
+                                                        ".release.replaced-by-acciturn", "build")),
+    Step("heldout", ("domain", "heldout"), (), ("heldout", "heldout.partial")),
+    Step("stage1", ("stage1",), ("build",), ("stage1",)),
+    Step("calibrate", (), ("stage1",), ("release-calibrated", "release-calibrated.partial",
+                                        ".release-calibrated.replaced-by-acciturn")),
+    *_stage2_steps(THRESHOLDS),
+    Step("evaluate", (), ("heldout", *(s.name for s in _stage2_steps(THRESHOLDS))), ("eval",)),
+    Step("report", (), ("evaluate",), REPORT_FILES),
+)
+STEPS: Tuple[str, ...] = tuple(s.name for s in STEP_TABLE)
+_DEPENDS: Dict[str, Tuple[Tuple[str, ...], Tuple[str, ...]]] = {s.name: (s.sections, s.inputs) for s in STEP_TABLE}
+_OUTPUTS: Dict[str, Tuple[str, ...]] = {s.name: s.outputs for s in STEP_TABLE}
+# everything the experiment may leave in its folder
+_ENTRIES = frozenset({MARKER, "experiment.log", *(name for s in STEP_TABLE for name in s.outputs)})
 
 
 def settings_for(size: str, overrides: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
@@ -98,6 +153,8 @@ def settings_for(size: str, overrides: Optional[Dict[str, Any]] = None) -> Dict[
         if k not in s:
             raise ValueError(f"unknown settings section {k!r}; sections are {', '.join(s)}")
         s[k] = dict(s[k], **v) if isinstance(v, dict) else v
+    if s.get("domain", "cars") not in DOMAINS:
+        raise ValueError(f"unknown domain {s['domain']!r}; domains are {', '.join(DOMAINS)}")
     s["size"] = size
     s["thresholds"] = list(THRESHOLDS)
     return s
@@ -113,32 +170,14 @@ def _problem(out: Path) -> Optional[str]:
     return None
 
 
-# what each step reads (settings sections and earlier steps) and writes
-_DEPENDS: Dict[str, Tuple[Tuple[str, ...], Tuple[str, ...]]] = {
-    "build": (("recipe", "corrupt"), ()), "heldout": (("heldout",), ()), "stage1": (("stage1",), ("build",)),
-    "calibrate": ((), ("stage1",)),
-    **{f"stage2-{_tag(t)}": (("stage2",), ("calibrate",)) for t in THRESHOLDS},
-    "evaluate": ((), ("heldout", *(f"stage2-{_tag(t)}" for t in THRESHOLDS))), "report": ((), ("evaluate",)),
-}
-_OUTPUTS: Dict[str, Tuple[str, ...]] = {
-    "build": ("recipe.json", "release", "release.partial", ".release.replaced-by-acciturn", "build"),
-    "heldout": ("heldout", "heldout.partial"), "stage1": ("stage1",),
-    "calibrate": ("release-calibrated", "release-calibrated.partial", ".release-calibrated.replaced-by-acciturn"),
-    **{f"stage2-{_tag(t)}": (f"stage2-{_tag(t)}",) for t in THRESHOLDS},
-    "evaluate": ("eval",), "report": ("report.json", "report.md", "error_cdf.png", "acc_vs_max_cali_err.png",
-                                      "cali_err_hist.png", "azimuth.png"),
-}
-
-
 def stale_steps(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
     """Steps whose results a change of settings from ``old`` to ``new`` invalidates: those
     reading a changed section, and every step after them."""
     changed = {k for k in set(old) | set(new) if old.get(k) != new.get(k)}
     stale: List[str] = []
-    for step in STEPS:  # in order, so a step's inputs are decided before it
-        sections, inputs = _DEPENDS[step]
-        if changed & set(sections) or set(inputs) & set(stale) or ({"size", "thresholds"} & changed):
-            stale.append(step)
+    for step in STEP_TABLE:  # in order, so a step's inputs are decided before it
+        if changed & set(step.sections) or set(step.inputs) & set(stale) or ({"size", "thresholds"} & changed):
+            stale.append(step.name)
     return stale
 
 
@@ -166,24 +205,17 @@ def _prepare(out: Path, settings: Dict[str, Any], overwrite: bool) -> Dict[str, 
     return marker
 
 
-def auroc(scores: Sequence[float], positive: Sequence[bool]) -> Optional[float]:
-    """Area under the ROC curve of ``scores`` for the ``positive`` class (ties count half);
-    None when either class is empty."""
-    s, y = np.asarray(scores, dtype=np.float64), np.asarray(positive, dtype=bool)
-    pos, neg = s[y], s[~y]
-    if not len(pos) or not len(neg):
-        return None
-    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
-    return float(greater / (len(pos) * len(neg)))
-
-
-def _val_scores(fn: Callable[[List[Any]], np.ndarray], release: Path, seed: int = 0) -> Optional[Dict[str, Any]]:
-    """Score on the val split: a global rotation (``R_gt ≈ R_pred @ ΔR``) from half of the val
-    clips (seeded), errors on the other half."""
+def _val_scores(fn: Callable[[List[Any]], np.ndarray], release: Path, seed: int = 0, split: str = "val",
+                detail: bool = False) -> Optional[Dict[str, Any]]:
+    """Score on ``split`` (default the val split): a global rotation (``R_gt ≈ R_pred @ ΔR``)
+    from half of its clips (seeded), errors in degrees on the other half. ``detail`` adds
+    what the held-out results carry: the 95% intervals, per-image errors and the aligned
+    predicted and true azimuths (degrees)."""
     import acciturn_data
+    from acciturn_data import so3
     from acciturn_data.eval.metrics import global_alignment, rotation_errors_deg, summarize
 
-    ds = acciturn_data.load(split="val", source=str(release))
+    ds = acciturn_data.load(split=split, source=str(release))
     if len(ds) == 0:
         return None
     vids = sorted(set(ds.video_ids))
@@ -197,9 +229,23 @@ def _val_scores(fn: Callable[[List[Any]], np.ndarray], release: Path, seed: int 
     fit = np.array([v in fit_clips for v in ds.video_ids])
     delta, fit_err = global_alignment(R_pred[fit], R_gt[fit])
     errors = rotation_errors_deg(R_pred[~fit] @ delta, R_gt[~fit])
-    m = summarize(errors, bootstrap=200, seed=seed)
-    return {"n": int((~fit).sum()), "n_fit": int(fit.sum()), "fit_error_deg": fit_err, "acc_at_30": m["acc_at_30"],
-            "median_deg": m["median_deg"]}
+    m = summarize(errors, bootstrap=1000 if detail else 200, seed=seed)
+    out = {"n": int((~fit).sum()), "n_fit": int(fit.sum()), "fit_error_deg": fit_err, "acc_at_30": m["acc_at_30"],
+           "median_deg": m["median_deg"]}
+    if detail:
+        out.update(ci95=m.get("ci95"), errors=errors.tolist(),
+                   azimuth_pred=so3.matrix_to_euler(R_pred[~fit] @ delta, degrees=True)[0].tolist(),
+                   azimuth_true=so3.matrix_to_euler(R_gt[~fit], degrees=True)[0].tolist())
+    return out
+
+
+def _axes_release(out: Path, spec: Dict[str, Any], splits: List[str], name: str) -> Path:
+    """An uncalibrated release of the fixture's axis drawings (:func:`acciturn_data.testing.make_release`)."""
+    from acciturn_data.testing import make_release
+
+    return make_release(out, videos=spec["videos"], frames=spec["frames"], seed=spec["seed"],
+                        image_size=spec["image_size"], textured=spec["textured"], splits=splits, calibrated=False,
+                        name=name, version="0.1.0")
 
 
 def _heldout(fn: Callable[[List[Any]], np.ndarray], data: Path, out: Path, n_cal: int) -> Dict[str, Any]:
@@ -267,7 +313,7 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
         done[step] = info
         write_atomic(out / MARKER, json.dumps(marker, indent=1))
 
-    bar = tqdm(total=len(STEPS), desc="experiment", unit="step", position=0, disable=None)
+    bar = progress_bar(total=len(STEPS), desc="experiment", unit="step", position=0)
 
     def advance() -> None:
         bar.n = sum(1 for s in STEPS if s in done)
@@ -284,7 +330,19 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
 
     t0 = time.perf_counter()
     release, calibrated, heldout = out / "release", out / "release-calibrated", out / "heldout"
-    if step("build"):
+    axes = settings.get("domain", "cars") == "axes"
+    if axes and step("build"):
+        from .corrupt import corrupt_release
+
+        r = settings["recipe"]
+        write_atomic(out / "recipe.json", json.dumps({"domain": "axes", **r, "corrupt": settings["corrupt"]}, indent=1))
+        t = time.perf_counter()
+        shutil.rmtree(out / "build", ignore_errors=True)
+        splits = ["val" if k % r["val_every"] == r["val_every"] - 1 else "train" for k in range(r["videos"])]
+        source = _axes_release(out / "build" / "release-clean", r, splits, "acciturn-axes-method")
+        corrupt_release(str(source), release, settings["corrupt"], overwrite=True)
+        finish("build", {"s": time.perf_counter() - t})
+    elif step("build"):
         from .build import build
         from .synthetic_cars import recipe
 
@@ -300,7 +358,11 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
 
         h = settings["heldout"]
         t = time.perf_counter()
-        write_heldout(heldout, h["n_test"], h["n_calibration"], image_size=h["image_size"], overwrite=True)
+        if axes:
+            shutil.rmtree(heldout, ignore_errors=True)
+            _axes_release(heldout, h, ["test"] * h["videos"], "acciturn-axes-heldout")
+        else:
+            write_heldout(heldout, h["n_test"], h["n_calibration"], image_size=h["image_size"], overwrite=True)
         finish("heldout", {"s": time.perf_counter() - t})
     advance()
 
@@ -328,7 +390,7 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
 
     videos = acciturn_data.open_release(str(calibrated)).videos.to_pylist()
     for thr in THRESHOLDS:
-        name = f"stage2-{_tag(thr)}"
+        name = f"stage2-{threshold_tag(thr)}"
         if step(name):
             kept = [v for v in videos if v["split"] == "train" and v["status"] == "ok"
                     and (thr is None or (v["cali_err_deg"] is not None and v["cali_err_deg"] <= thr))]
@@ -344,20 +406,20 @@ def _steps(out: Path, settings: Dict[str, Any], marker: Dict[str, Any], workers:
         from acciturn_data.baseline.predict import predictor
 
         results: Dict[str, Any] = {}
-        models = [("stage1", ck1)] + [(f"stage2-{_tag(t)}", out / done[f"stage2-{_tag(t)}"]["checkpoint"])
-                                      for t in THRESHOLDS if done[f"stage2-{_tag(t)}"].get("checkpoint")]
-        for name, ck in tqdm(models, desc="evaluating", unit="model", disable=None):
+        models = [("stage1", ck1)] + [(f"stage2-{threshold_tag(t)}", out / done[f"stage2-{threshold_tag(t)}"]["checkpoint"])
+                                      for t in THRESHOLDS if done[f"stage2-{threshold_tag(t)}"].get("checkpoint")]
+        for name, ck in progress_bar(models, desc="evaluating", unit="model"):
             fn, _ = predictor(ck)
-            results[name] = {"val": _val_scores(fn, calibrated),
-                             "heldout": _heldout(fn, heldout, out / "eval" / name, settings["heldout"]["n_calibration"])}
+            scored = (_val_scores(fn, heldout, split="test", detail=True) if axes else
+                      _heldout(fn, heldout, out / "eval" / name, settings["heldout"]["n_calibration"]))
+            results[name] = {"val": _val_scores(fn, calibrated), "heldout": scored}
+        (out / "eval").mkdir(exist_ok=True)
         write_atomic(out / "eval" / "results.json", json.dumps(results))
         finish("evaluate", {})
     advance()
     results = json.loads((out / "eval" / "results.json").read_text())
     corruption = acciturn_data.open_release(str(calibrated)).manifest["build"]["config"].get("corruption")
     clips = _clip_table(calibrated, corruption)
-    from .experiment_report import write_report
-
     report = write_report(out, settings, done, results, clips, corruption, videos)
     finish("report", {"s_total_this_run": time.perf_counter() - t0})
     advance()
@@ -371,8 +433,9 @@ def register(sub: Any) -> None:
                                           "calibration → stage 2 at several max_cali_err → held-out evaluation)")
     p.add_argument("name", choices=["method"], help="the experiment to run")
     p.add_argument("--size", choices=list(SIZES), default="small",
-                   help="tiny (a smoke run), small (sized for 2 CPU cores), full (150 instances, CPU resolution) or "
-                        "paper (ResNet-50 at 224 px, for a GPU)")
+                   help="tiny (a smoke run), small (sized for 2 CPU cores), full (150 instances, CPU resolution), "
+                        "paper (ResNet-50 at 224 px, for a GPU), or axes / axes-tiny (the calibration filter on the "
+                        "fixture's axis drawings, where stage 1 carries its frame over to new clips)")
     p.add_argument("--settings", default=None, metavar="FILE",
                    help="JSON object of settings overrides by section, e.g. {\"stage1\": {\"epochs\": 2}}")
     p.add_argument("--out", default=None, help="experiment folder (default experiment-method-<size>); reruns resume")

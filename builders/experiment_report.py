@@ -1,4 +1,5 @@
 """The report of ``acciturn experiment method``: ``report.json``, ``report.md`` and four plots.
+Imports nothing of :mod:`builders.experiment` (which imports this module).
 
 Numbers: Acc@30° is the share of images with a geodesic error ≤ 30° (π/6), the median error in
 degrees, both after the benchmark's one global rotation; AUROC is how well a clip's calibration
@@ -9,14 +10,33 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
 from acciturn_data.atomic import write_atomic
 
+REPORT_FILES = ("report.json", "report.md", "error_cdf.png", "acc_vs_max_cali_err.png", "cali_err_hist.png",
+                "azimuth.png")
 TARGETS = {"stage2_acc_at_30": 0.85, "stage2_median_deg": 12.0, "stage2_minus_stage1_acc_points": 10.0,
            "cali_err_auroc": 0.95, "filter_gain_acc_points": 5.0}
+
+
+def threshold_tag(t: Optional[float]) -> str:
+    """The name part of a stage-2 run trained with ``max_cali_err = t`` (degrees): ``"none"``
+    for no filter, else the whole degrees (``stage2-7``)."""
+    return "none" if t is None else f"{int(t)}"
+
+
+def auroc(scores: Sequence[float], positive: Sequence[bool]) -> Optional[float]:
+    """Area under the ROC curve of ``scores`` for the ``positive`` class (ties count half);
+    None when either class is empty."""
+    s, y = np.asarray(scores, dtype=np.float64), np.asarray(positive, dtype=bool)
+    pos, neg = s[y], s[~y]
+    if not len(pos) or not len(neg):
+        return None
+    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return float(greater / (len(pos) * len(neg)))
 
 
 def _pct(x: Optional[float]) -> str:
@@ -29,15 +49,15 @@ def _deg(x: Optional[float]) -> str:
 
 def write_report(out: Path, settings: Dict[str, Any], done: Dict[str, Any], results: Dict[str, Any],
                  clips: List[Dict[str, Any]], corruption: Optional[Dict[str, Any]], videos: List[Dict[str, Any]]) -> Dict[str, Any]:
-    """Write the report files into ``out`` and return the report dict."""
-    from .experiment import THRESHOLDS, _tag, auroc
-
+    """Write the report files into ``out`` and return the report dict; the stage-2 runs are
+    those of ``settings["thresholds"]`` (``max_cali_err`` in degrees, None: no filter)."""
+    thresholds = [None if t is None else float(t) for t in settings["thresholds"]]
     train = [c for c in clips if c["split"] == "train"]
     corrupt = [c["corruption"] is not None for c in train]
     scores = [c["cali_err_deg"] for c in train]
     # the injected label, and the clips' actual SfM error against ground truth (natural failures count too)
     sfm_bad = [c["sfm_err_vs_gt_deg"] > 10.0 for c in train]
-    stage2 = {t: results.get(f"stage2-{_tag(t)}") for t in THRESHOLDS}
+    stage2 = {t: results.get(f"stage2-{threshold_tag(t)}") for t in thresholds}
     val_acc = {t: r["val"]["acc_at_30"] for t, r in stage2.items() if r and r.get("val")}
     chosen = max(val_acc, key=lambda t: (val_acc[t], t is not None and -t)) if val_acc else None
     s1 = results.get("stage1", {}).get("heldout")
@@ -82,7 +102,7 @@ def write_report(out: Path, settings: Dict[str, Any], done: Dict[str, Any], resu
         "per_clip": clips,
         "paths": {"json": str(out / "report.json"), "markdown": str(out / "report.md")},
     }
-    plots = _plots(out, results, clips, chosen)
+    plots = _plots(out, results, clips, chosen, thresholds)
     report["plots"] = plots
     write_atomic(out / "report.json", json.dumps(report, indent=1))
     write_atomic(out / "report.md", _markdown(report))
@@ -95,7 +115,10 @@ def _markdown(r: Dict[str, Any]) -> str:
              f"Clips: {c['status']}; train clips that passed QA: {c['train_ok']} "
              f"({c['train_corrupt']} with corrupted SfM rotations: {c['corrupt_kinds']}); val clips: {c['val_ok']}.", "",
              "Acc@30° = share of held-out images with a rotation error ≤ 30°; median in degrees; both after one global "
-             "rotation estimated on the benchmark's calibration images. Val = validation clips of training instances "
+             + ("rotation estimated on half of the held-out release's clips (axis drawings of new clips), scored on the "
+                "other half. " if r["settings"].get("domain") == "axes" else
+                "rotation estimated on the benchmark's calibration images. ")
+             + "Val = validation clips of training instances "
              "(used to choose max_cali_err; the held-out numbers choose nothing).", "",
              "| model | max_cali_err | train clips | val Acc@30° | val median | held-out Acc@30° | held-out median | train s |",
              "|---|---|---|---|---|---|---|---|"]
@@ -139,13 +162,12 @@ def _save(fig: Any, out: Path, name: str) -> str:
     return name
 
 
-def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chosen: Optional[float]) -> List[str]:
+def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chosen: Optional[float],
+           thresholds: Sequence[Optional[float]]) -> List[str]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from .experiment import THRESHOLDS, _tag
 
     files = []
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -158,7 +180,7 @@ def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chos
     files.append(_save(fig, out, "error_cdf.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    labels = [_tag(t) for t in THRESHOLDS if f"stage2-{_tag(t)}" in results]
+    labels = [threshold_tag(t) for t in thresholds if f"stage2-{threshold_tag(t)}" in results]
     for split, style in (("heldout", "o-"), ("val", "s--")):
         ys = [(results[f"stage2-{lab}"].get(split) or {}).get("acc_at_30") for lab in labels]
         ax.plot(labels, [np.nan if y is None else 100 * y for y in ys], style, label=f"stage 2, {split}")
@@ -173,14 +195,14 @@ def _plots(out: Path, results: Dict[str, Any], clips: List[Dict[str, Any]], chos
     bins = np.linspace(0, max([60.0] + [c["cali_err_deg"] for c in train]), 31)
     ax.hist([c["cali_err_deg"] for c in train if c["corruption"] is None], bins=bins, alpha=0.7, label="clean")
     ax.hist([c["cali_err_deg"] for c in train if c["corruption"] is not None], bins=bins, alpha=0.7, label="corrupt")
-    for t in THRESHOLDS:
+    for t in thresholds:
         if t is not None:
             ax.axvline(t, color="grey", ls=":")
     ax.set(xlabel="calibration error of a training clip (°)", ylabel="clips", title="calibration error, corrupt vs clean")
     ax.legend()
     files.append(_save(fig, out, "cali_err_hist.png"))
 
-    shown = [n for n in ("stage1", f"stage2-{_tag(chosen)}") if n in results]
+    shown = [n for n in ("stage1", f"stage2-{threshold_tag(chosen)}") if n in results]
     fig, axes = plt.subplots(1, len(shown), figsize=(4.5 * len(shown), 4), squeeze=False)
     for ax, name in zip(axes[0], shown):
         h = results[name]["heldout"]

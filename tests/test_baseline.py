@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -113,14 +114,71 @@ def test_models_output_shapes():
     assert [l.shape[1] for l in out["logits"]] == [24, 12, 24] and [o.shape[1] for o in out["offsets"]] == [24, 12, 24]
 
 
-def test_imagenet_init_never_downloads(tmp_path, monkeypatch):
-    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
-    torch.hub.set_dir(str(tmp_path / "empty" / "hub"))
-    with pytest.raises(FileNotFoundError, match="never downloaded"):
+@pytest.fixture
+def hub(tmp_path, monkeypatch):
+    """An empty torch hub cache: ``$TORCH_HOME/hub`` of a new folder (torch's hub dir restored after)."""
+    before = torch.hub.get_dir()
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    torch.hub.set_dir(str(tmp_path / "torch" / "hub"))
+    yield tmp_path / "torch" / "hub"
+    torch.hub.set_dir(before)
+
+
+R18_FILE = "resnet18-f37072fd.pth"  # the file name of torchvision's ResNet18_Weights.IMAGENET1K_V1 URL
+
+
+@pytest.mark.parametrize("switch", ["ACCITURN_OFFLINE", "HF_HUB_OFFLINE"])
+def test_imagenet_init_offline_is_one_line_naming_the_file_to_place(hub, monkeypatch, switch):
+    from acciturn_data.baseline.models import imagenet_weights_file
+    from acciturn_data.errors import OfflineError
+
+    monkeypatch.delenv("ACCITURN_OFFLINE", raising=False)
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.setenv(switch, "1")
+    expected = hub / "checkpoints" / R18_FILE
+    assert imagenet_weights_file("resnet18") == expected
+    with pytest.raises(OfflineError) as err:
         make_backbone("resnet18", "imagenet")
+    msg = str(err.value)
+    assert "\n" not in msg and "downloads are off" in msg
+    assert f"place torchvision's {R18_FILE}" in msg and f"at {expected}" in msg
+    assert "https://download.pytorch.org/models/" + R18_FILE in msg
+    assert not (hub / "checkpoints").exists()  # nothing was fetched
+    with pytest.raises(OfflineError):
+        build_model("stage1", "resnet18", "imagenet")
+
+
+def test_imagenet_init_loads_the_file_in_the_hub_cache(hub, monkeypatch):
+    import fractions
+
+    import torchvision
+
+    monkeypatch.setenv("ACCITURN_OFFLINE", "1")  # a cached file needs no network
+    torch.manual_seed(123)
+    placed = torchvision.models.resnet18(weights=None).state_dict()  # the architecture's own keys, fc included
+    path = hub / "checkpoints" / R18_FILE
+    path.parent.mkdir(parents=True)
+    torch.save(placed, path)
+    net = make_backbone("resnet18", "imagenet")
+    got = net.state_dict()
+    assert set(got) == set(placed) - {"fc.weight", "fc.bias"}
+    assert all(torch.equal(got[k], placed[k]) for k in got)
+    torch.manual_seed(0)
+    fresh = make_backbone("resnet18", "random").state_dict()
+    assert not torch.equal(fresh["conv1.weight"], got["conv1.weight"])  # the file's weights, not a new init
+    model = build_model("stage1", "resnet18", "imagenet")
+    assert torch.equal(model.backbone.state_dict()["layer4.1.conv2.weight"], placed["layer4.1.conv2.weight"])
+    torch.save({"conv1.weight": fractions.Fraction(1, 3)}, path)  # a pickled object at that name is never loaded
+    with pytest.raises(CheckpointError, match=re.escape(f"{path}: not a torchvision weights file (it holds pickled Python objects")):
+        make_backbone("resnet18", "imagenet")
+
+
+def test_imagenet_init_from_weights_path(tmp_path):
     weights = tmp_path / "r18.pth"
     torch.save(make_backbone("resnet18", "random").state_dict() | {"fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}, weights)
     assert make_backbone("resnet18", "imagenet", weights_path=str(weights)) is not None
+    with pytest.raises(CheckpointError, match=re.escape(f"{tmp_path / 'none.pth'}: ImageNet weights file for resnet18 not found")):
+        make_backbone("resnet18", "imagenet", weights_path=str(tmp_path / "none.pth"))
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from acciturn_data.outputs import OutputError
-from builders.experiment import MARKER, STEPS, _prepare, auroc, settings_for, stale_steps
+from builders.experiment import (_DEPENDS, _ENTRIES, _OUTPUTS, MARKER, STEP_TABLE, STEPS, THRESHOLDS, _prepare, auroc,
+                                 settings_for, stale_steps)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,6 +76,18 @@ def test_stale_steps_follow_the_dependencies():
         "evaluate", "report"]
     assert stale_steps(base, settings_for("tiny", {"heldout": {"n_test": 5}})) == ["heldout", "evaluate", "report"]
     assert stale_steps(base, settings_for("small")) == list(STEPS)
+
+
+def test_the_step_tables_come_from_one_table():
+    assert STEPS == tuple(s.name for s in STEP_TABLE) and len(set(STEPS)) == len(STEPS)
+    assert [s for s in STEPS if s.startswith("stage2-")] == [f"stage2-{'none' if t is None else int(t)}" for t in THRESHOLDS]
+    for k, step in enumerate(STEP_TABLE):
+        assert set(step.inputs) <= set(STEPS[:k]), step  # a step reads only steps before it
+        assert _DEPENDS[step.name] == (step.sections, step.inputs) and _OUTPUTS[step.name] == step.outputs
+    outputs = [name for s in STEP_TABLE for name in s.outputs]
+    assert len(outputs) == len(set(outputs))  # no entry is written by two steps
+    assert _ENTRIES == {MARKER, "experiment.log", *outputs}
+    assert {"report.json", "report.md", "cali_err_hist.png", "stage1", "eval"} <= _ENTRIES
 
 
 def test_cli_errors_are_one_line(tmp_path):

@@ -21,6 +21,7 @@ def test_light_modules_import_without_torch():
     _loads_none_of("acciturn_data, acciturn_data.so3, acciturn_data.loader, acciturn_data.pairs, acciturn_data.eval, "
                    "acciturn_data.remote, acciturn_data.downloads, acciturn_data.publish, acciturn_data.verify, "
                    "acciturn_data.testing, acciturn_data.baseline.calibrate, acciturn_data.baseline.commands, "
+                   "acciturn_data.baseline.config, "
                    "acciturn_data.cli",
                    ("torch", "torchvision", "acciturn_data.baseline.train", "builders", "pycolmap"))
 
@@ -42,17 +43,18 @@ def test_acciturn_data_never_imports_builders():
 import ast  # noqa: E402
 
 PKG = ROOT / "acciturn_data"
+PACKAGES = (ROOT / "acciturn_data", ROOT / "builders")
 
 
-def _module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+def _module_name(path: Path, root: Path = ROOT) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def import_graph() -> dict:
-    """Every import statement in acciturn_data (module level and inside functions, so a lazy
-    import counts too), as edges between the package's own modules."""
-    modules = {_module_name(p): p for p in PKG.rglob("*.py")}
+def import_graph(packages=(PKG,), root: Path = ROOT) -> dict:
+    """Every import statement in the ``packages`` (folders under ``root``; module level and
+    inside functions, so a lazy import counts too), as edges between their modules."""
+    modules = {_module_name(p, root): p for pkg in packages for p in Path(pkg).rglob("*.py")}
     graph = {}
     for name, path in modules.items():
         package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
@@ -110,6 +112,29 @@ def test_the_package_has_no_import_cycle():
     graph = import_graph()
     assert {"acciturn_data.dataset", "acciturn_data.release", "acciturn_data.sources"} <= set(graph)
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_the_library_and_the_builders_have_no_import_cycle():
+    graph = import_graph(PACKAGES)
+    assert {"builders.experiment", "builders.experiment_report", "builders.sfm.run", "acciturn_data.baseline.train"} <= set(graph)
+    assert "builders.experiment_report" in graph["builders.experiment"]  # relative imports resolve
+    cycle = find_cycle(graph)
+    assert cycle is None, " -> ".join(cycle)
+
+
+def test_the_cycle_check_sees_a_lazy_import_cycle_in_builders(tmp_path):
+    """A copy of builders/ in which the report imports the experiment back inside a function
+    (the cycle the step table removed) is caught."""
+    import shutil
+
+    copy = tmp_path / "builders"
+    shutil.copytree(ROOT / "builders", copy, ignore=shutil.ignore_patterns("__pycache__", "recipes"))
+    report = copy / "experiment_report.py"
+    assert find_cycle(import_graph([copy], root=tmp_path)) is None  # the copy as it was
+    report.write_text(report.read_text(encoding="utf-8")
+                      + "\n\ndef _back():\n    from .experiment import STEPS\n    return STEPS\n", encoding="utf-8")
+    cycle = find_cycle(import_graph([copy], root=tmp_path))
+    assert cycle is not None and {"builders.experiment", "builders.experiment_report"} <= set(cycle), cycle
 
 
 def test_reading_modules_never_import_writing_or_network_modules():

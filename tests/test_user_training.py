@@ -125,7 +125,7 @@ def test_config_pairs_are_pair_options_recorded_as_before(cli, release, tmp_path
     assert run_differences(dict(now, pairs={"pairs_per_video": 3}), now) == []  # a run recorded with some keys only
     assert run_differences(dict(now, pairs=dict(full, min_gap=2)), now) == [f"pairs: {dict(full, min_gap=2)!r} -> {full!r}"]
     rc, _, err = cli("train", "stage1", "--release", release, "--out", tmp_path / "run", "--set", 'pairs={"gap": 1}')
-    assert rc == 2 and len(err.splitlines()) == 1 and "pairs: unknown key(s) ['gap']" in err, err
+    assert rc == 2 and len(err.splitlines()) == 1 and "pairs" in err and "gap" in err and "unknown key" in err, err
 
 
 class _Marks:

@@ -1,16 +1,17 @@
 """Networks: ResNet backbone + three fully connected layers, with a 6D rotation head (stage 1)
 or the PoseContrast head (stage 2: per-angle bin classification and within-bin offsets).
 
-Initialisation: ``imagenet`` (torchvision weights from ``weights_path`` or the torch hub cache,
-never downloaded: a clear error when absent), ``random``, or a checkpoint path. Every weights
-file is read by :func:`read_weights` (tensors and plain containers only; nothing else is ever
-unpickled), and a file that cannot be used is a one-line
+Initialisation: ``imagenet`` (torchvision's ``IMAGENET1K_V1`` weights, from ``weights_path`` or
+the torch hub cache ``$TORCH_HOME/hub/checkpoints``, downloaded there by torchvision's weights
+API on first use, its hash checked; with ``ACCITURN_OFFLINE=1`` or ``HF_HUB_OFFLINE=1`` a missing
+file is one line naming the file to place and where), ``random``, or a checkpoint path. Every
+weights file is read by :func:`read_weights` (tensors and plain containers only; nothing else is
+ever unpickled), and a file that cannot be used is a one-line
 :class:`~acciturn_data.errors.CheckpointError` naming it.
 """
 
 from __future__ import annotations
 
-import os
 import pickle
 import warnings
 from pathlib import Path
@@ -20,33 +21,107 @@ import torch
 import torchvision
 from torch import nn
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, MissingDataError, OfflineError
 from .bins import NUM_BINS
 
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
 _WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights", "resnet50": "ResNet50_Weights"}
 
 
+def imagenet_weights(backbone: str) -> Any:
+    """torchvision's weights enum member ``IMAGENET1K_V1`` for ``backbone`` (e.g.
+    ``ResNet18_Weights.IMAGENET1K_V1``)."""
+    return getattr(torchvision.models, _WEIGHTS[backbone]).IMAGENET1K_V1
+
+
 def imagenet_weights_file(backbone: str) -> Path:
-    """Where torchvision's IMAGENET1K_V1 weights for ``backbone`` sit in the torch hub cache."""
-    weights = getattr(torchvision.models, _WEIGHTS[backbone]).IMAGENET1K_V1
-    return Path(torch.hub.get_dir()) / "checkpoints" / os.path.basename(weights.url)
+    """Where torchvision's IMAGENET1K_V1 weights for ``backbone`` sit in the torch hub cache:
+    ``<torch hub dir>/checkpoints/<file name of the weights' URL>``, the hub dir being
+    ``$TORCH_HOME/hub`` (default ``~/.cache/torch/hub``)."""
+    from ..torch import hub_weights_file
+
+    return hub_weights_file(imagenet_weights(backbone))
+
+
+def imagenet_state_dict(backbone: str, weights_path: Optional[str] = None) -> Any:
+    """The ImageNet state dict of torchvision's ``backbone`` (classifier included), read with
+    ``weights_only=True``: from ``weights_path`` when given, else from the torch hub cache
+    (:func:`imagenet_weights_file`), where torchvision's weights API
+    (:func:`acciturn_data.torch.torchvision_state_dict`: ``load_state_dict_from_url``, hash
+    checked) downloads it when it is absent. Offline (``ACCITURN_OFFLINE`` / ``HF_HUB_OFFLINE``)
+    a missing file raises :class:`~acciturn_data.errors.OfflineError`, a failed download
+    :class:`~acciturn_data.errors.MissingDataError`, each one line naming the file and where it goes."""
+    from ..transfer import is_offline
+
+    if weights_path:
+        path = Path(weights_path)
+        if not path.is_file():
+            raise CheckpointError(f"{path}: ImageNet weights file for {backbone} not found (weights_path)")
+        return read_weights(path, "not a torchvision weights file")
+    weights = imagenet_weights(backbone)
+    path = imagenet_weights_file(backbone)
+    if path.is_file():
+        return read_weights(path, "not a torchvision weights file")
+    place = (f"place torchvision's {path.name} ({type(weights).__name__}.{weights.name}, from {weights.url}) at {path}, "
+             "or pass weights_path, or use init='random'")
+    if is_offline():
+        raise OfflineError(f"ImageNet weights for {backbone} are not in the torch hub cache and downloads are off "
+                           f"(ACCITURN_OFFLINE / HF_HUB_OFFLINE): {place}")
+    from ..torch import torchvision_state_dict
+
+    try:
+        return torchvision_state_dict(weights)
+    except Exception as exc:  # network, disk or hash failure: one line
+        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise MissingDataError(f"{path}: could not download ImageNet weights for {backbone} ({type(exc).__name__}: {why}); "
+                               f"{place}") from None
 
 
 def read_weights(path: Path, what: str) -> Any:
     """What the torch file ``path`` holds, read with ``torch.load(weights_only=True)``: tensors
     and plain containers, never other pickled objects. Any failure raises
-    :class:`~acciturn_data.errors.CheckpointError` as one line, ``"PATH: WHAT (why)"``."""
+    :class:`~acciturn_data.errors.CheckpointError` as one line, ``"PATH: WHAT (why)"``, the reason
+    in words (a file that is not a torch file at all says so, not the exception torch raised)."""
     try:  # weights_only: tensors and plain containers, never arbitrary pickled objects
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch's notes on pickle protocols
             return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
+    except pickle.UnpicklingError as exc:
+        if not _starts_as_pickle(path):
+            raise CheckpointError(f"{path}: {what} ({_unreadable_reason(path, exc)})") from None
         raise CheckpointError(f"{path}: {what} (it holds pickled Python objects other than tensors, which are never "
                               "loaded)") from None
     except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise CheckpointError(f"{path}: {what} ({type(exc).__name__}: {first[:160]})") from None
+        raise CheckpointError(f"{path}: {what} ({_unreadable_reason(path, exc)})") from None
+
+
+def _starts_as_pickle(path: Path) -> bool:
+    """True when ``path`` starts as a pickle (protocol 2 or later) or as torch's zip container."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(2)
+    except OSError:
+        return False
+    return head[:1] == b"\x80" or head == b"PK"
+
+
+def _unreadable_reason(path: Path, exc: Exception) -> str:
+    """Why ``torch.load`` could not read ``path``, in words: torch's own error for a file that
+    is no torch file (a ``KeyError`` on the first byte, an ``EOFError``) names no reason."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as err:
+        return f"cannot read it: {err.strerror or err}"
+    if size == 0:
+        return "the file is empty"
+    if head.startswith(b"PK"):  # torch.save's zip container, damaged or cut short
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else "unreadable"
+        return f"a damaged or truncated torch file: {first[:160]}"
+    if isinstance(exc, (KeyError, EOFError, IndexError, AttributeError, pickle.UnpicklingError)) or not str(exc).strip():
+        return "not a file written by torch.save"
+    return f"unreadable as a torch file: {str(exc).strip().splitlines()[0][:160]}"
 
 
 def load_into(net: nn.Module, state: Any, path: Path, what: str) -> None:
@@ -59,18 +134,14 @@ def load_into(net: nn.Module, state: Any, path: Path, what: str) -> None:
 
 
 def make_backbone(name: str, init: str = "random", weights_path: Optional[str] = None) -> nn.Module:
-    """A torchvision ResNet without its classifier, output ``(B, BACKBONES[name])``."""
+    """A torchvision ResNet without its classifier, output ``(B, BACKBONES[name])`` for images
+    ``(B, 3, H, W)``; ``init="imagenet"`` loads :func:`imagenet_state_dict` first."""
     if name not in BACKBONES:
         raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(BACKBONES)}")
     net = getattr(torchvision.models, name)(weights=None)
     if init == "imagenet":
         path = Path(weights_path) if weights_path else imagenet_weights_file(name)
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"ImageNet weights for {name} not found at {path}; put torchvision's file there (or pass "
-                "weights_path), or use init='random'. Weights are never downloaded."
-            )
-        load_into(net, read_weights(path, "not a torchvision weights file"), path, f"a {name} backbone")
+        load_into(net, imagenet_state_dict(name, weights_path), path, f"a {name} backbone")
     elif init != "random":
         raise ValueError(f"backbone init must be 'imagenet' or 'random', not {init!r}")
     net.fc = nn.Identity()

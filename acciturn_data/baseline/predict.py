@@ -23,7 +23,7 @@ def predictor(checkpoint: "str | Path", require_stage: Optional[str] = None,
     """The checkpoint as a function of PIL images → rotations ``(B, 3, 3)`` (inputs letterboxed
     to the checkpoint's training size), and its stage. ``require_stage`` refuses a checkpoint of
     another stage (calibration needs stage 1)."""
-    from .train import load_checkpoint, predict_images
+    from .inference import load_checkpoint, predict_images
 
     model, state = load_checkpoint(checkpoint)
     if require_stage and state["stage"] != require_stage:
@@ -37,12 +37,12 @@ def predict_release(checkpoint: "str | Path", source: str, split: Any = None, ba
                     require_stage: Optional[str] = None) -> Dict[str, np.ndarray]:
     """Stage-1 (or stage-2) predictions for every selected sample of a release, by key.
     ``require_stage`` refuses a checkpoint of another stage (calibration needs stage 1)."""
-    from tqdm import tqdm
+    from ..progress import bar
 
     fn, _ = predictor(checkpoint, require_stage, batch_size)
     ds = load(split=split, source=source)
     out: Dict[str, np.ndarray] = {}
-    for start in tqdm(range(0, len(ds), batch_size), desc="predicting", unit="batch", disable=None):
+    for start in bar(range(0, len(ds), batch_size), desc="predicting", unit="batch"):
         idx = range(start, min(start + batch_size, len(ds)))
         out.update({ds.keys[i]: r for i, r in zip(idx, fn([ds[i]["image"] for i in idx]))})
     return out

@@ -1,0 +1,175 @@
+"""What differs between the two training stages: the samples trained on, the order of an
+epoch, its items, the loss of a batch and how network outputs become rotations.
+
+Rotations are camera-from-object ``(B, 3, 3)`` in OpenCV axes (docs/conventions.md); stage 1
+predicts them in the network's own object frame, stage 2 decodes them from Euler angles in
+degrees (azimuth, elevation, in-plane). Images are ``(B, 3, S, S)`` float32 in [0, 1].
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Tuple
+
+import numpy as np
+import torch
+
+from .. import load
+from ..errors import ConfigError, SelectionError
+from ..loader import IndexSampler
+from ..pairs import PairSampler
+from .bins import encode
+from .config import TrainConfig, changes_appearance
+from .data import appearance, augment, flip_pair, to_tensor
+from .losses import bin_loss, relative_loss, rotation_from_6d
+
+
+class PairItems(torch.utils.data.Dataset):
+    """Item k: the two crops of pair k and their SfM rotations, augmented (``pair_flip``,
+    ``color_jitter``, ``background``) from ``(seed, epoch, k)``."""
+
+    def __init__(self, ds: Any, pairs: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
+        self.ds, self.pairs, self.cfg, self.epoch = ds, pairs, cfg, epoch
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __getitem__(self, k: int):
+        i, j = (int(v) for v in self.pairs[k])
+        a, b = self.ds[i], self.ds[j]
+        ia, ib, Ra, Rb = a["image"], b["image"], a["R_sfm"], b["R_sfm"]
+        cfg = self.cfg
+        if cfg.pair_flip or changes_appearance(cfg):
+            rng = np.random.default_rng([cfg.seed, self.epoch, k, 1])
+            ia = appearance(ia, a.get("mask"), rng, cfg.color_jitter, cfg.background)
+            ib = appearance(ib, b.get("mask"), rng, cfg.color_jitter, cfg.background)
+            if cfg.pair_flip and rng.random() < 0.5:
+                ia, ib, Ra, Rb = flip_pair(ia, ib, Ra, Rb)
+        return (to_tensor(ia, cfg.image_size), to_tensor(ib, cfg.image_size),
+                torch.from_numpy(np.ascontiguousarray(Ra)).float(), torch.from_numpy(np.ascontiguousarray(Rb)).float())
+
+
+class EulerItems(torch.utils.data.Dataset):
+    """Item k: an augmented crop and its (azimuth, elevation, in-plane) labels in degrees."""
+
+    def __init__(self, ds: Any, order: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
+        self.ds, self.order, self.cfg, self.epoch = ds, order, cfg, epoch
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    def __getitem__(self, k: int):
+        i = int(self.order[k])
+        s = self.ds[i]
+        rng = np.random.default_rng([self.cfg.seed, self.epoch, i])
+        angles = np.array([s["azimuth_deg"], s["elevation_deg"], s["inplane_deg"]])
+        image = s["image"]
+        if changes_appearance(self.cfg):
+            image = appearance(image, s.get("mask"), np.random.default_rng([self.cfg.seed, self.epoch, i, 1]),
+                               self.cfg.color_jitter, self.cfg.background)
+        image, angles = augment(image, angles, rng, self.cfg.flip, self.cfg.max_inplane_deg)
+        idx, off = encode(angles[None])
+        return to_tensor(image, self.cfg.image_size), torch.from_numpy(idx[0]), torch.from_numpy(off[0]).float()
+
+
+class Stage:
+    """What differs between the two stages, chosen once per run (:func:`get_stage`): the samples
+    trained on, the order of an epoch, its items, the loss of a batch and how network outputs
+    become camera-from-object rotations ``(B, 3, 3)``."""
+
+    name: str = ""
+
+    def samples(self, release: str, cfg: TrainConfig) -> Any:
+        """The dataset trained on; :class:`~acciturn_data.errors.SelectionError` when empty."""
+        raise NotImplementedError
+
+    def sampler(self, ds: Any, cfg: TrainConfig) -> Any:
+        """The seeded sampler whose ``epoch`` order all ranks share."""
+        raise NotImplementedError
+
+    def epoch_order(self, sampler: Any, epoch: int) -> np.ndarray:
+        """Everything of ``epoch`` in order, across ranks (pairs or dataset positions)."""
+        sampler.set_epoch(epoch)
+        return sampler.indices()
+
+    def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
+        raise NotImplementedError
+
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+        """The batch's loss and its number of images."""
+        raise NotImplementedError
+
+    def rotations(self, output: Any) -> np.ndarray:
+        raise NotImplementedError
+
+    @staticmethod
+    def _nonempty(ds: Any, release: str, selection: str) -> Any:
+        if len(ds) == 0:
+            raise SelectionError(f"{release}: no training samples for {selection}")
+        return ds
+
+
+class Stage1(Stage):
+    """Relative pose: seeded same-clip pairs (``cfg.pairs``), the relative-rotation loss on the
+    6D outputs; rotations are in the network's own frame."""
+
+    name = "stage1"
+
+    def samples(self, release: str, cfg: TrainConfig) -> Any:
+        ds = load(split=cfg.split, source=release, decode_mask=cfg.background != "keep")
+        return self._nonempty(ds, release, f"split={cfg.split!r}")
+
+    def sampler(self, ds: Any, cfg: TrainConfig) -> PairSampler:
+        return PairSampler.from_dataset(ds, options=cfg.pairs, seed=cfg.seed, rank=0, world_size=1)
+
+    def epoch_order(self, sampler: PairSampler, epoch: int) -> np.ndarray:
+        sampler.set_epoch(epoch)
+        return sampler.epoch_pairs()
+
+    def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
+        return PairItems(ds, share, cfg, epoch)
+
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+        xi, xj, Ri, Rj = data
+        R_hat = rotation_from_6d(net(torch.cat([xi, xj])).double())
+        return relative_loss(R_hat[: len(xi)], R_hat[len(xi):], Ri.double(), Rj.double()), 2 * len(xi)
+
+    def rotations(self, output: Any) -> np.ndarray:
+        return rotation_from_6d(output.double()).numpy()
+
+
+class Stage2(Stage):
+    """Absolute pose: clips with ``cali_err_deg <= cfg.max_cali_err``, shuffled and augmented
+    crops, the bin + offset loss; rotations from the decoded Euler angles (degrees)."""
+
+    name = "stage2"
+
+    def samples(self, release: str, cfg: TrainConfig) -> Any:
+        ds = load(split=cfg.split, max_cali_err=cfg.max_cali_err, source=release, decode_mask=cfg.background != "keep")
+        return self._nonempty(ds, release, f"split={cfg.split!r}, max_cali_err={cfg.max_cali_err}")
+
+    def sampler(self, ds: Any, cfg: TrainConfig) -> IndexSampler:
+        return IndexSampler(len(ds), rank=0, world_size=1, shuffle=True, seed=cfg.seed)
+
+    def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
+        return EulerItems(ds, share, cfg, epoch)
+
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+        x, idx, off = data
+        return bin_loss(net(x), idx, off), len(x)
+
+    def rotations(self, output: Any) -> np.ndarray:
+        from .. import so3
+        from .losses import decode_angles
+
+        ang = decode_angles(output).double().numpy()
+        return so3.euler_to_matrix(ang[:, 0], ang[:, 1], ang[:, 2], degrees=True)
+
+
+STAGES: Dict[str, Stage] = {"stage1": Stage1(), "stage2": Stage2()}
+
+
+def get_stage(name: str) -> Stage:
+    """The :class:`Stage` called ``name`` (``stage1`` | ``stage2``)."""
+    if name not in STAGES:
+        raise ConfigError(f"stage must be stage1 or stage2, not {name!r}")
+    return STAGES[name]
