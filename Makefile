@@ -8,7 +8,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_STAMP := $(VENV)/.installed-demo
 
-.PHONY: venv venv-demo test test-slow demo bench bench-method clean
+.PHONY: venv venv-demo test test-slow demo bench bench-method bench-method-axes clean
 
 CFFCONVERT := $(VENV)/cffconvert-env/bin/cffconvert
 
@@ -51,6 +51,10 @@ bench: $(STAMP)
 SIZE ?= small
 bench-method: $(STAMP)
 	$(BIN)/acciturn experiment method --size $(SIZE) --out experiment-method-$(SIZE)
+
+# the calibration filter where stage 1 generalises (the fixture's axis drawings; ~15 min)
+bench-method-axes: $(STAMP)
+	$(BIN)/python benchmarks/bench_method_axes.py --out bench-method-axes
 
 clean:
 	rm -rf $(VENV) demo-out benchmarks/results

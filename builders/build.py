@@ -46,6 +46,8 @@ from acciturn_data.errors import AcciturnError, ConfigError
 from acciturn_data.atomic import canonical_json, read_json_dict, write_json_atomic
 from acciturn_data.hashing import sha256_bytes
 from acciturn_data.outputs import OutputError, check_output
+
+from .arguments import positive_int
 from acciturn_data.progress import bar as progress_bar
 from acciturn_data.writer import VideoEntry, write_release
 
@@ -351,23 +353,13 @@ def check_source(source: str) -> None:
                       "(or give a recipe .json file, or a clip list .csv / .jsonl)")
 
 
-def _positive(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"{value!r} is not a whole number of at least 1")
-    return n
-
-
 def register(sub: Any) -> None:
     """``acciturn build`` (entry point ``acciturn.commands``)."""
     p = sub.add_parser("build", help="build a release from a clip list or a recipe (synthetic-mini, acciturn-cars-v1)")
     p.add_argument("source", help="recipe name or .json file, or a clip list (.csv / .jsonl)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="release folder to write (new or empty; a release written earlier is replaced with --overwrite)")
-    p.add_argument("--workers", type=_positive, default=1, metavar="N",
+    p.add_argument("--workers", type=positive_int, default=1, metavar="N",
                    help="clips processed at the same time (processes, or Ray tasks with --executor ray; default 1)")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local: a process pool of --workers on this machine (default); ray: one Ray task per clip "

@@ -18,9 +18,9 @@ from typing import List, Tuple
 
 import numpy as np
 
-from .procedural import TEX, Instance, Part, _finish, photo_patch
+from .procedural import HOUSEHOLD, TEX, Instance, Part, _finish, photo_patch
 
-CATEGORIES = ("bottle", "mug", "ball")
+CATEGORIES = HOUSEHOLD
 _COLOURS = ((0.2, 0.45, 0.25), (0.85, 0.85, 0.82), (0.55, 0.12, 0.1), (0.15, 0.25, 0.55), (0.75, 0.6, 0.2))
 
 
@@ -89,5 +89,11 @@ def ball(seed: int) -> Instance:
                    {"skin": skin})
 
 
-def make(category: str, seed: int) -> Instance:
-    return {"bottle": bottle, "mug": mug, "ball": ball}[category](seed)
+def make(category: str, seed: int, with_textures: bool = True) -> Instance:
+    """The instance ``(category, seed)`` of any procedural category: the household ones here,
+    cars and aeroplanes by :func:`builders.procedural.make` (``with_textures`` applies to those)."""
+    if category in CATEGORIES:
+        return {"bottle": bottle, "mug": mug, "ball": ball}[category](seed)
+    from .procedural import make as make_vehicle
+
+    return make_vehicle(category, seed, with_textures)

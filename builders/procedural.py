@@ -28,6 +28,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 CATEGORIES = ("car", "airplane")
+HOUSEHOLD = ("bottle", "mug", "ball")  # everyday objects of builders.household (which builds on this module)
 TEX = 256  # texture side, pixels
 COLOUR_PHOTOS = ("astronaut", "chelsea", "coffee", "rocket", "cat", "hubble_deep_field", "immunohistochemistry",
                  "stereo_motorcycle", "colorwheel", "retina")
@@ -77,8 +78,6 @@ class Instance:
 
 def parse(mesh: str) -> Optional[Tuple[str, int]]:
     """``"car:17"`` → ``("car", 17)``; None for names that are not procedural."""
-    from .household import CATEGORIES as HOUSEHOLD
-
     kind, sep, value = mesh.partition(":")
     if not sep or kind not in CATEGORIES + HOUSEHOLD:
         return None
@@ -356,14 +355,11 @@ def airplane(seed: int, with_textures: bool = True) -> Instance:
 
 def make(category: str, seed: int, with_textures: bool = True) -> Instance:
     """The instance ``(category, seed)``; see :func:`car`, :func:`airplane` and
-    :mod:`builders.household` (bottle, mug, ball). Geometry and
+    :mod:`builders.household` (bottle, mug, ball; built there, see :func:`builders.household.make`
+    and :func:`instance`). Geometry and
     colours do not depend on ``with_textures`` (textures come from their own random stream)."""
     if category == "car":
         return car(seed, with_textures)
     if category == "airplane":
         return airplane(seed, with_textures)
-    from . import household
-
-    if category in household.CATEGORIES:
-        return household.make(category, seed)
     raise ValueError(f"unknown procedural category {category!r}; known: {', '.join(CATEGORIES)}")

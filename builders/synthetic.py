@@ -42,7 +42,7 @@ from PIL import Image, ImageFilter
 from acciturn_data.atomic import write_atomic
 from acciturn_data.config import from_dict
 
-from . import procedural
+from . import household, procedural
 from .intrinsics import intrinsics_from_fov
 
 MESHES: Dict[str, Dict] = {
@@ -264,7 +264,7 @@ class _Scene:
                 self.instance: Optional[procedural.Instance] = None
             else:
                 self.base = np.eye(3)
-                self.instance = procedural.make(*proc)
+                self.instance = household.make(*proc)
                 self.body = self._assemble(self.instance, texture, work)
                 self.light = dict(PROCEDURAL_LIGHT)
         except Exception:
@@ -389,7 +389,7 @@ def fit_distance(spec: SyntheticClipSpec, margin: float = 0.08, lo: float = 1.5,
     proc = procedural.parse(spec.mesh)
     if proc is None:
         raise ValueError(f"fit_distance needs a procedural mesh, got {spec.mesh!r}")
-    pts = procedural.corners(procedural.make(*proc, with_textures=False))
+    pts = procedural.corners(household.make(*proc, with_textures=False))
     world = np.stack([pts @ R_wo.T + pos for R_wo, pos in object_poses(spec)])  # (frames, points, 3)
     K, R_cw, _ = camera(spec)
     cam_dir = camera(replace(spec, distance=1.0))[2]  # t_cw is proportional to the distance

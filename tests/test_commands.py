@@ -9,7 +9,7 @@ from pathlib import Path
 from acciturn_data.cli import COMMANDS, build_parser, commands
 
 ROOT = Path(__file__).resolve().parents[1]
-EVERY = ["info", "verify", "eval", "download", "publish", "train", "predict", "build", "calibrate", "experiment"]
+EVERY = ["info", "verify", "eval", "download", "publish", "train", "predict", "build", "calibrate", "experiment", "clips"]
 
 
 def _run(code: str) -> subprocess.CompletedProcess:

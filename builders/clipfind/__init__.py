@@ -17,6 +17,8 @@ import argparse
 import sys
 from typing import Any, Optional, Sequence
 
+from ..arguments import positive_int
+
 __all__ = ["find_clips", "find_in_video", "register", "main"]
 
 
@@ -32,16 +34,6 @@ def find_in_video(*args: Any, **kwargs: Any) -> Any:
     from .find import find_in_video as _find
 
     return _find(*args, **kwargs)
-
-
-def _positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"{value!r} is not a whole number of at least 1")
-    return n
 
 
 def _non_negative(value: str) -> float:
@@ -69,7 +61,7 @@ def add_find_arguments(p: argparse.ArgumentParser) -> None:
                    help="shortest segment, seconds (default 2)")
     p.add_argument("--fps", type=_non_negative, default=None, help="analysis frames per second (default 10)")
     p.add_argument("--work", default=None, metavar="DIR", help="work folder of per-video results (default <out>.work)")
-    p.add_argument("--workers", type=_positive_int, default=1, metavar="N", help="videos searched at the same time")
+    p.add_argument("--workers", type=positive_int, default=1, metavar="N", help="videos searched at the same time")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local: a process pool of --workers (default); ray: one Ray task per video")
     p.add_argument("--no-sheets", action="store_true", help="do not write contact sheets (<out stem>.sheets/*.png)")
@@ -105,6 +97,7 @@ def register(sub: Any) -> None:
     add_find_arguments(f)
     f.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback of an error")
     f.set_defaults(func=run_find)
+    p.set_defaults(func=run_find)  # `find` is the group's one subcommand, and it is required
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -13,27 +13,19 @@ from typing import Any, Dict, Optional
 from .job import SfmJob, SfmResult
 
 
-def _log_to(path) -> None:
-    """Send this process's stdout and stderr (COLMAP's own log lines among them) to ``path``, so
-    that a build's terminal shows its progress, not the log of every bundle adjustment."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    os.dup2(fd, 1)
-    os.dup2(fd, 2)
-    os.close(fd)
-
-
 def _child(job: Dict[str, Any], parent_pid: int) -> None:
     from acciturn_data.atomic import write_atomic
 
     from ..process import die_with_parent
+    from ..terminal import native_output_to
     from .run import run_sfm
 
     die_with_parent(parent_pid)
     sfm_job = SfmJob.from_dict(job)
-    _log_to(sfm_job.work / "colmap.log")
     out = sfm_job.work / "sfm_result.json"
     try:
-        res = run_sfm(sfm_job)
+        with native_output_to(sfm_job.work / "colmap.log", append=True):  # COLMAP's log, not the build's terminal
+            res = run_sfm(sfm_job)
     except Exception as exc:  # reported to the parent as the clip's failure reason
         res = SfmResult(False, f"SfM raised {type(exc).__name__}: {exc}", num_images=len(sfm_job.names))
         (sfm_job.work / "sfm_traceback.txt").write_text(traceback.format_exc())
