@@ -27,43 +27,50 @@ keep. ``R_gt`` is never touched. The same entries and settings give the same res
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Literal, Mapping, Optional, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from acciturn_data import so3
+from acciturn_data.config import from_dict
 from acciturn_data.writer import VideoEntry
 
 from .qa import sign_aligned
 
 KINDS = ("flip", "scale", "noise")
-_KEYS = {"share", "kinds", "seed", "splits"}
+Kind = Literal["flip", "scale", "noise"]
+
+
+@dataclass(frozen=True)
+class CorruptSpec:
+    """A recipe's ``corrupt`` settings: the ``share`` of the clips of ``splits`` whose SfM
+    rotations are rewritten, with kinds drawn from ``kinds``, seeded by ``seed``."""
+
+    share: float = 0.3
+    kinds: Tuple[Kind, ...] = KINDS
+    seed: int = 0
+    splits: Tuple[str, ...] = ("train",)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.share <= 1.0:
+            raise ValueError(f"share must be a number in [0, 1], got {self.share!r}")
+        if not self.kinds:
+            raise ValueError(f"kinds must be a non-empty list out of {', '.join(KINDS)}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if not self.splits:
+            raise ValueError("splits must be a non-empty list of split names")
 
 
 def check_spec(spec: Any, source: str = "recipe") -> Dict[str, Any]:
-    """The corruption settings with defaults filled in; a clear ``ValueError`` naming
-    ``source`` for anything else."""
-    if not isinstance(spec, Mapping):
-        raise ValueError(f"{source}: 'corrupt' must be an object like {{\"share\": 0.3}}, got {spec!r}")
-    unknown = sorted(set(spec) - _KEYS)
-    if unknown:
-        raise ValueError(f"{source}: 'corrupt' has no setting {unknown[0]!r}; it takes {', '.join(sorted(_KEYS))}")
-    share = spec.get("share", 0.3)
-    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= float(share) <= 1.0:
-        raise ValueError(f"{source}: corrupt.share must be a number in [0, 1], got {share!r}")
-    kinds = spec.get("kinds", list(KINDS))
-    if isinstance(kinds, str) or not isinstance(kinds, Sequence) or not kinds or any(k not in KINDS for k in kinds):
-        raise ValueError(f"{source}: corrupt.kinds must be a non-empty list out of {', '.join(KINDS)}, got {kinds!r}")
-    seed = spec.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"{source}: corrupt.seed must be a non-negative integer, got {seed!r}")
-    splits = spec.get("splits", ["train"])
-    if isinstance(splits, str) or not isinstance(splits, Sequence) or not splits:
-        raise ValueError(f"{source}: corrupt.splits must be a non-empty list of split names, got {splits!r}")
-    return {"share": float(share), "kinds": list(kinds), "seed": seed, "splits": list(splits)}
+    """The corruption settings with defaults filled in, checked by
+    :func:`acciturn_data.config.from_dict` (:class:`CorruptSpec`); a
+    :class:`~acciturn_data.errors.ConfigError` (a ``ValueError``) naming ``source`` otherwise."""
+    cfg = from_dict(CorruptSpec, spec, f"{source}: corrupt")
+    return {"share": float(cfg.share), "kinds": list(cfg.kinds), "seed": cfg.seed, "splits": list(cfg.splits)}
 
 
 def turn_axis(R: np.ndarray) -> np.ndarray:

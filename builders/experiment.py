@@ -46,12 +46,13 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 from tqdm import tqdm
 
 from acciturn_data.atomic import read_json_dict, write_atomic
+from acciturn_data.config import from_dict
 from acciturn_data.partition import group_positions
 from acciturn_data.outputs import OutputError, check_output
 from acciturn_data.progress import bar as progress_bar
@@ -106,7 +107,6 @@ SIZES: Dict[str, Dict[str, Any]] = {
              "stage1": dict(_TRAIN_COMMON, image_size=32, batch_size=32, epochs=5, pairs={"pairs_per_video": 96}),
              "stage2": dict(_TRAIN_COMMON, image_size=32, batch_size=32, epochs=8, flip=False, max_inplane_deg=0.0)},
 }
-DOMAINS = ("cars", "axes")
 
 
 @dataclass(frozen=True)
@@ -144,17 +144,29 @@ _OUTPUTS: Dict[str, Tuple[str, ...]] = {s.name: s.outputs for s in STEP_TABLE}
 _ENTRIES = frozenset({MARKER, "experiment.log", *(name for s in STEP_TABLE for name in s.outputs)})
 
 
+@dataclass(frozen=True)
+class ExperimentSettings:
+    """The sections of an experiment's settings (see :data:`SIZES`): the synthetic ``recipe``
+    parameters, the ``corrupt`` spec, the ``heldout`` set, the ``stage1``/``stage2`` training
+    settings, and the ``domain`` the clips come from."""
+
+    recipe: Dict[str, Any]
+    corrupt: Dict[str, Any]
+    heldout: Dict[str, Any]
+    stage1: Dict[str, Any]
+    stage2: Dict[str, Any]
+    domain: Literal["cars", "axes"] = "cars"
+
+
 def settings_for(size: str, overrides: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
-    """The settings of ``size`` (a copy), with top-level sections updated from ``overrides``."""
+    """The settings of ``size`` (a copy), with top-level sections updated from ``overrides``;
+    the sections are checked by :func:`acciturn_data.config.from_dict` (:class:`ExperimentSettings`)."""
     if size not in SIZES:
         raise ValueError(f"unknown size {size!r}; use one of {', '.join(SIZES)}")
     s = json.loads(json.dumps(SIZES[size]))
     for k, v in (overrides or {}).items():
-        if k not in s:
-            raise ValueError(f"unknown settings section {k!r}; sections are {', '.join(s)}")
-        s[k] = dict(s[k], **v) if isinstance(v, dict) else v
-    if s.get("domain", "cars") not in DOMAINS:
-        raise ValueError(f"unknown domain {s['domain']!r}; domains are {', '.join(DOMAINS)}")
+        s[k] = dict(s[k], **v) if isinstance(v, dict) and isinstance(s.get(k), dict) else v
+    from_dict(ExperimentSettings, s, f"experiment settings ({size}):")
     s["size"] = size
     s["thresholds"] = list(THRESHOLDS)
     return s

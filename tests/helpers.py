@@ -31,3 +31,15 @@ def run_cli(*args: Any, env: Optional[Dict[str, str]] = None, timeout: float = 3
     text; ``env`` adds to the current environment."""
     return subprocess.run([sys.executable, "-m", "acciturn_data.cli", *map(str, args)], capture_output=True, text=True,
                           timeout=timeout, env={**os.environ, **(env or {})})
+
+
+def read_manifest(release: "str | os.PathLike") -> Dict[str, Any]:
+    """The release's ``manifest.json`` as a dict."""
+    import json
+
+    return json.loads((Path(release) / "manifest.json").read_text())
+
+
+def manifest_entry(release: "str | os.PathLike", path: str) -> Dict[str, Any]:
+    """The manifest's entry (``path``, ``size``, ``sha256``, ``role``) of the file ``path``."""
+    return next(e for e in read_manifest(release)["files"] if e["path"] == path)

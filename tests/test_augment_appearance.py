@@ -12,9 +12,9 @@ from acciturn_data import so3  # noqa: E402
 from acciturn_data.baseline.data import MIRROR, appearance, flip_pair  # noqa: E402
 from acciturn_data.baseline.train import RUN_CONFIG, TrainConfig, load_checkpoint, train  # noqa: E402
 from acciturn_data.errors import ConfigError  # noqa: E402
+from helpers import tiny_train  # noqa: E402
 
-TINY = {"backbone": "resnet18", "init": "random", "image_size": 32, "batch_size": 4, "num_workers": 0,
-        "epochs": 1, "steps_per_epoch": 3, "checkpoint_every": 2, "lr": 1e-3}
+TINY = tiny_train(checkpoint_every=2)
 
 
 def _project(R, X):

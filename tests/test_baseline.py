@@ -21,9 +21,9 @@ from acciturn_data.baseline.losses import bin_loss, decode_angles, geodesic, rot
 from acciturn_data.baseline.models import build_model, make_backbone  # noqa: E402
 from acciturn_data.baseline.train import TrainConfig, load_checkpoint, train  # noqa: E402
 from acciturn_data.errors import CheckpointError  # noqa: E402
+from helpers import run_cli, tiny_train  # noqa: E402
 
-TINY = {"backbone": "resnet18", "init": "random", "image_size": 32, "batch_size": 4, "num_workers": 0,
-        "epochs": 2, "steps_per_epoch": 4, "checkpoint_every": 2, "lr": 1e-3}
+TINY = tiny_train(epochs=2, steps_per_epoch=4, checkpoint_every=2)
 
 
 def test_bins_round_trip():
@@ -275,7 +275,7 @@ def checkpoints(calibrated, tmp_path_factory):
 
 
 def _cli(*args):
-    res = subprocess.run([sys.executable, "-m", "acciturn_data.cli", *map(str, args)], capture_output=True, text=True)
+    res = run_cli(*args)
     return res.returncode, res.stderr.strip()
 
 

@@ -21,15 +21,8 @@ from acciturn_data import ReleaseError
 from acciturn_data.downloads import download
 from acciturn_data.remote import ChecksumError, DownloadError, blob_path, fetch_urls
 from acciturn_data.testing import make_release
+from helpers import manifest_entry, read_manifest
 from http_server import FileServer
-
-
-def _manifest(root):
-    return json.loads((Path(root) / "manifest.json").read_text())
-
-
-def _entry(root, path):
-    return next(e for e in _manifest(root)["files"] if e["path"] == path)
 
 
 def _sha(path):
@@ -45,7 +38,7 @@ def _cli(*args, **kw):
 
 def test_checksum_failure_on_one_mirror_tries_the_next(env, rel):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as bad, FileServer(rel) as good:
         bad.corrupt.add(shard)
         path = fetch_urls([f"{bad.url}/{shard}", f"{good.url}/{shard}"], e["sha256"], e["size"], name=shard)
@@ -55,7 +48,7 @@ def test_checksum_failure_on_one_mirror_tries_the_next(env, rel):
 
 def test_no_intact_mirror_names_every_hash(env, rel):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as a, FileServer(rel) as b:
         a.corrupt.add(shard)
         b.corrupt.add(shard)
@@ -68,7 +61,7 @@ def test_no_intact_mirror_names_every_hash(env, rel):
 
 def test_slow_server_ends_at_the_transfer_deadline(env, rel, monkeypatch):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     monkeypatch.setenv("ACCITURN_DEADLINE", "1.5")
     monkeypatch.setenv("ACCITURN_MIN_RATE", "1e12")
     with FileServer(rel) as slow:
@@ -84,7 +77,7 @@ def test_slow_server_ends_at_the_transfer_deadline(env, rel, monkeypatch):
 
 def test_slow_mirror_is_left_for_the_next(env, rel, monkeypatch):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     monkeypatch.setenv("ACCITURN_DEADLINE", "1.0")
     monkeypatch.setenv("ACCITURN_MIN_RATE", "1e12")
     with FileServer(rel) as slow, FileServer(rel) as good:
@@ -120,7 +113,7 @@ def test_endless_manifest_is_cut_at_the_size_limit(env, rel):
 
 
 def test_index_longer_than_listed_is_cut(env, rel):
-    size = _entry(rel, "index.parquet")["size"]
+    size = manifest_entry(rel, "index.parquet")["size"]
     with FileServer(rel) as srv:
         srv.endless.add("index.parquet")
         with pytest.raises(DownloadError, match=f"index.parquet.*more than the {size} bytes allowed"):
@@ -128,7 +121,7 @@ def test_index_longer_than_listed_is_cut(env, rel):
 
 
 def test_index_listed_over_the_limit_is_refused_before_fetching(env, rel):
-    manifest = _manifest(rel)
+    manifest = read_manifest(rel)
     for e in manifest["files"]:
         if e["path"] == "index.parquet":
             e["size"] = 1 << 40
@@ -184,8 +177,8 @@ def test_update_of_an_existing_dest_is_atomic(env, two_versions):
 
     thread = threading.Thread(target=reader)
     with FileServer(v2) as srv:
-        slow = [e["path"] for e in _manifest(v2)["files"] if e["path"].startswith("shards/train")][-1]
-        srv.trickle[slow] = max(1, _entry(v2, slow)["size"])  # about one second for that shard
+        slow = [e["path"] for e in read_manifest(v2)["files"] if e["path"].startswith("shards/train")][-1]
+        srv.trickle[slow] = max(1, manifest_entry(v2, slow)["size"])  # about one second for that shard
         thread.start()
         try:
             download(srv.url, split="train", dest=dest)
@@ -204,7 +197,7 @@ def test_a_killed_update_leaves_the_old_release(env, two_versions):
     with FileServer(v1) as srv:
         download(srv.url, split="train", dest=dest)
     with FileServer(v2) as srv:
-        slow = [e["path"] for e in _manifest(v2)["files"] if e["path"].startswith("shards/train")][-1]
+        slow = [e["path"] for e in read_manifest(v2)["files"] if e["path"].startswith("shards/train")][-1]
         srv.trickle[slow] = 200
         proc = _cli("download", srv.url, "--split", "train", "--dest", str(dest))
         deadline = time.monotonic() + 60
@@ -301,7 +294,7 @@ def _corrupt(path):
 
 def test_a_corrupt_cached_blob_is_fetched_again(env, rel):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as srv:
         keys = sorted(s["key"] for s in acciturn_data.load(split=None, source=srv.url))
         blob = blob_path(e["sha256"])
@@ -390,8 +383,8 @@ def test_download_from_a_local_release_folder(env, rel, cli, dest):
 
 
 def test_a_failed_download_leaves_nothing_behind(env, rel, cli):
-    shard = next(e["path"] for e in _manifest(rel)["files"] if e["path"].startswith("shards/train"))
-    (rel / shard).write_bytes(b"\0" * _entry(rel, shard)["size"])  # same size, other bytes
+    shard = next(e["path"] for e in read_manifest(rel)["files"] if e["path"].startswith("shards/train"))
+    (rel / shard).write_bytes(b"\0" * manifest_entry(rel, shard)["size"])  # same size, other bytes
     for dest in (None, env / "D"):
         before = _tree(env / "cache")
         args = ["download", str(rel), "--split", "train"] + (["--dest", str(dest)] if dest else [])
@@ -407,7 +400,7 @@ def test_a_failed_download_leaves_nothing_behind(env, rel, cli):
 
 @pytest.mark.parametrize("size", [1 << 40, 1 << 62])
 def test_shard_listed_over_the_limit_is_refused_before_creating_files(env, rel, size):
-    manifest = _manifest(rel)
+    manifest = read_manifest(rel)
     shard = next(e for e in manifest["files"] if e["path"].startswith("shards/train"))
     shard["size"] = size
     (rel / "manifest.json").write_text(json.dumps(manifest))

@@ -32,7 +32,7 @@ def test_settings_sizes_and_overrides():
     assert settings_for("tiny", {"corrupt": {"share": 0.0}})["corrupt"] == {"share": 0.0, "seed": 0}
     with pytest.raises(ValueError, match="unknown size 'huge'"):
         settings_for("huge")
-    with pytest.raises(ValueError, match="unknown settings section 'stage3'"):
+    with pytest.raises(ValueError, match=r"experiment settings \(tiny\): stage3: unknown key; did you mean 'stage[12]'"):
         settings_for("tiny", {"stage3": {}})
 
 

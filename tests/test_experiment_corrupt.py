@@ -118,11 +118,12 @@ def test_calibration_error_flags_the_corrupted_clips():
 
 
 @pytest.mark.parametrize("spec, message", [
-    ([0.3], "must be an object"),
+    ([0.3], "expected an object of CorruptSpec settings"),
     ({"share": 1.5}, "share must be a number in"),
-    ({"share": 0.2, "kinds": ["swap"]}, "kinds must be a non-empty list"),
+    ({"share": 0.2, "kinds": ["swap"]}, r"kinds\[0\]: expected one of 'flip', 'scale', 'noise'"),
     ({"seed": -1}, "seed must be a non-negative integer"),
-    ({"shares": 0.2}, "has no setting 'shares'"),
+    ({"shares": 0.2}, "shares: unknown key; did you mean 'share'"),
+    ({"kinds": []}, "kinds must be a non-empty list"),
 ])
 def test_bad_settings_name_the_recipe_and_the_problem(spec, message):
     with pytest.raises(ValueError, match=message) as info:
@@ -139,6 +140,6 @@ def test_a_bad_corrupt_setting_fails_the_build_before_any_work(tmp_path):
               "synthetic": [{"clip_id": "a", "mesh": "box", "frames": 8}]}
     path = tmp_path / "r.json"
     path.write_text(json.dumps(recipe))
-    with pytest.raises(ValueError, match=r"r\.json: corrupt\.share must be a number in \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"r\.json: corrupt: share must be a number in \[0, 1\]"):
         build(str(path), tmp_path / "out", work=tmp_path / "work")
     assert not (tmp_path / "work").exists() and not (tmp_path / "out").exists()

@@ -14,15 +14,8 @@ import acciturn_data
 from acciturn_data import ReleaseError
 from acciturn_data.remote import ChecksumError, DownloadError, blob_path, fetch_urls
 from acciturn_data.testing import make_release
+from helpers import manifest_entry, read_manifest
 from http_server import FileServer
-
-
-def _manifest(rel):
-    return json.loads((rel / "manifest.json").read_text())
-
-
-def _entry(rel, path):
-    return next(e for e in _manifest(rel)["files"] if e["path"] == path)
 
 
 def _free_port():
@@ -39,7 +32,7 @@ def test_full_download_and_load(env, rel):
         keys = [s["key"] for s in ds]
     local = acciturn_data.load(split=None, source=rel)
     assert sorted(keys) == sorted(local.keys)
-    for e in _manifest(rel)["files"]:
+    for e in read_manifest(rel)["files"]:
         if e["role"] == "shard":
             blob = blob_path(e["sha256"])
             assert hashlib.sha256(blob.read_bytes()).hexdigest() == e["sha256"]
@@ -50,7 +43,7 @@ def test_only_needed_shards_are_fetched(env, rel):
         out = acciturn_data.download(srv.url, split="train", max_cali_err=7)
         wanted = set(acciturn_data.load("train", max_cali_err=7, source=rel).shards)
         fetched = {p for p, n in srv.bytes_served.items() if p.endswith(".tar") and n}
-    assert fetched == wanted and len(wanted) < sum(e["role"] == "shard" for e in _manifest(rel)["files"])
+    assert fetched == wanted and len(wanted) < sum(e["role"] == "shard" for e in read_manifest(rel)["files"])
     ds = acciturn_data.load("train", max_cali_err=7, source=out)  # the local view, no network
     assert len(list(ds)) == len(ds) > 0
     with pytest.raises(ReleaseError, match="missing|does not hold"):
@@ -59,7 +52,7 @@ def test_only_needed_shards_are_fetched(env, rel):
 
 def test_cut_transfer_is_resumed_with_range(env, rel):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as srv:
         srv.cut_after[shard] = e["size"] // 2
         path = fetch_urls([f"{srv.url}/{shard}"], e["sha256"], e["size"], name=shard)
@@ -70,7 +63,7 @@ def test_cut_transfer_is_resumed_with_range(env, rel):
 
 def test_server_without_range_support_restarts_cleanly(env, rel):
     shard = "shards/train-000002.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as srv:
         srv.ignore_range = True
         srv.cut_after[shard] = 2000
@@ -81,7 +74,7 @@ def test_server_without_range_support_restarts_cleanly(env, rel):
 
 def test_interrupted_download_resumes_in_a_later_call(env, rel):
     shard = "shards/train-000001.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as srv:
         srv.cut_after[shard] = 3000
         with pytest.raises(DownloadError):
@@ -95,7 +88,7 @@ def test_interrupted_download_resumes_in_a_later_call(env, rel):
 
 def test_corrupted_body_is_rejected(env, rel):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as srv:
         srv.corrupt.add(shard)
         with pytest.raises(ChecksumError) as exc:
@@ -109,7 +102,7 @@ def test_corrupted_body_is_rejected(env, rel):
 def test_dead_first_mirror_falls_back(env, rel):
     dead = f"http://127.0.0.1:{_free_port()}"
     with FileServer(rel) as broken, FileServer(rel) as good:
-        broken.status.update({e["path"]: 503 for e in _manifest(rel)["files"]} | {"manifest.json": 503})
+        broken.status.update({e["path"]: 503 for e in read_manifest(rel)["files"]} | {"manifest.json": 503})
         ds = acciturn_data.load(split=None, source=[dead, broken.url, good.url])
         assert len(list(ds)) == len(ds)
         assert broken.requests["manifest.json"] == 1 + 4  # first try plus the retries
@@ -123,7 +116,7 @@ def _race(url, shard, sha, size, cache, q):
 
 def test_two_concurrent_downloaders_fetch_once(env, rel):
     shard = "shards/train-000000.tar"
-    e = _entry(rel, shard)
+    e = manifest_entry(rel, shard)
     with FileServer(rel) as srv:
         ctx = mp.get_context("spawn")
         q = ctx.Queue()
@@ -176,7 +169,7 @@ def hub(env, rel, monkeypatch):
 
 
 def test_hf_index_longer_than_listed_is_cut(env, rel, hub):
-    size = _entry(rel, "index.parquet")["size"]
+    size = manifest_entry(rel, "index.parquet")["size"]
     hub.endless.add("index.parquet")
     t0 = time.monotonic()
     with pytest.raises(DownloadError, match=f"index.parquet.*more than the {size} bytes allowed"):

@@ -16,9 +16,9 @@ from acciturn_data.cli import main  # noqa: E402
 from acciturn_data.errors import RunMismatchError  # noqa: E402
 from acciturn_data.testing import make_release  # noqa: E402
 from acciturn_data.outputs import OutputError  # noqa: E402
+from helpers import tiny_train  # noqa: E402
 
-TINY = {"backbone": "resnet18", "init": "random", "image_size": 32, "batch_size": 4, "num_workers": 0,
-        "epochs": 1, "steps_per_epoch": 1, "checkpoint_every": 0, "lr": 1e-3}
+TINY = tiny_train(steps_per_epoch=1)
 
 
 @pytest.fixture(scope="module")
@@ -75,11 +75,11 @@ def test_cli_run_records_effective_config_honours_steps_and_keeps_only_final_wei
 def test_config_mistakes_are_one_line(cli, release, tmp_path):
     out = tmp_path / "run"
     for args, want in (
-        (["--set", "epochs=abc"], "epochs='abc': expected an integer, got str"),
+        (["--set", "epochs=abc"], "epochs: expected an integer, got 'abc'"),
         (["--set", "epochs", "3"], "--set epochs: expected KEY=VALUE"),
         (["--config", "paper_stage3"], "unknown config 'paper_stage3': not a file, and the shipped configs are "
                                        "cpu_smoke_stage1, cpu_smoke_stage2, paper_stage1, paper_stage2"),
-        (["--set", "nope=1"], "unknown config key(s) ['nope']"),
+        (["--set", "nope=1"], "nope: unknown key"),
     ):
         rc, _, err = cli("train", "stage1", "--release", release, "--out", out, *args)
         assert rc == 2 and len(err.splitlines()) == 1 and want in err and "Traceback" not in err, (args, err)

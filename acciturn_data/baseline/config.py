@@ -8,11 +8,11 @@ Units: ``image_size`` in pixels (the crop is letterboxed to a square of that sid
 from __future__ import annotations
 
 import json
-import typing
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Literal, Optional, Tuple
 
+from ..config import from_dict
 from ..errors import ConfigError
 from ..pairs import PairOptions
 
@@ -41,7 +41,7 @@ class TrainConfig:
     max_inplane_deg: float = 15.0  # stage 2 augmentation
     pair_flip: bool = False  # stage 1: mirror both crops of a pair (rotations M R M)
     color_jitter: float = 0.0  # both stages: brightness/contrast/saturation ±s, hue ±s/2
-    background: str = "keep"  # both stages: "random" replaces the background outside the mask
+    background: Literal["keep", "random"] = "keep"  # both stages: "random" replaces the background outside the mask
     pairs: PairOptions = field(default_factory=PairOptions)  # stage 1; a JSON object of its keys in configs
 
     def __post_init__(self) -> None:
@@ -69,60 +69,26 @@ class TrainConfig:
             if not isinstance(data, dict):
                 raise ConfigError(f"{p}: a config is a JSON object of settings, not {type(data).__name__}")
         data.update(overrides or {})
-        return cls.checked(data, where=str(path) if path else "config")
+        return cls.checked(data, where=f"{path}:" if path else "config")
 
     @classmethod
     def checked(cls, data: Dict[str, Any], where: str = "config") -> "TrainConfig":
-        """A config from ``data`` after checking its keys and the type of every value."""
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise ConfigError(f"{where}: unknown config key(s) {unknown}; keys are {', '.join(sorted(known))}")
-        hints = typing.get_type_hints(cls)
-        for key, value in data.items():
-            problem = _type_problem(dict if key == "pairs" else hints[key], value)
-            if problem:
-                raise ConfigError(f"{where}: {key}={value!r}: {problem}")
-        if "pairs" in data:
-            data = dict(data, pairs=PairOptions.from_dict(data["pairs"], where=f"{where}: pairs"))
-        cfg = cls(**data)
+        """A config from ``data``, every key and value type checked by
+        :func:`acciturn_data.config.from_dict` (the nested ``pairs`` object too), then the ranges
+        the types do not say."""
+        cfg = from_dict(cls, data, where)
+        prefix = f"{where} " if where.endswith(":") else f"{where}."
         for key in ("epochs", "batch_size", "image_size"):
             if getattr(cfg, key) < 1:
-                raise ConfigError(f"{where}: {key}={getattr(cfg, key)}: must be at least 1")
-        if cfg.background not in ("keep", "random"):
-            raise ConfigError(f"{where}: background={cfg.background!r}: must be 'keep' or 'random'")
+                raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be at least 1")
         if not 0.0 <= cfg.color_jitter < 1.0:
-            raise ConfigError(f"{where}: color_jitter={cfg.color_jitter}: must lie in [0, 1)")
+            raise ConfigError(f"{prefix}color_jitter: {cfg.color_jitter} must lie in [0, 1)")
         return cfg
 
 
 def shipped_configs() -> List[str]:
     """Names of the configs shipped in ``acciturn_data/baseline/configs``."""
     return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
-
-
-_TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false", dict: "a JSON object"}
-
-
-def _type_problem(hint: Any, value: Any) -> Optional[str]:
-    """Why ``value`` does not fit the annotation ``hint`` (None when it fits)."""
-    args = typing.get_args(hint) if typing.get_origin(hint) is typing.Union else ()
-    optional = type(None) in args
-    base = next((a for a in args if a is not type(None)), hint) if args else hint
-    base = typing.get_origin(base) or base  # Dict[str, Any] -> dict
-    if value is None:
-        return None if optional else f"expected {_TYPE_WORDS.get(base, base)}, not null"
-    if base is bool:
-        ok = isinstance(value, bool)
-    elif base is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif base is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    else:
-        ok = isinstance(value, base)
-    if ok:
-        return None
-    return f"expected {_TYPE_WORDS.get(base, base)}{' or null' if optional else ''}, got {type(value).__name__}"
 
 
 def changes_appearance(cfg: TrainConfig) -> bool:
