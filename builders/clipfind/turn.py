@@ -196,20 +196,12 @@ def rate_segments(ts: Sequence[float], rate: Sequence[float], observed: Sequence
     ``turn_deg``, ``rate_deg_s`` (median) and ``stability`` (share of ``observed`` positions)."""
     p = p or TurnParams()
     rate = np.asarray(rate, dtype=np.float64)
-    n = len(rate)
     on = np.nan_to_num(rate) >= p.min_rate
     idx = np.flatnonzero(on)
     for a, b in zip(idx[:-1], idx[1:]):  # bridge gaps of at most gap_s seconds
         if b - a > 1 and ts[b] - ts[a] <= p.gap_s + 1e-6:
             on[a:b] = True
-    q = 0
-    while q < n:  # trim each stretch to where the rate is at least half its median (half maximum)
-        if not on[q]:
-            q += 1
-            continue
-        r = q
-        while r + 1 < n and on[r + 1]:
-            r += 1
+    for q, r in _stretches(on):  # trim each stretch to where the rate is at least half its median (half maximum)
         half = 0.5 * float(np.nanmedian(rate[q:r + 1]))
         a, b = q, r
         while a < b and not np.nan_to_num(rate[a]) >= half:
@@ -218,10 +210,19 @@ def rate_segments(ts: Sequence[float], rate: Sequence[float], observed: Sequence
         while b > a and not np.nan_to_num(rate[b]) >= half:
             on[b] = False
             b -= 1
-        q = r + 1
     rate = np.nan_to_num(rate)
     out = []
-    q = 0
+    for q, r in _stretches(on):
+        turn = float((rate[q:r] * np.diff(np.asarray(ts[q:r + 1], dtype=np.float64))).sum())
+        if ts[r] - ts[q] >= p.min_length_s and turn >= p.min_turn_deg:
+            out.append({"first": q, "last": r, "turn_deg": turn, "rate_deg_s": float(np.median(rate[q:r + 1])),
+                        "stability": float(np.mean(np.asarray(observed[q:r + 1], dtype=bool)))})
+    return out
+
+
+def _stretches(on: np.ndarray) -> List[Tuple[int, int]]:
+    """``(first, last)`` positions of every run of True in ``on``."""
+    runs, q, n = [], 0, len(on)
     while q < n:
         if not on[q]:
             q += 1
@@ -229,12 +230,9 @@ def rate_segments(ts: Sequence[float], rate: Sequence[float], observed: Sequence
         r = q
         while r + 1 < n and on[r + 1]:
             r += 1
-        turn = float((rate[q:r] * np.diff(np.asarray(ts[q:r + 1], dtype=np.float64))).sum())
-        if ts[r] - ts[q] >= p.min_length_s and turn >= p.min_turn_deg:
-            out.append({"first": q, "last": r, "turn_deg": turn, "rate_deg_s": float(np.median(rate[q:r + 1])),
-                        "stability": float(np.mean(np.asarray(observed[q:r + 1], dtype=bool)))})
+        runs.append((q, r))
         q = r + 1
-    return out
+    return runs
 
 
 def turning_segments(track: Track, frames: Sequence[np.ndarray], times: Sequence[float], fps: float,

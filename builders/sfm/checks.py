@@ -25,6 +25,20 @@ def _ordered_rotations(model) -> np.ndarray:
     return np.asarray([R[name] for name in sorted(R)], dtype=np.float64)
 
 
+def _ba_options(opts: SfmOptions, refine_focal: bool, distortion: bool):
+    """Bundle adjustment of the checks: principal point fixed, the focal free or not, the radial
+    term free when the camera has one, no summary printed."""
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = refine_focal
+    ba.refine_principal_point = False
+    ba.refine_extra_params = distortion
+    ba.print_summary = False
+    ba.ceres.solver_options.num_threads = max(opts.num_threads, 1)
+    return ba
+
+
 def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     """A copy of ``model`` re-adjusted from ``start_focal_px`` with the focal length free."""
     import pycolmap
@@ -38,13 +52,7 @@ def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     else:
         params[0] = start_focal_px
     cam.params = params
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = True
-    ba.refine_principal_point = False
-    ba.refine_extra_params = distortion
-    ba.print_summary = False
-    ba.ceres.solver_options.num_threads = max(opts.num_threads, 1)
-    pycolmap.bundle_adjustment(m, ba)
+    pycolmap.bundle_adjustment(m, _ba_options(opts, refine_focal=True, distortion=distortion))
     return m
 
 
@@ -57,12 +65,7 @@ def _rebundle_fixed(model, opts: SfmOptions, focal_px: float, distortion: bool, 
     m = pycolmap.Reconstruction(model)
     (cam,) = m.cameras.values()
     start = model_focal(model)
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = False
-    ba.refine_principal_point = False
-    ba.refine_extra_params = distortion
-    ba.print_summary = False
-    ba.ceres.solver_options.num_threads = max(opts.num_threads, 1)
+    ba = _ba_options(opts, refine_focal=False, distortion=distortion)
     for k in range(1, steps + 1):
         params = list(cam.params)
         params[0] = start * (focal_px / start) ** (k / steps)
