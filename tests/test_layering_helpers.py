@@ -83,7 +83,8 @@ def test_experiment_report_table_and_plots(tmp_path, trained):
     clips = [{"split": "train", "corruption": None, "cali_err_deg": 2.0, "sfm_err_vs_gt_deg": 1.0},
              {"split": "train", "corruption": "flip", "cali_err_deg": 40.0, "sfm_err_vs_gt_deg": 90.0},
              {"split": "val", "corruption": None, "cali_err_deg": 3.0, "sfm_err_vs_gt_deg": 1.0}]
-    rep = write_report(tmp_path, {"size": "tiny"}, done, results, clips, None, [{"status": "ok"}] * 3)
+    rep = write_report(tmp_path, {"size": "tiny", "thresholds": [None, 30.0, 15.0, 7.0]}, done, results, clips, None,
+                       [{"status": "ok"}] * 3)
     assert rep["plots"] == ["error_cdf.png", "acc_vs_max_cali_err.png", "cali_err_hist.png", "azimuth.png"]
     for png in rep["plots"]:
         assert (tmp_path / png).stat().st_size > 1000
