@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -243,3 +244,25 @@ def test_found_clips_build_a_release(long_video, found, tmp_path):
         clip = clips[row["video_id"]]
         assert clip.start - 1e-6 <= row["frame_index"] / fps <= clip.end + 1e-6
     assert {row["video_id"] for row in index} == set(ok)
+
+
+def test_the_maskrcnn_segmenter_follows_its_weights(tmp_path):
+    """``segmenter: maskrcnn`` runs torchvision's Mask R-CNN from the given weights file (here a
+    randomly initialised one: the path is exercised, not COCO's accuracy), names a missing file,
+    and an unknown segmenter is refused."""
+    torch = pytest.importorskip("torch")
+    torchvision = pytest.importorskip("torchvision")
+    from acciturn_data.errors import MissingDataError
+    from builders.clipfind.track import TrackParams, track_object
+
+    frames = [np.full((48, 64, 3), 40 + 10 * k, np.uint8) for k in range(3)]
+    with pytest.raises(MissingDataError, match="nowhere.pth: weights file not found"):
+        track_object(frames, 10.0, TrackParams(segmenter="maskrcnn", maskrcnn_weights=str(tmp_path / "nowhere.pth")))
+    torch.manual_seed(0)
+    net = torchvision.models.detection.maskrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=91)
+    torch.save(net.state_dict(), tmp_path / "random.pth")
+    tracks = track_object(frames, 10.0, TrackParams(segmenter="maskrcnn", category="car",
+                                                    maskrcnn_weights=str(tmp_path / "random.pth")))
+    assert isinstance(tracks, list)
+    with pytest.raises(ValueError, match="segmenter 'grabcut'"):
+        track_object(frames, 10.0, TrackParams(segmenter="grabcut"))

@@ -65,6 +65,10 @@ def add_find_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="local: a process pool of --workers (default); ray: one Ray task per video")
     p.add_argument("--no-sheets", action="store_true", help="do not write contact sheets (<out stem>.sheets/*.png)")
+    p.add_argument("--segmenter", choices=("static-background", "maskrcnn"), default="static-background",
+                   help="how the object is found: against the still camera's background (default), or Mask R-CNN's "
+                        "instances of --category (needs its weights: --maskrcnn-weights or the torch hub cache)")
+    p.add_argument("--maskrcnn-weights", default=None, metavar="FILE", help="torchvision Mask R-CNN (COCO) weights file")
 
 
 def run_find(args: argparse.Namespace) -> int:
@@ -73,6 +77,8 @@ def run_find(args: argparse.Namespace) -> int:
     from .run import find_clips as _find_clips
 
     params = FindParams()
+    params.track.segmenter, params.track.category = args.segmenter, args.category
+    params.track.maskrcnn_weights = args.maskrcnn_weights
     if args.fps:
         params.fps = args.fps
     if args.min_turn is not None:

@@ -1,7 +1,9 @@
 """The object to follow in a run of still-camera frames.
 
 Masks come from :func:`builders.segment.static_background` with a background plate that is the
-per-pixel median of up to ``plate_frames`` frames spread over the run. A frame's object is the
+per-pixel median of up to ``plate_frames`` frames spread over the run, or, with ``segmenter:
+"maskrcnn"``, from :func:`builders.segment.maskrcnn` (torchvision's COCO Mask R-CNN, its instances
+of ``category``; weights from ``maskrcnn_weights`` or the torch hub cache). A frame's object is the
 segmenter's tracked largest component; it is kept when its area is ``min_area``-``max_area`` of
 the frame and its box overlaps the previous kept box (IoU ≥ ``min_iou``). Gaps of at most
 ``gap_s`` seconds are bridged (the box interpolated); a longer gap ends the track. Boxes are
@@ -26,6 +28,9 @@ class TrackParams:
     max_area: float = 0.6
     min_iou: float = 0.3
     gap_s: float = 0.5
+    segmenter: str = "static-background"  # or "maskrcnn"
+    category: str = "car"  # the COCO category Mask R-CNN follows
+    maskrcnn_weights: Optional[str] = None
 
 
 @dataclass
@@ -64,14 +69,19 @@ def track_object(frames: Sequence[np.ndarray], fps: float, params: Optional[Trac
     ``fps`` frames per second), in order; empty when nothing moves."""
     from PIL import Image
 
-    from ..segment import static_background
+    from ..segment import maskrcnn, static_background
 
     p = params or TrackParams()
     if len(frames) < 3:
         return []
-    pick = np.unique(np.linspace(0, len(frames) - 1, min(p.plate_frames, len(frames))).round().astype(int))
-    plate = np.median(np.stack([frames[i] for i in pick]), axis=0).astype(np.uint8)
-    masks = static_background(frames, background=Image.fromarray(plate), threshold=p.threshold)  # type: ignore[arg-type]
+    if p.segmenter == "maskrcnn":
+        masks = maskrcnn([Image.fromarray(f) for f in frames], p.category, p.maskrcnn_weights)
+    elif p.segmenter == "static-background":
+        pick = np.unique(np.linspace(0, len(frames) - 1, min(p.plate_frames, len(frames))).round().astype(int))
+        plate = np.median(np.stack([frames[i] for i in pick]), axis=0).astype(np.uint8)
+        masks = static_background(frames, background=Image.fromarray(plate), threshold=p.threshold)  # type: ignore[arg-type]
+    else:
+        raise ValueError(f"clips find: segmenter {p.segmenter!r}: use static-background or maskrcnn")
     area = frames[0].shape[0] * frames[0].shape[1]
     gap = max(1, int(round(p.gap_s * fps)))
     tracks: List[Track] = []
