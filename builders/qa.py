@@ -103,34 +103,32 @@ def sign_aligned(v: np.ndarray) -> np.ndarray:
     return v * np.sign(v @ ref)[:, None]
 
 
-def _steps(R: np.ndarray, frame_indices: np.ndarray, max_gap: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(pair, per_frame_deg, rel)`` for consecutive registered frames at most ``max_gap`` frame
-    indices apart: the index of the earlier frame of each pair, the step angle divided by the
-    gap, and the relative rotations ``R_k R_{k-1}ᵀ``. Wider gaps are left out: across them the
+def _steps(R: np.ndarray, frame_indices: np.ndarray, max_gap: int
+           ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(pair, angle_deg, gap, rel)`` for consecutive registered frames at most ``max_gap``
+    frame indices apart: the index of the earlier frame of each pair, the step angle, the gap in
+    frames, and the relative rotations ``R_k R_{k-1}ᵀ``. Wider gaps are left out: across them the
     turn may have passed half a revolution, so the angle no longer measures it."""
     gaps = np.diff(frame_indices)
     pair = np.nonzero((gaps >= 1) & (gaps <= max_gap))[0]
     rel = so3.relative(R[pair + 1], R[pair])  # camera k-1 to camera k
-    return pair, so3.angle_of(rel) / gaps[pair], rel
+    return pair, so3.angle_of(rel), gaps[pair], rel
 
 
-def turn_path_ratio(R: np.ndarray, frame_indices: np.ndarray, opts: "QAOptions") -> Optional[float]:
+def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts: "QAOptions") -> Optional[float]:
     """How well consecutive steps add up: for pairs of registered frames joined by a chain of
-    steps (gaps ≤ ``max_step_gap``) whose summed angle lies in [``path_ratio_min_deg``, 150°],
-    the direct relative angle over the summed one; the ``path_ratio_quantile`` of that ratio.
-    About 1 for an object turning about one axis (the relative angle grows with frame distance
-    until the turn's half); well below 1 when the reconstruction drifts or folds back. None when
-    no pair qualifies."""
-    pair, per_frame, _ = _steps(R, frame_indices, opts.max_step_gap)
+    the steps of :func:`_steps` (``pair``, ``angle_deg``) whose summed angle lies in
+    [``path_ratio_min_deg``, 150°], the direct relative angle over the summed one; the
+    ``path_ratio_quantile`` of that ratio. About 1 for an object turning about one axis (the
+    relative angle grows with frame distance until the turn's half); well below 1 when the
+    reconstruction drifts or folds back. None when no pair qualifies."""
     if len(pair) < 2:
         return None
-    gaps = np.diff(frame_indices)
-    path = np.zeros(len(R))  # cumulative turn along chains; NaN breaks a chain
     linked = np.zeros(len(R) - 1, dtype=bool)
     linked[pair] = True
     angle = np.zeros(len(R) - 1)
-    angle[pair] = per_frame * gaps[pair]
-    path[1:] = np.cumsum(np.where(linked, angle, 0.0))
+    angle[pair] = angle_deg
+    path = np.concatenate([[0.0], np.cumsum(angle)])  # cumulative turn over the linked steps
     chain = np.concatenate([[0], np.cumsum(~linked)])  # frames with the same chain id are linked
     ratios = []
     for a in range(len(R)):
@@ -150,7 +148,8 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions(),
     in frame order; ``frame_indices`` (default ``0..K-1``) let a partial registration be judged
     per frame of the clip (see :func:`_steps`)."""
     idx = np.arange(len(R)) if frame_indices is None else np.asarray(frame_indices)
-    pair, steps, rel = _steps(R, idx, opts.max_step_gap)
+    pair, angle, gap, rel = _steps(R, idx, opts.max_step_gap)
+    steps = angle / gap  # degrees per frame
     med = float(np.median(steps)) if len(steps) else 0.0
     outliers = 0.0
     if len(steps) >= 3:
@@ -171,10 +170,9 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions(),
     if len(steps) >= 6:
         m1, m2 = float(np.median(steps[: len(steps) // 2])), float(np.median(steps[len(steps) // 2:]))
         half_ratio = max(m1, m2) / max(min(m1, m2), 1e-9)
-    spanned = float(np.sum(steps * np.diff(idx)[pair]))  # degrees turned over the linked steps
     return {"median_step_deg": med, "max_step_deg": float(steps.max()) if len(steps) else 0.0,
             "step_outlier_share": outliers, "axis_consistency": consistency, "step_half_ratio": half_ratio,
-            "turn_span_deg": spanned, "turn_path_ratio": turn_path_ratio(R, idx, opts)}
+            "turn_span_deg": float(angle.sum()), "turn_path_ratio": turn_path_ratio(R, pair, angle, opts)}
 
 
 @dataclass
