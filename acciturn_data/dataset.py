@@ -8,7 +8,9 @@ their byte ranges; streaming (``iter(ds)``) reads each run of consecutive select
 one read. Every sample's bytes are checked on every read against their checksum in the index
 (``sample_xxh3_128``, or ``sample_sha256`` in releases before schema 1.3.0; see
 :mod:`acciturn_data.hashing`) and every record against the sample schema, and errors name the
-shard and sample. Only JPEG, PNG and JSON members listed in the index are ever decoded.
+shard and sample. Only JPEG, PNG and JSON members listed in the index are ever decoded. Shards
+are read into process memory, never mapped: the bytes checked are the bytes decoded, whatever
+another process does to the file meanwhile, and a shard cut short is an error, never a SIGBUS.
 
 A dataset's read options live in one :class:`ReadOptions` (``ds.options``); streaming is a
 chain of small generators, as in WebDataset: read runs of adjacent samples → decode each
@@ -508,12 +510,19 @@ class AcciTurnDataset:
         return f"{self._path(self._shard[i])}: member {self.keys[i]}.{MEMBER_SUFFIX[member]}"
 
     def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
-        key = self.keys[i]
+        """Sample ``i`` read (from ``buf``, an already-read region starting at ``base``, when
+        given), checked and decoded: ``ds[i]``, and streaming while a run holds a record not
+        yet read in this process (which is checked and kept first)."""
         data = self._sample_bytes(i, buf, base)  # checksum-checked on every read
         fields = self._fields()
         if not fields.parsed[i]:
             self._check_record(i, data, fields, buf, base)
-        size = fields.image_size(i)
+        return self._finish(i, data, next(fields.samples((i,), self.keys)), fields.image_size(i))
+
+    def _finish(self, i: int, data: memoryview, sample: Dict[str, Any], size: Optional[Tuple[int, int]]) -> Any:
+        """Sample ``i`` from its checked bytes ``data``: the image (and mask) decoded into
+        ``sample`` (its dict from :meth:`SampleFields.samples`; ``size`` is the image size its
+        record gives), then ``transform`` and ``format`` applied."""
         # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
         image = self._open_image(i, data, "jpg", "JPEG", size)
         try:
@@ -521,14 +530,13 @@ class AcciTurnDataset:
             image.load()
         except (OSError, SyntaxError, ValueError) as exc:
             raise ReleaseError(f"{self._where(i, 'jpg')}: unreadable JPEG ({exc})") from None
-        mask = None
-        if self.options.decode_mask and self._loc["mask"][0][i] is not None:
+        sample["image"] = image
+        options = self.options
+        if options.decode_mask and self._loc["mask"][0][i] is not None:
             try:
-                mask = self._open_image(i, data, "mask", "PNG", image.size).convert("L")
+                sample["mask"] = self._open_image(i, data, "mask", "PNG", image.size).convert("L")
             except (OSError, SyntaxError, ValueError) as exc:
                 raise ReleaseError(f"{self._where(i, 'mask')}: unreadable PNG ({exc})") from None
-        sample = {"key": key, "image": image, "mask": mask, **fields.fields(i)}
-        options = self.options
         if options.transform is not None:
             sample = options.transform(sample)
         if options.format == "torch":
@@ -599,10 +607,20 @@ class AcciTurnDataset:
             yield self._read_into(shard, start, end - start, scratch), start, run
 
     def _decode_runs(self, runs: Iterable[Tuple[memoryview, int, List[int]]]) -> Iterator[Any]:
-        """Stage 2 of streaming: every sample of each run, checked and decoded (see ``ds[i]``)."""
+        """Stage 2 of streaming: every sample of each run, checked and decoded (see ``ds[i]``).
+        Once every record of a run was read in this process, the run's sample dicts are made
+        together (:meth:`SampleFields.samples`: one copy of each matrix column per run)."""
+        fields = self._fields()
+        parsed, keys = fields.parsed, self.keys
         for buf, start, run in runs:
-            for i in run:
-                yield self._decode(i, buf, start)
+            if all(map(parsed.__getitem__, run)):
+                made = fields.samples(run, keys)
+                for i, size in zip(run, fields.image_sizes(run)):
+                    # no name here holds the dict: a transform's result is then all that is left
+                    yield self._finish(i, self._sample_bytes(i, buf, start), next(made), size)
+            else:
+                for i in run:
+                    yield self._decode(i, buf, start)
 
     def __iter__(self) -> Iterator[Any]:
         """Stream this process's part of the epoch: read runs → decode → shuffle buffer."""

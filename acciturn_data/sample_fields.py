@@ -16,7 +16,7 @@ Matrices are ``(3, 3)`` float64, camera-from-object (docs/conventions.md); angle
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import pyarrow as pa
@@ -158,6 +158,10 @@ class SampleFields:
         w, h = size[i, 0], size[i, 1]
         return (w, h) if w > 0 and h > 0 else None
 
+    def image_sizes(self, positions: Sequence[int]) -> List[Optional[Tuple[int, int]]]:
+        """:meth:`image_size` of each of ``positions`` (one array read for a run)."""
+        return [(w, h) if w > 0 and h > 0 else None for w, h in self.size[positions].tolist()]
+
     def _views(self) -> Dict[str, Any]:
         """Memoryviews of the per-sample arrays, whose items index as Python numbers without a
         numpy scalar in between (the same memory; made on first use, never pickled)."""
@@ -175,6 +179,7 @@ class SampleFields:
     def __getstate__(self) -> Dict[str, Any]:
         state = dict(self.__dict__)
         state.pop("_memoryviews", None)
+        state.pop("_hot_tuple", None)
         return state
 
     def _text(self, i: int) -> Dict[str, Any]:
@@ -204,24 +209,58 @@ class SampleFields:
             self.size[i] = (w, h)
         self.parsed[i] = 1
 
-    def fields(self, i: int) -> Dict[str, Any]:
-        """Sample ``i``'s fields other than key, image and mask (fresh arrays: callers may modify
-        them), in the order of :data:`FEATURES`. Called on every read, so it reads the arrays
-        through :meth:`_views`."""
-        views = self._views()
-        split_values, category_values = self.codes["split"][1], self.codes["category"][1]
-        out: Dict[str, Any] = {"video_id": self.video_ids[i], "frame_index": views["frame_index"][i],
-                               "split": split_values[views["split_codes"][i]],
-                               "category": category_values[views["category_codes"][i]]}
-        for name in INDEX_MATRICES:
-            out[name] = self.matrices[name][0][i].copy() if views[f"{name}_valid"][i] else None
-        for name in RECORD_MATRICES:
-            out[name] = self.record_matrices[name][i].copy() if views[f"{name}_has"][i] else None
-        for name in INDEX_NUMBERS:
-            values, valid = views[name]
-            out[name] = values[i] if valid[i] else None
-        out["bbox_xyxy"] = self.bbox[i].tolist() if views["bbox_xyxy_has"][i] else None
-        return out
+    def samples(self, positions: Sequence[int], keys: Sequence[str]) -> Iterator[Dict[str, Any]]:
+        """The sample dicts of ``positions`` (a run read together, or one sample), one by one,
+        their record fields already kept (:meth:`keep`): ``key`` from ``keys``, ``image`` and
+        ``mask`` None (the reader sets them), then the fields in the order of :data:`FEATURES`.
+        Called on every read. A generator, so that nothing here keeps a dict alive once it was
+        handed out (a list of a run's dicts would keep every decoded image of the run).
+
+        Matrices and boxes are fresh, so callers may modify them: for a run each matrix column
+        is copied once (``take``: a new ``(k, 3, 3)`` array) and each sample gets a view of its
+        own row; a single sample gets a copy of each of its rows. Writing into one sample's
+        matrix changes neither another sample (the rows are disjoint) nor what is kept here,
+        nor a later read (which copies anew); one copy per column and run replaces four copies
+        per sample (a matrix kept by a caller keeps its run's ``(k, 3, 3)`` copy alive, 72
+        bytes per sample of the run). Numbers and text are Python objects read through
+        :meth:`_views`."""
+        (matrices, bbox, has_sfm, has_cali, has_gt, has_k, vids, frame_index, split_codes, split_values,
+         category_codes, category_values, azimuth, azimuth_ok, elevation, elevation_ok, inplane, inplane_ok,
+         cali, cali_ok, has_bbox) = self._hot()
+        if len(positions) == 1:  # ds[i]: copies of its rows (cheaper than an index array and takes)
+            i = positions[0]
+            sfm, cali_R, gt, k = [[column[i].copy()] for column in matrices]
+            boxes = [bbox[i].tolist()]
+        else:
+            idx = np.array(positions, dtype=np.intp)
+            sfm, cali_R, gt, k = [column.take(idx, axis=0) for column in matrices]
+            boxes = bbox.take(idx, axis=0).tolist()
+        for j, i in enumerate(positions):
+            yield {"key": keys[i], "image": None, "mask": None,
+                   "video_id": vids[i], "frame_index": frame_index[i],
+                   "split": split_values[split_codes[i]], "category": category_values[category_codes[i]],
+                   "R_sfm": sfm[j] if has_sfm[i] else None, "R_cali": cali_R[j] if has_cali[i] else None,
+                   "R_gt": gt[j] if has_gt[i] else None, "K": k[j] if has_k[i] else None,
+                   "azimuth_deg": azimuth[i] if azimuth_ok[i] else None,
+                   "elevation_deg": elevation[i] if elevation_ok[i] else None,
+                   "inplane_deg": inplane[i] if inplane_ok[i] else None,
+                   "cali_err_deg": cali[i] if cali_ok[i] else None,
+                   "bbox_xyxy": boxes[j] if has_bbox[i] else None}
+
+    def _hot(self) -> Tuple[Any, ...]:
+        """What :meth:`samples` reads, in the order it unpacks it (made once: the arrays never
+        change, only their contents as records are kept)."""
+        hot = self.__dict__.get("_hot_tuple")
+        if hot is None:
+            v = self._views()
+            matrices = (self.matrices["R_sfm"][0], self.matrices["R_cali"][0], self.record_matrices["R_gt"],
+                        self.record_matrices["K"])
+            hot = self._hot_tuple = (
+                matrices, self.bbox, v["R_sfm_valid"], v["R_cali_valid"], v["R_gt_has"], v["K_has"], self.video_ids,
+                v["frame_index"], v["split_codes"], self.codes["split"][1], v["category_codes"],
+                self.codes["category"][1], *v["azimuth_deg"], *v["elevation_deg"], *v["inplane_deg"],
+                *v["cali_err_deg"], v["bbox_xyxy_has"])
+        return hot
 
 
 @dataclass(frozen=True)
