@@ -225,6 +225,42 @@ def matrix_from_axis_angle(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3) + a * K + b * (K @ K)
 
 
+def axis_angle_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (unit axis × angle in radians, angle in [0, π]) of ``R``,
+    ``(..., 3, 3) -> (..., 3)``: the inverse of :func:`matrix_from_axis_angle`. Accurate near 0
+    and π (near π the axis comes from the symmetric part ``(R + Rᵀ)/2``, its sign from the skew part)."""
+    R = _as_matrices(R)
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    theta = np.radians(angle_of(R))[..., None]
+    sin = np.sin(theta)
+    near_pi = (theta[..., 0] > np.pi - 1e-3)
+    axis = np.where(sin > 1e-9, skew / np.where(sin > 1e-9, 2.0 * sin, 1.0), 0.0)
+    if np.any(near_pi):
+        B = (R[near_pi] + np.swapaxes(R[near_pi], -1, -2)) / 2.0 - np.eye(3) * np.cos(theta[near_pi])[..., None]
+        col = np.argmax(np.linalg.norm(B, axis=-2), axis=-1)  # R ≈ 2aaᵀ - I: any non-zero column ∝ a
+        a = B[np.arange(len(B)), :, col]
+        a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        s = skew[near_pi]
+        a = np.where((np.sum(a * s, -1) < 0)[..., None], -a, a)  # the skew part keeps the sign below π
+        axis[near_pi] = a
+    return axis * theta
+
+
+def turn_axis(R: np.ndarray) -> np.ndarray:
+    """The unit axis a clip turns about, in its own object (SfM world) frame, from its
+    camera-from-object rotations ``R`` ``(N, 3, 3)``: the principal direction of the rotation
+    vectors of ``R_0ᵀ R_i`` (each ∝ the axis for a turntable, weighted by its angle; the sign of a
+    rotation vector does not matter). Oriented so that it points **up in the images**: the mean
+    camera-y (OpenCV, y down) of ``R_i @ axis`` is negative. ``(0, 0, 1)`` when there is no turn."""
+    R = _as_matrices(R)
+    rv = axis_angle_from_matrix(np.swapaxes(R[0], -1, -2) @ R)
+    if np.linalg.norm(rv, axis=-1).max() < 1e-9:
+        return np.array([0.0, 0.0, 1.0])
+    w, v = np.linalg.eigh(rv.T @ rv)
+    axis = v[:, -1]
+    return -axis if (R @ axis)[:, 1].mean() > 0 else axis
+
+
 def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` rotations drawn uniformly (Haar measure), shape ``(n, 3, 3)``."""
     q = rng.normal(size=(n, 4))

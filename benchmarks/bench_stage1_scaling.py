@@ -138,7 +138,8 @@ def train_stage1(release: Path, run: Path, args: argparse.Namespace, steps: int)
     cfg = TrainConfig(backbone="resnet18", init="random", image_size=args.image_size, batch_size=args.batch,
                       lr=args.lr, weight_decay=5e-4, epochs=args.epochs, steps_per_epoch=per_epoch, seed=args.seed,
                       num_workers=0, checkpoint_every=0,
-                      pairs={"pairs_per_video": -(-per_epoch * args.batch // n_clips)}, **AUGMENT.get(args.augment, {}))
+                      pairs={"pairs_per_video": -(-per_epoch * args.batch // n_clips)},
+                      **{**AUGMENT.get(args.augment, {}), **args.stage1})
     done = run / "model.pt"
     timing = run / "wall_s.json"
     if done.is_file() and timing.is_file():
@@ -224,8 +225,7 @@ def scaling_run(n: int, entries: List[VideoEntry], args: argparse.Namespace, hel
     """Train on the first ``n`` clips for ``steps`` (default ``args.steps``, the fixed budget) and
     measure (see the module docstring)."""
     out = Path(args.out)
-    tag = ((f"N{n}" if steps is None else f"N{n}-s{steps}") + ("-aug" if args.augment else "")
-           + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}"))
+    tag = (f"N{n}" if steps is None else f"N{n}-s{steps}") + run_suffix(args)
     release = write_entries(out / f"release-N{n}", entries[:n], f"stage1-scaling-n{n}",
                             {"study": "stage1-scaling", "n_clips": n, **_data_settings(args)})
     tr = train_stage1(release, out / f"run-{tag}", args, steps or args.steps)
@@ -273,6 +273,13 @@ def crossfit_run(entries: List[VideoEntry], args: argparse.Namespace, heldout: P
     return {"n_clips": len(ids), "n_corrupt": len(kinds), "kinds": {k: list(kinds.values()).count(k) for k in set(kinds.values())},
             "folds": folds, **summary, "per_clip": [{"video_id": v, "fold": fold_of[v], "corruption": kinds.get(v),
                                                      "in_sample_deg": in_sample[v], "cross_fit_deg": cross[v]} for v in ids]}
+
+
+def run_suffix(args: argparse.Namespace) -> str:
+    """What sets a run's training apart from the default one, for its folder and results names:
+    ``-aug``, ``-lr<lr>``, ``-<key><value>`` per ``--stage1`` setting (e.g. ``-symmetry_weight1``)."""
+    return (("-aug" if args.augment else "") + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
+            + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}" for k, v in sorted(args.stage1.items())))
 
 
 def _data_settings(args: argparse.Namespace) -> Dict[str, Any]:
@@ -372,7 +379,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--augment", action="store_true",
                     help="train with stage-1 augmentation (pair flip, colour jitter 0.3, random background); "
                          "results in results-aug.json / scaling-aug.png")
+    ap.add_argument("--stage1", default="{}", metavar="JSON",
+                    help='stage-1 TrainConfig settings, e.g. \'{"symmetry_weight": 1, "upright_weight": 1}\' '
+                         "(runs and results are named after them)")
     args = ap.parse_args(argv)
+    try:
+        args.stage1 = json.loads(args.stage1)
+        assert isinstance(args.stage1, dict)
+    except (ValueError, AssertionError):
+        ap.error(f"--stage1 must be a JSON object of TrainConfig settings, got {args.stage1!r}")
     try:
         sizes = sorted({int(v) for v in args.sizes.split(",")})
     except ValueError:
@@ -398,7 +413,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         write_heldout(heldout, args.heldout_test, args.heldout_cal, image_size=args.heldout_size, overwrite=True)
     results: Dict[str, Any] = {"settings": vars(args), "sizes": sizes, "render_s": render_s,
                                "constant_baseline_acc_at_30": constant_baseline(heldout), "scaling": []}
-    suffix = ("-aug" if args.augment else "") + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
+    suffix = run_suffix(args)
     path = out / f"results{suffix}.json"
     for n in tqdm(sizes, desc="scaling", unit="N", disable=None):
         results["scaling"].append(scaling_run(n, entries, args, heldout))

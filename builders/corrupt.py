@@ -38,7 +38,6 @@ from acciturn_data import so3
 from acciturn_data.config import from_dict
 from acciturn_data.writer import VideoEntry
 
-from .qa import sign_aligned
 
 KINDS = ("flip", "scale", "noise")
 Kind = Literal["flip", "scale", "noise"]
@@ -74,14 +73,9 @@ def check_spec(spec: Any, source: str = "recipe") -> Dict[str, Any]:
 
 
 def turn_axis(R: np.ndarray) -> np.ndarray:
-    """Unit turn axis, in the clip's SfM (object) frame, of rotations ``R`` ``(N, 3, 3)``: the
-    axis of ``R_0ᵀ R_i`` averaged over frames weighted by angle (sign aligned to the largest)."""
-    rel = np.einsum("ji,njk->nik", R[0], R)  # R_0ᵀ R_i
-    rv = Rotation.from_matrix(rel).as_rotvec()
-    if np.linalg.norm(rv, axis=1).max() < 1e-9:  # no turn: any axis
-        return np.array([0.0, 0.0, 1.0])
-    axis = sign_aligned(rv).sum(0)
-    return axis / np.linalg.norm(axis)
+    """Unit turn axis, in the clip's SfM (object) frame, of rotations ``R`` ``(N, 3, 3)``
+    (:func:`acciturn_data.so3.turn_axis`)."""
+    return so3.turn_axis(R)
 
 
 def _flip(R: np.ndarray, rng: np.random.Generator) -> Tuple[np.ndarray, Dict[str, Any]]:

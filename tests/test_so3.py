@@ -156,3 +156,30 @@ def test_axis_rotations_are_right_handed():
     assert np.allclose(so3.rot_y(0.3), [[c, 0, s], [0, 1, 0], [-s, 0, c]])
     assert np.allclose(so3.rot_z(0.3), [[c, -s, 0], [s, c, 0], [0, 0, 1]])
     assert so3.rot_z(np.zeros((2, 5))).shape == (2, 5, 3, 3)
+
+
+def test_axis_angle_from_matrix_inverts_rodrigues_near_zero_and_pi():
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(200, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0, np.pi, 194), [0.0, 1e-8, np.pi - 1e-6, np.pi - 1e-4, np.pi, 2e-3]])
+    rv = axes * angles[:, None]
+    back = so3.axis_angle_from_matrix(so3.matrix_from_axis_angle(rv))
+    np.testing.assert_allclose(so3.matrix_from_axis_angle(back), so3.matrix_from_axis_angle(rv), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), angles, atol=1e-9)
+    below_pi = angles < np.pi - 1e-3
+    np.testing.assert_allclose(back[below_pi], rv[below_pi], atol=1e-9)
+
+
+def test_turn_axis_is_the_up_axis_in_the_sfm_frame_pointing_up_in_the_images():
+    """A turntable R_i = Euler(a_i, e, 0) @ S turns about S^T z (object up), whose camera image
+    points up (negative OpenCV y), whatever the arbitrary frame S and the turn direction."""
+    rng = np.random.default_rng(2)
+    for k in range(5):
+        S = so3.random_rotations(1, rng)[0]
+        az = np.linspace(0, 250, 30) * (1 if k % 2 else -1)
+        R = so3.euler_to_matrix(az, np.full(30, 5.0 + 6 * k), np.zeros(30), degrees=True) @ S
+        axis = so3.turn_axis(R)
+        np.testing.assert_allclose(axis, S.T @ np.array([0.0, 0.0, 1.0]), atol=1e-9)
+        assert np.all((R @ axis)[:, 1] < 0)
+    np.testing.assert_array_equal(so3.turn_axis(np.repeat(np.eye(3)[None], 4, 0)), [0.0, 0.0, 1.0])

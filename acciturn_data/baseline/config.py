@@ -43,6 +43,9 @@ class TrainConfig:
     color_jitter: float = 0.0  # both stages: brightness/contrast/saturation ±s, hue ±s/2
     background: Literal["keep", "random"] = "keep"  # both stages: "random" replaces the background outside the mask
     pairs: PairOptions = field(default_factory=PairOptions)  # stage 1; a JSON object of its keys in configs
+    # stage-1 priors that tie every clip's frame to the object (docs/api.md, "Stage-1 priors"):
+    symmetry_weight: float = 0.0  # mirror loss on single crops: f(flip x) = F f(x) G (left-right mirror plane)
+    upright_weight: float = 0.0  # turn-axis loss: the object's up axis in the camera is the clip's SfM turn axis
 
     def __post_init__(self) -> None:
         if not isinstance(self.pairs, PairOptions):  # the JSON form: missing keys keep their defaults
@@ -81,6 +84,9 @@ class TrainConfig:
         for key in ("epochs", "batch_size", "image_size"):
             if getattr(cfg, key) < 1:
                 raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be at least 1")
+        for key in ("symmetry_weight", "upright_weight"):
+            if not getattr(cfg, key) >= 0.0:
+                raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be a non-negative weight")
         if not 0.0 <= cfg.color_jitter < 1.0:
             raise ConfigError(f"{prefix}color_jitter: {cfg.color_jitter} must lie in [0, 1)")
         return cfg
@@ -101,7 +107,7 @@ RESUMABLE_CHANGES = ("num_workers", "checkpoint_every")
 
 # the settings only one stage uses; a run's config.json leaves out those of the other stage
 STAGE_ONLY_FIELDS: Dict[str, Tuple[str, ...]] = {
-    "stage1": ("pair_flip", "pairs"),
+    "stage1": ("pair_flip", "pairs", "symmetry_weight", "upright_weight"),
     "stage2": ("max_cali_err", "flip", "max_inplane_deg"),
 }
 

@@ -41,11 +41,30 @@ def to_tensor(image: Image.Image, size: int) -> torch.Tensor:
 
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])  # a horizontal image flip in OpenCV camera axes
+MIN_TURN_DEG = 20.0  # a clip whose frames span less has no turn axis to speak of
+
+
+def turn_up_vectors(R_sfm: np.ndarray, video_ids: "list | np.ndarray") -> np.ndarray:
+    """Per sample, its clip's turn axis in the sample's camera axes, ``(N, 3)`` unit vectors:
+    ``R_sfm_i @ so3.turn_axis(R_sfm of the clip)``, pointing up in the image (negative OpenCV y
+    on average over the clip). For an object turning about its own up axis (a car on a road, a
+    turntable) this is the object's up axis seen from the camera, whatever the clip's SfM frame.
+    NaN rows for clips whose rotations span less than :data:`MIN_TURN_DEG` from their first frame."""
+    from ..partition import group_positions
+
+    R_sfm = np.asarray(R_sfm, dtype=np.float64)
+    up = np.full((len(R_sfm), 3), np.nan)
+    for idx in group_positions(list(video_ids)).values():
+        R = R_sfm[idx]
+        if so3.geodesic_deg(R[:1], R).max() >= MIN_TURN_DEG:
+            up[idx] = R @ so3.turn_axis(R)
+    return up
 
 
 def flip_pair(a: Image.Image, b: Image.Image, R_a: np.ndarray, R_b: np.ndarray
               ) -> Tuple[Image.Image, Image.Image, np.ndarray, np.ndarray]:
-    """Both crops of a pair mirrored, with rotations ``M R M`` (their relative rotation mirrored)."""
+    """Both crops of a pair mirrored, with rotations ``M R M`` (their relative rotation mirrored;
+    a camera-axes vector ``v`` becomes ``M v``)."""
     return ImageOps.mirror(a), ImageOps.mirror(b), MIRROR @ R_a @ MIRROR, MIRROR @ R_b @ MIRROR
 
 

@@ -19,16 +19,23 @@ from ..loader import IndexSampler
 from ..pairs import PairSampler
 from .bins import encode
 from .config import TrainConfig, changes_appearance
-from .data import appearance, augment, flip_pair, to_tensor
-from .losses import bin_loss, relative_loss, rotation_from_6d
+from .data import MIRROR, appearance, augment, flip_pair, to_tensor, turn_up_vectors
+from .losses import bin_loss, mirror_loss, relative_loss, rotation_from_6d, upright_loss
+
+
+def _float_tensor(v: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(v)).float()
 
 
 class PairItems(torch.utils.data.Dataset):
-    """Item k: the two crops of pair k and their SfM rotations, augmented (``pair_flip``,
-    ``color_jitter``, ``background``) from ``(seed, epoch, k)``."""
+    """Item k: the two crops of pair k, their SfM rotations and their clip's turn axis in each
+    camera (:func:`~.data.turn_up_vectors`, NaN when ``upright_weight`` is 0 or the clip hardly
+    turns), augmented (``pair_flip``, ``color_jitter``, ``background``) from ``(seed, epoch, k)``."""
 
     def __init__(self, ds: Any, pairs: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
         self.ds, self.pairs, self.cfg, self.epoch = ds, pairs, cfg, epoch
+        self.up = (turn_up_vectors(ds.R_sfm(), ds.video_ids) if cfg.upright_weight > 0
+                   else np.full((len(ds), 3), np.nan))
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -37,6 +44,7 @@ class PairItems(torch.utils.data.Dataset):
         i, j = (int(v) for v in self.pairs[k])
         a, b = self.ds[i], self.ds[j]
         ia, ib, Ra, Rb = a["image"], b["image"], a["R_sfm"], b["R_sfm"]
+        ua, ub = self.up[i], self.up[j]
         cfg = self.cfg
         if cfg.pair_flip or changes_appearance(cfg):
             rng = np.random.default_rng([cfg.seed, self.epoch, k, 1])
@@ -44,8 +52,9 @@ class PairItems(torch.utils.data.Dataset):
             ib = appearance(ib, b.get("mask"), rng, cfg.color_jitter, cfg.background)
             if cfg.pair_flip and rng.random() < 0.5:
                 ia, ib, Ra, Rb = flip_pair(ia, ib, Ra, Rb)
-        return (to_tensor(ia, cfg.image_size), to_tensor(ib, cfg.image_size),
-                torch.from_numpy(np.ascontiguousarray(Ra)).float(), torch.from_numpy(np.ascontiguousarray(Rb)).float())
+                ua, ub = MIRROR @ ua, MIRROR @ ub
+        t = _float_tensor
+        return to_tensor(ia, cfg.image_size), to_tensor(ib, cfg.image_size), t(Ra), t(Rb), t(ua), t(ub)
 
 
 class EulerItems(torch.utils.data.Dataset):
@@ -94,7 +103,7 @@ class Stage:
     def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
         raise NotImplementedError
 
-    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor], cfg: TrainConfig) -> Tuple[torch.Tensor, int]:
         """The batch's loss and its number of images."""
         raise NotImplementedError
 
@@ -110,7 +119,9 @@ class Stage:
 
 class Stage1(Stage):
     """Relative pose: seeded same-clip pairs (``cfg.pairs``), the relative-rotation loss on the
-    6D outputs; rotations are in the network's own frame."""
+    6D outputs; rotations are in the network's own frame. With ``symmetry_weight`` the mirrored
+    crops go through the network too, adding their pairs' relative loss (rotations ``M R M``)
+    and the mirror loss; with ``upright_weight`` the turn-axis loss (:mod:`.losses`)."""
 
     name = "stage1"
 
@@ -128,10 +139,25 @@ class Stage1(Stage):
     def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
         return PairItems(ds, share, cfg, epoch)
 
-    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
-        xi, xj, Ri, Rj = data
-        R_hat = rotation_from_6d(net(torch.cat([xi, xj])).double())
-        return relative_loss(R_hat[: len(xi)], R_hat[len(xi):], Ri.double(), Rj.double()), 2 * len(xi)
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor], cfg: TrainConfig) -> Tuple[torch.Tensor, int]:
+        xi, xj, Ri, Rj, ui, uj = data
+        n = len(xi)
+        x = torch.cat([xi, xj])
+        if cfg.symmetry_weight > 0:
+            x = torch.cat([x, x.flip(3)])  # the mirrored crops (width is the last axis)
+        R_hat = rotation_from_6d(net(x).double())
+        Ri, Rj = Ri.double(), Rj.double()
+        loss = relative_loss(R_hat[:n], R_hat[n:2 * n], Ri, Rj)
+        if cfg.symmetry_weight > 0:
+            M = torch.from_numpy(MIRROR).to(R_hat)
+            loss = (loss + relative_loss(R_hat[2 * n:3 * n], R_hat[3 * n:], M @ Ri @ M, M @ Rj @ M)) / 2
+            loss = loss + cfg.symmetry_weight * mirror_loss(R_hat[:2 * n], R_hat[2 * n:])
+        if cfg.upright_weight > 0:
+            up = torch.cat([ui, uj]).double()
+            loss = loss + cfg.upright_weight * upright_loss(R_hat[:2 * n], up)
+            if cfg.symmetry_weight > 0:
+                loss = loss + cfg.upright_weight * upright_loss(R_hat[2 * n:], up @ torch.from_numpy(MIRROR).to(up))
+        return loss, len(x)
 
     def rotations(self, output: Any) -> np.ndarray:
         return rotation_from_6d(output.double()).numpy()
@@ -153,7 +179,7 @@ class Stage2(Stage):
     def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
         return EulerItems(ds, share, cfg, epoch)
 
-    def loss(self, net: torch.nn.Module, data: List[torch.Tensor]) -> Tuple[torch.Tensor, int]:
+    def loss(self, net: torch.nn.Module, data: List[torch.Tensor], cfg: TrainConfig) -> Tuple[torch.Tensor, int]:
         x, idx, off = data
         return bin_loss(net(x), idx, off), len(x)
 

@@ -166,7 +166,7 @@ def _train_epochs(run: RunState, net: torch.nn.Module, log: _RunLog, ds: Any, sa
                            desc=f"{stage.name} epoch {epoch + 1}/{cfg.epochs}", disable=rank != 0)
         for step, data in enumerate(bar, start=first):
             t0 = time.perf_counter()
-            loss, n_images = stage.loss(net, [d.to(run.device) for d in data])
+            loss, n_images = stage.loss(net, [d.to(run.device) for d in data], cfg)
             run.opt.zero_grad(set_to_none=True)
             loss.backward()
             run.opt.step()

@@ -1,0 +1,110 @@
+"""Stage-1 priors: the mirror loss (bilateral symmetry on single crops) and the turn-axis loss
+(the object's up axis in the camera is its clip's SfM turn axis)."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from acciturn_data import so3  # noqa: E402
+from acciturn_data.baseline.data import MIRROR, turn_up_vectors  # noqa: E402
+from acciturn_data.baseline.losses import CAMERA_MIRROR, OBJECT_MIRROR, mirror_loss, upright_loss  # noqa: E402
+from acciturn_data.baseline.stages import PairItems  # noqa: E402
+from acciturn_data.baseline.train import TrainConfig, train  # noqa: E402
+from acciturn_data.errors import ConfigError  # noqa: E402
+from acciturn_data.testing import make_release  # noqa: E402
+from helpers import tiny_train  # noqa: E402
+
+
+def _project(R, X):
+    P = (R @ X.T).T + np.array([0, 0, 10.0])
+    return P[:, :2] / P[:, 2:]
+
+
+def test_a_mirrored_image_of_a_symmetric_object_is_the_view_from_F_R_G():
+    """Points symmetric about the object's x-z plane (vehicle frame: y left), seen under R and
+    mirrored in the image (u -> -u), are the same point set as seen under F R G."""
+    rng = np.random.default_rng(0)
+    half = rng.normal(size=(40, 3))
+    X = np.concatenate([half, half * [1, -1, 1]])  # y -> -y: the left-right mirror image
+    F, G = CAMERA_MIRROR.numpy(), OBJECT_MIRROR.numpy()
+    for R in so3.random_rotations(5, rng):
+        flipped = _project(R, X) * [-1, 1]
+        seen = _project(F @ R @ G, X)
+        assert np.linalg.det(F @ R @ G) == pytest.approx(1.0)
+        d = np.linalg.norm(flipped[:, None] - seen[None], axis=2)
+        assert d.min(1).max() < 1e-9  # every mirrored point is a projected one
+
+
+def test_mirror_loss_keeps_the_object_frame_up_to_the_front_rear_half_turn_only():
+    rng = np.random.default_rng(1)
+    R = torch.from_numpy(so3.random_rotations(16, rng))
+    F, G = CAMERA_MIRROR, OBJECT_MIRROR
+    floor = 2e-3  # geodesic() clamps cos to 1 - 1e-6 so its gradient stays finite: acos of that
+    assert mirror_loss(R, F @ R @ G).item() < floor
+    # a frame turned about the object's up axis: only the half-turn (front <-> rear) keeps the loss at 0
+    for deg, zero in ((180.0, True), (30.0, False), (90.0, False)):
+        C = torch.from_numpy(so3.rot_z(np.radians(deg)))
+        value = mirror_loss(R @ C, F @ R @ G @ C).item()
+        assert (value < floor) == zero and (zero or value > 0.1), (deg, value)
+
+
+def test_turn_up_vectors_are_the_object_up_axis_in_each_camera_whatever_the_sfm_frame():
+    rng = np.random.default_rng(2)
+    R_gt, R_sfm, vids = [], [], []
+    for k in range(3):
+        az = np.linspace(-100, 150, 20)
+        R = so3.euler_to_matrix(az, np.full(20, 10.0 * k), np.zeros(20), degrees=True)
+        R_gt.append(R)
+        R_sfm.append(R @ so3.random_rotations(1, rng)[0])
+        vids += [f"clip{k}"] * 20
+    R_gt, R_sfm = np.concatenate(R_gt), np.concatenate(R_sfm)
+    still = np.repeat(R_sfm[:1], 5, 0)  # a clip that does not turn has no axis
+    up = turn_up_vectors(np.concatenate([R_sfm, still]), vids + ["still"] * 5)
+    np.testing.assert_allclose(up[:60], R_gt[:, :, 2], atol=1e-9)  # R_gt e_z: object up in the camera
+    assert np.isnan(up[60:]).all()
+    R_hat = torch.from_numpy(R_gt)
+    assert upright_loss(R_hat, torch.from_numpy(up[:60])).item() < 2e-3
+    tilted = R_hat @ torch.from_numpy(so3.rot_x(np.radians(20.0)))
+    assert np.degrees(upright_loss(tilted, torch.from_numpy(up[:60])).item()) == pytest.approx(20.0, abs=1e-3)
+    assert upright_loss(R_hat[:5], torch.from_numpy(up[60:])).item() == 0.0
+
+
+def test_mirrored_pairs_carry_the_mirrored_up_vectors(tmp_path):
+    rel = make_release(tmp_path / "rel", videos=4, frames=8, seed=0, image_size=32, calibrated=False)
+    import acciturn_data
+
+    ds = acciturn_data.load(split="train", source=str(rel))
+    pairs = np.array([[i, i + 1] for i in range(0, 6)])
+    cfg = TrainConfig(**tiny_train(pair_flip=True, upright_weight=1.0))
+    items = PairItems(ds, pairs, cfg, epoch=0)
+    up = turn_up_vectors(ds.R_sfm(), ds.video_ids)
+    flipped = 0
+    for k, (i, j) in enumerate(pairs):
+        _, _, Ra, Rb, ua, ub = items[k]
+        was_flipped = not np.allclose(Ra.numpy(), ds[int(i)]["R_sfm"], atol=1e-6)
+        flipped += was_flipped
+        want_a, want_b = (MIRROR @ up[i], MIRROR @ up[j]) if was_flipped else (up[i], up[j])
+        np.testing.assert_allclose(ua.numpy(), want_a, atol=1e-6)
+        np.testing.assert_allclose(ub.numpy(), want_b, atol=1e-6)
+    assert 0 < flipped < len(pairs)
+
+
+def test_weights_are_checked():
+    with pytest.raises(ConfigError, match="symmetry_weight"):
+        TrainConfig.checked(tiny_train(symmetry_weight=-1.0))
+    with pytest.raises(ConfigError, match="upright_weight"):
+        TrainConfig.checked(tiny_train(upright_weight=float("nan")))
+
+
+def test_stage1_trains_with_both_priors_and_records_them(tmp_path):
+    import json
+
+    rel = make_release(tmp_path / "rel", videos=4, frames=8, seed=0, image_size=32, calibrated=False)
+    cfg = TrainConfig(**tiny_train(epochs=1, steps_per_epoch=2, symmetry_weight=1.0, upright_weight=0.5))
+    ck = train("stage1", str(rel), tmp_path / "run", cfg)
+    record = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert record["symmetry_weight"] == 1.0 and record["upright_weight"] == 0.5
+    losses = [float(line.split(",")[3]) for line in (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]]
+    assert len(losses) == 2 and all(np.isfinite(losses))
+    assert ck.is_file()
