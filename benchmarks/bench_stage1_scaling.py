@@ -135,11 +135,10 @@ def train_stage1(release: Path, run: Path, args: argparse.Namespace, steps: int)
 
     n_clips = len(set(acciturn_data.load(split="train", source=str(release)).video_ids))
     per_epoch = steps // args.epochs
-    cfg = TrainConfig(backbone="resnet18", init="random", image_size=args.image_size, batch_size=args.batch,
-                      lr=args.lr, weight_decay=5e-4, epochs=args.epochs, steps_per_epoch=per_epoch, seed=args.seed,
-                      num_workers=0, checkpoint_every=0,
-                      pairs={"pairs_per_video": -(-per_epoch * args.batch // n_clips)},
-                      **{**AUGMENT.get(args.augment, {}), **args.stage1})
+    settings = dict(backbone="resnet18", init="random", image_size=args.image_size, batch_size=args.batch,
+                    lr=args.lr, weight_decay=5e-4, epochs=args.epochs, steps_per_epoch=per_epoch, seed=args.seed,
+                    num_workers=0, checkpoint_every=0, pairs={"pairs_per_video": -(-per_epoch * args.batch // n_clips)})
+    cfg = TrainConfig.checked({**settings, **AUGMENT.get(args.augment, {}), **args.stage1}, where="--stage1")
     done = run / "model.pt"
     timing = run / "wall_s.json"
     if done.is_file() and timing.is_file():
@@ -196,11 +195,24 @@ def heldout_scores(fn: Callable, heldout: Path, out: Path, n_cal: int) -> Dict[s
     ``n_cal`` calibration images, then Acc@30° and median error on the test images."""
     from acciturn_data.eval import evaluate_model
 
+    from acciturn_data.eval import get_benchmark, read_rotations
+    from acciturn_data.eval.metrics import accuracy
+
     rep = evaluate_model(fn, "synthetic-cars-heldout", str(heldout), calibrate_on=f"train:{n_cal}", out=out,
                          overwrite=True, bootstrap=1000)
     m = rep["metrics"]
+    items = get_benchmark("synthetic-cars-heldout").items(str(heldout))
+    R_raw = read_rotations(out / "predictions.jsonl").lookup([it.image_id for it in items])
+    R = R_raw @ np.asarray(rep["calibration"]["delta_R"])
+    R_gt = np.stack([it.R_gt for it in items])
+    folded = np.minimum(so3.geodesic_deg(R, R_gt), so3.geodesic_deg(R, R_gt @ so3.rot_z(np.pi)))
     return {"n": m["n"], "acc_at_30": m["acc_at_30"], "median_deg": m["median_deg"], "ci95": m.get("ci95"),
-            "calibration_fit_error_deg": rep["calibration"]["fit_error_deg"]}
+            "calibration_fit_error_deg": rep["calibration"]["fit_error_deg"],
+            # diagnostics: front/rear folded (the error to the nearer of R_gt and R_gt Rz(180°), the
+            # vehicle frame's front/rear half-turn), and the predictions' spread about their mean (a
+            # collapse to one output shows as a spread near 0)
+            "front_rear_folded_acc_at_30": accuracy(folded),
+            "prediction_spread_deg": float(np.median(so3.geodesic_deg(R_raw, so3.project_to_so3(R_raw.mean(0))[None])))}
 
 
 def constant_baseline(heldout: Path) -> float:

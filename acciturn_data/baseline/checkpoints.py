@@ -33,7 +33,7 @@ RUN_CONFIG = "config.json"
 FINAL = "model.pt"
 LAST = "last.pt"
 METRICS = "metrics.csv"
-BACKBONE_NAMES = ("resnet18", "resnet34", "resnet50")
+BACKBONE_NAMES = ("resnet18", "resnet34", "resnet50", "resnet18-narrow")
 
 
 def atomic_save(obj: Dict[str, Any], path: Path) -> None:

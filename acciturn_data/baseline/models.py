@@ -24,7 +24,9 @@ from torch import nn
 from ..errors import CheckpointError, MissingDataError, OfflineError
 from .bins import NUM_BINS
 
-BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
+BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet18-narrow": 256}
+# random init only: for small inputs (32-96 px), see :func:`narrow_resnet18`
+LOW_RESOLUTION_BACKBONES = ("resnet18-narrow",)
 _WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights", "resnet50": "ResNet50_Weights"}
 
 
@@ -133,11 +135,39 @@ def load_into(net: nn.Module, state: Any, path: Path, what: str) -> None:
         raise CheckpointError(f"{path}: weights do not fit {what} ({first[:160]})") from None
 
 
+def narrow_resnet18() -> nn.Module:
+    """ResNet-18's blocks (torchvision ``BasicBlock``, [2, 2, 2, 2]) at half the width (32, 64,
+    128, 256 channels) behind a 3×3 stride-2 stem without the max-pool: feature maps at 1/2,
+    1/4, 1/8 and 1/16 of the input instead of ResNet's 1/4 to 1/32. At 48 px the last block
+    still sees 3×3 cells and the first 24×24 (ResNet-18: 2×2 and 12×12) for about the same
+    multiply-adds, so details such as head and tail lights survive the stem. Output ``(B, 256)``."""
+    from torchvision.models.resnet import BasicBlock
+
+    def layer(cin: int, cout: int, stride: int) -> nn.Sequential:
+        down = None
+        if stride != 1 or cin != cout:
+            down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+        return nn.Sequential(BasicBlock(cin, cout, stride, down), BasicBlock(cout, cout))
+
+    net = nn.Sequential(nn.Conv2d(3, 32, 3, 2, 1, bias=False), nn.BatchNorm2d(32), nn.ReLU(inplace=True),
+                        layer(32, 32, 1), layer(32, 64, 2), layer(64, 128, 2), layer(128, 256, 2),
+                        nn.AdaptiveAvgPool2d(1), nn.Flatten())
+    for m in net.modules():  # torchvision's ResNet initialisation
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+    return net
+
+
 def make_backbone(name: str, init: str = "random", weights_path: Optional[str] = None) -> nn.Module:
     """A torchvision ResNet without its classifier, output ``(B, BACKBONES[name])`` for images
-    ``(B, 3, H, W)``; ``init="imagenet"`` loads :func:`imagenet_state_dict` first."""
+    ``(B, 3, H, W)``; ``init="imagenet"`` loads :func:`imagenet_state_dict` first (not for the
+    :data:`LOW_RESOLUTION_BACKBONES`, which have no ImageNet weights)."""
     if name not in BACKBONES:
         raise ValueError(f"unknown backbone {name!r}; choose one of {sorted(BACKBONES)}")
+    if name in LOW_RESOLUTION_BACKBONES:
+        if init != "random":
+            raise ValueError(f"backbone {name} has no ImageNet weights: use init='random' or a checkpoint")
+        return narrow_resnet18()
     net = getattr(torchvision.models, name)(weights=None)
     if init == "imagenet":
         path = Path(weights_path) if weights_path else imagenet_weights_file(name)
