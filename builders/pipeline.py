@@ -195,7 +195,7 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         to_source = {r["name"]: (side / (r["bbox_xyxy"][2] - r["bbox_xyxy"][0]), r["bbox_xyxy"][0],
                                  r["bbox_xyxy"][1]) for r in kept}  # SfM crop → source pixels
         sfm = run_sfm_isolated(SfmJob(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
-                                      folder / "sfm_masks", to_source))
+                                      folder / "sfm_masks", to_source, cfg.qa))
         base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera")}
         base["camera"] = sfm.camera or camera.to_dict()
         base["timings_s"]["sfm"] = sum(sfm.timings_s.values())

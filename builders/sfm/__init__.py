@@ -12,7 +12,8 @@ pixel). COLMAP itself runs in a *work frame*, the source frame scaled by the cro
 The camera (:class:`builders.intrinsics.SourceCamera`) is either given (PINHOLE, kept fixed in
 bundle adjustment) or unknown: one SIMPLE_PINHOLE camera (SIMPLE_RADIAL with ``distortion``)
 whose focal length bundle adjustment refines from a prior, principal point fixed. When the camera
-is doubtful (no model, an implausible focal, or camera checks that QA would reject), mapping
+is doubtful (no model, an implausible focal, or camera checks that QA would reject, all judged by
+the build's QA settings, ``SfmJob.qa``), mapping
 restarts from the priors of :data:`builders.intrinsics.RESTART_FOVS_DEG` and the best-supported
 model wins (plausible field of view first, then registered frames, then the lower reprojection
 error). Each clip has a time budget (``SfmOptions.time_budget_s``); restarts stop early to stay in it.
@@ -27,7 +28,8 @@ Stages, top to bottom:
   frame with the next ``overlap`` frames, or exhaustive;
 * :mod:`.mapping`: incremental or global mapping, sequential first and exhaustive for a short clip
   whose sequential model misses frames (this keeps rings with large gaps, such as Middlebury's
-  templeRing, in one model); focal restarts;
+  templeRing, in one model; exhaustive matching adds only the pairs sequential matching left out,
+  and the sequential model is not mapped when its matches link too few frames to win); focal restarts;
 * :mod:`.checks`: whether the data determine the rotations (bundle adjustment re-run around the
   camera), as a typed :class:`builders.qa.CameraChecks`;
 * :mod:`.run`: the stages in order (:func:`run_sfm`);

@@ -10,11 +10,12 @@ between consecutive frames) and of the focal length are recorded as a
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import numpy as np
 
 from ..intrinsics import SourceCamera, focal_from_fov, fov_from_focal
-from ..qa import CameraChecks, per_frame_turn_deg
+from ..qa import CameraChecks, QAOptions, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
 
@@ -75,14 +76,11 @@ def _rebundle_fixed(model, opts: SfmOptions, focal_px: float, distortion: bool, 
 
 
 def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: float, turn: float,
-                       checks: CameraChecks) -> None:
+                       checks: CameraChecks, qa: QAOptions) -> None:
     """Fill ``checks.fixed_focal_*``: bundle adjustment with the focal fixed at ``f·a`` and
-    ``f/a`` (``a = qa.fixed_focal_factor``, default 1.5; targets kept inside the plausible field
-    of view, and skipped when that leaves them within 20% of ``f``); the refit with the lower
-    reprojection error is recorded."""
-    from ..qa import QAOptions
-
-    qa = QAOptions()
+    ``f/a`` (``a = qa.fixed_focal_factor``, default 1.5; targets kept inside the field of view
+    ``qa`` calls plausible, and skipped when that leaves them within 20% of ``f``); the refit with
+    the lower reprojection error is recorded."""
     f = model_focal(model)
     top = qa.max_fov_with_distortion_deg if camera.distortion else qa.max_fov_deg
     lo, hi = focal_from_fov(camera.width, top) * sigma, focal_from_fov(camera.width, qa.min_fov_deg) * sigma
@@ -102,9 +100,12 @@ def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: flo
         checks.fixed_focal_px, checks.fixed_focal_error_ratio, checks.fixed_focal_turn_change = best
 
 
-def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 1.0) -> CameraChecks:
+def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 1.0,
+                  qa: Optional[QAOptions] = None) -> CameraChecks:
     """The statistics of :class:`builders.qa.CameraChecks` for ``model``, whose camera is in
-    work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera."""
+    work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera,
+    ``qa`` the QA settings that will judge them (default :class:`builders.qa.QAOptions`)."""
+    qa = QAOptions() if qa is None else qa
     f = model_focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
     checks = CameraChecks(fov_deg=fov_from_focal(camera.width, f / sigma),
@@ -125,5 +126,5 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 
         focal_changes.append(abs(model_focal(m) / f - 1))
     checks.focal_perturb_turn_change = max(turn_changes)
     checks.focal_perturb_focal_change = max(focal_changes)
-    _fixed_focal_refit(model, camera, opts, sigma, turn, checks)
+    _fixed_focal_refit(model, camera, opts, sigma, turn, checks, qa)
     return checks

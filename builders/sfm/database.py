@@ -96,3 +96,44 @@ def verified_pairs(db_path: Path) -> int:
     with open_database(db_path) as db:
         _, geoms = db.read_two_view_geometries()
         return sum(1 for g in geoms if len(g.inlier_matches) >= 15)
+
+
+def largest_linked_set(db_path: Path) -> int:
+    """Frames in the largest set linked by pairs with at least one verified inlier match. No
+    model of these matches registers more: a frame registers only through correspondences to
+    frames already in the model."""
+    import pycolmap
+
+    with open_database(db_path) as db:
+        images = [image.image_id for image in db.read_all_images()]
+        pair_ids, geoms = db.read_two_view_geometries()
+    parent = {i: i for i in images}
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for pair_id, geom in zip(pair_ids, geoms):
+        if len(geom.inlier_matches):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            parent[root(a)] = root(b)
+    sizes: Dict[int, int] = {}
+    for i in images:
+        sizes[root(i)] = sizes.get(root(i), 0) + 1
+    return max(sizes.values(), default=0)
+
+
+def copy_database(db_path: Path, dest: Path) -> Path:
+    """A consistent copy of the database at ``dest`` (SQLite's backup, side files included)."""
+    import sqlite3
+
+    dest.unlink(missing_ok=True)
+    src, dst = sqlite3.connect(str(db_path)), sqlite3.connect(str(dest))
+    try:
+        src.backup(dst)
+    finally:
+        dst.close()
+        src.close()
+    return dest

@@ -17,7 +17,9 @@ from .database import camera_model, colmap_camera, keypoints_to_work, open_datab
 from .frames import WorkCamera
 from .job import CropToSource, SfmOptions
 
-Matcher = Callable[[str], None]  # match(kind) writes the database's matches for sequential | exhaustive
+# match(kind) writes the matches of the pairs of sequential | exhaustive the database has none for
+# yet (matches already there are kept: exhaustive after sequential matches only the rest)
+Matcher = Callable[[str], None]
 
 
 def _sift_features(db_path: Path, image_dir: Path, names: List[str], camera: WorkCamera, opts: SfmOptions,
@@ -33,6 +35,9 @@ def _sift_features(db_path: Path, image_dir: Path, names: List[str], camera: Wor
     extraction.use_gpu = False
     extraction.sift.peak_threshold = opts.sift_peak_threshold
     extraction.sift.max_num_features = opts.max_num_features
+    extraction.sift.first_octave = opts.sift_first_octave
+    extraction.max_image_size = opts.sift_max_image_size
+    extraction.sift.max_num_orientations = opts.sift_max_num_orientations
     pycolmap.extract_features(db_path, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
     keypoints_to_work(db_path, to_work)
@@ -90,14 +95,17 @@ def _learned_features(db_path: Path, image_dir: Path, names: List[str], camera: 
             db.write_keypoints(image_id, kp.astype(np.float32))
             feats[name], ids[name] = f, image_id
 
-    def match(pairs: List[tuple]) -> None:
+    def match(pairs: List[tuple]) -> List[tuple]:
+        """Match the ``pairs`` the database has no matches for yet; returns those."""
         with open_database(db_path) as db:
+            pairs = [(a, b) for a, b in pairs if not db.exists_matches(ids[a], ids[b])]
             for a, b in pairs:
                 with torch.no_grad():
                     m = matcher({"image0": feats[a], "image1": feats[b]})
                 matches = m["matches"][0].numpy().astype(np.uint32)
                 if len(matches):
                     db.write_matches(ids[a], ids[b], matches)
+        return pairs
 
     return match
 
@@ -117,7 +125,8 @@ def _pairs_file(work: Path, pairs: List[tuple]) -> str:
 
 
 def _sift_match(db_path: Path, kind: str, opts: SfmOptions) -> None:
-    """COLMAP's SIFT matching, exhaustive or each frame with the next ``opts.overlap``."""
+    """COLMAP's SIFT matching, exhaustive or each frame with the next ``opts.overlap``; COLMAP
+    skips the pairs the database already holds matches for."""
     import pycolmap
 
     matching_options = pycolmap.FeatureMatchingOptions()
@@ -146,9 +155,9 @@ def extract_features(db_path: Path, image_dir: Path, names: List[str], camera: W
         learned = _learned_features(db_path, image_dir, names, camera, opts, mask_dir, to_work)
 
         def match(kind: str) -> None:
-            pairs = image_pairs(names, kind, opts.overlap)
-            learned(pairs)
-            pycolmap.verify_matches(db_path, _pairs_file(work, pairs), options=pycolmap.TwoViewGeometryOptions())
+            pairs = learned(image_pairs(names, kind, opts.overlap))
+            if pairs:
+                pycolmap.verify_matches(db_path, _pairs_file(work, pairs), options=pycolmap.TwoViewGeometryOptions())
 
         return match
     raise ValueError(f"unknown features {opts.features!r}: use sift or aliked+lightglue")

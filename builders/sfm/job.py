@@ -10,6 +10,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..intrinsics import SourceCamera
+from ..qa import QAOptions
 
 CropToSource = Tuple[float, float, float]  # (s, x0, y0): x_src = x_crop / s + x0, y_src = y_crop / s + y0
 
@@ -25,6 +26,16 @@ class SfmOptions:
     mapper: str = "incremental"  # incremental | global
     sift_peak_threshold: float = 0.002
     max_num_features: int = 8192
+    # SIFT's pyramid: COLMAP's defaults, kept. Cheaper settings measured on templeRing (K withheld,
+    # 47 views of 640 px, 1 thread): detection on images resized to 512 px (``sift_max_image_size``)
+    # cut the SIFT time by a third, at 0.90° through the builder but 1.06° on the full frames
+    # (0.95° native; the test's limit is 1.0°); starting at the native octave (``sift_first_octave``
+    # 0 instead of the 2x upsampled -1) was 4x cheaper but 1.25°; one orientation per keypoint
+    # (``sift_max_num_orientations`` 1) cut keypoints by 12% but moved a duck render from under
+    # 1.0° to 1.10°. The finest, upsampled octave carries the accurate keypoints.
+    sift_first_octave: int = -1
+    sift_max_image_size: int = -1  # pycolmap's: no resizing
+    sift_max_num_orientations: int = 2
     init_min_num_inliers: int = 30
     abs_pose_min_num_inliers: int = 15
     init_min_tri_angle: float = 6.0
@@ -46,6 +57,8 @@ class SfmJob:
     themselves when ``to_source`` is None); ``to_source[name] = (s, x0, y0)`` maps crop pixels to
     source-frame pixels. ``camera`` is the clip's source camera; ``work`` the folder SfM writes
     (database, models, result); ``mask_dir`` COLMAP masks ``<mask_dir>/<name>.png`` (0 = ignore).
+    ``qa``: the build's QA settings; SfM judges its camera by them when it decides to restart and
+    where it refits the focal, as QA later judges the clip.
     """
 
     image_dir: Path
@@ -55,6 +68,7 @@ class SfmJob:
     opts: SfmOptions = field(default_factory=SfmOptions)
     mask_dir: Optional[Path] = None
     to_source: Optional[Dict[str, CropToSource]] = None
+    qa: QAOptions = field(default_factory=QAOptions)
 
     def to_dict(self) -> Dict[str, Any]:
         """Plain JSON-able form (paths as strings), for the child process."""
@@ -63,13 +77,15 @@ class SfmJob:
         return {"image_dir": str(self.image_dir), "names": list(self.names), "camera": self.camera.to_dict(),
                 "work": str(self.work), "opts": asdict(self.opts),
                 "mask_dir": str(self.mask_dir) if self.mask_dir else None,
-                "to_source": {k: list(v) for k, v in self.to_source.items()} if self.to_source else None}
+                "to_source": {k: list(v) for k, v in self.to_source.items()} if self.to_source else None,
+                "qa": asdict(self.qa)}
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "SfmJob":
         return cls(Path(d["image_dir"]), list(d["names"]), SourceCamera(**d["camera"]), Path(d["work"]),
                    SfmOptions(**d["opts"]), Path(d["mask_dir"]) if d["mask_dir"] else None,
-                   {k: tuple(v) for k, v in d["to_source"].items()} if d["to_source"] else None)
+                   {k: tuple(v) for k, v in d["to_source"].items()} if d["to_source"] else None,
+                   QAOptions(**d["qa"]))
 
 
 @dataclass

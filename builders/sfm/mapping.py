@@ -9,12 +9,13 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Any, Dict, List, NamedTuple
+from typing import Any, Dict, List, NamedTuple, Optional
 
 import numpy as np
 
-from ..intrinsics import MAX_FOV_WITH_DISTORTION_DEG, PLAUSIBLE_FOV_DEG, RESTART_FOVS_DEG, SourceCamera, focal_from_fov, fov_from_focal
-from .database import clear_matches, set_focal, verified_pairs
+from ..intrinsics import RESTART_FOVS_DEG, SourceCamera, focal_from_fov, fov_from_focal
+from ..qa import QAOptions
+from .database import copy_database, largest_linked_set, set_focal, verified_pairs
 from .features import Matcher
 from .frames import WorkCamera
 from .job import SfmOptions
@@ -33,13 +34,15 @@ def at_bound(focal_px: float, camera: SourceCamera, ratio_lo: float = 0.1, ratio
     return r <= ratio_lo * 1.05 or r >= ratio_hi / 1.05
 
 
-def plausible(focal_px: float, camera: SourceCamera) -> bool:
-    """The focal's horizontal field of view lies in :data:`PLAUSIBLE_FOV_DEG` (up to
-    :data:`MAX_FOV_WITH_DISTORTION_DEG` with a radial term), not at a bound
-    (``focal_px`` and ``camera`` in the same frame)."""
+def plausible(focal_px: float, camera: SourceCamera, qa: Optional[QAOptions] = None) -> bool:
+    """The focal's horizontal field of view lies in the range QA accepts (``qa.min_fov_deg`` to
+    ``qa.max_fov_deg``, or ``qa.max_fov_with_distortion_deg`` with a radial term; by default
+    :data:`builders.intrinsics.PLAUSIBLE_FOV_DEG` and ``MAX_FOV_WITH_DISTORTION_DEG``), not at a
+    bound (``focal_px`` and ``camera`` in the same frame)."""
+    qa = QAOptions() if qa is None else qa
     fov = fov_from_focal(camera.width, focal_px)
-    top = MAX_FOV_WITH_DISTORTION_DEG if camera.distortion else PLAUSIBLE_FOV_DEG[1]
-    return PLAUSIBLE_FOV_DEG[0] <= fov <= top and not at_bound(focal_px, camera)
+    top = qa.max_fov_with_distortion_deg if camera.distortion else qa.max_fov_deg
+    return qa.min_fov_deg <= fov <= top and not at_bound(focal_px, camera)
 
 
 class BudgetSpent(Exception):
@@ -116,38 +119,62 @@ def map_sequential_then_exhaustive(db_path: Path, image_dir: Path, names: List[s
                                    timings: Dict[str, float], deadline: float = math.inf) -> List[Mapping]:
     """Match and map sequentially, then exhaustively when the clip is short enough and the
     sequential model registered fewer than ``fallback_share`` of its frames; the mappings tried,
-    in order (the database holds the last one's matches)."""
-    tried: List[Mapping] = []
-    for kind in ("sequential", "exhaustive"):
-        if kind == "exhaustive":
-            if len(names) > opts.exhaustive_max_frames or (tried and tried[0].registered >= opts.fallback_share * len(names)):
-                break
-            clear_matches(db_path)
-        t0 = time.perf_counter()
-        match(kind)
-        timings[f"matching_{kind}_s"] = time.perf_counter() - t0
-        verified = verified_pairs(db_path)
-        t1 = time.perf_counter()
-        model = map_once(db_path, image_dir, work / f"sparse-{kind}", opts, not camera.given, camera.distortion, deadline)
-        timings[f"mapping_{kind}_s"] = time.perf_counter() - t1
-        tried.append(Mapping(kind, model.num_reg_images() if model is not None else 0, model, verified))
-    return tried
+    in order (the database holds the last one's matches).
+
+    Exhaustive matching keeps the sequential matches and matches only the other pairs. When the
+    sequential matches link too few frames (:func:`builders.sfm.database.largest_linked_set`) for
+    any model of them to reach ``fallback_share``, the fallback is certain: the exhaustive model
+    is mapped first, and the sequential one (from a copy of its matches) only when it could still
+    win, i.e. when the exhaustive model registers no more frames than the sequential matches link.
+    The choice is then the same as mapping both, at the cost of one mapping fewer."""
+    n = len(names)
+    short = n <= opts.exhaustive_max_frames
+    t0 = time.perf_counter()
+    match("sequential")
+    timings["matching_sequential_s"] = time.perf_counter() - t0
+    seq_verified = verified_pairs(db_path)
+    reach = largest_linked_set(db_path)
+    sequential: List[Mapping] = []
+    sequential_db = None
+    if short and reach < opts.fallback_share * n:
+        sequential_db = copy_database(db_path, work / "database-sequential.db")
+    else:
+        sequential = [_mapped("sequential", db_path, image_dir, work, opts, camera, timings, deadline, seq_verified)]
+        if not short or sequential[0].registered >= opts.fallback_share * n:
+            return sequential
+    t0 = time.perf_counter()
+    match("exhaustive")
+    timings["matching_exhaustive_s"] = time.perf_counter() - t0
+    exhaustive = _mapped("exhaustive", db_path, image_dir, work, opts, camera, timings, deadline, verified_pairs(db_path))
+    if sequential_db is not None and exhaustive.registered <= reach:
+        sequential = [_mapped("sequential", sequential_db, image_dir, work, opts, camera, timings, deadline, seq_verified)]
+    return sequential + [exhaustive]
 
 
-def support(model, camera: WorkCamera) -> tuple:
-    """Order of preference between models of one clip: plausible focal, registered, lower error."""
+def _mapped(kind: str, db_path: Path, image_dir: Path, work: Path, opts: SfmOptions, camera: WorkCamera,
+            timings: Dict[str, float], deadline: float, verified: int) -> Mapping:
+    """:func:`map_once` of the database's matches of ``kind`` into ``work/sparse-<kind>``, timed."""
+    t1 = time.perf_counter()
+    model = map_once(db_path, image_dir, work / f"sparse-{kind}", opts, not camera.given, camera.distortion, deadline)
+    timings[f"mapping_{kind}_s"] = time.perf_counter() - t1
+    return Mapping(kind, model.num_reg_images() if model is not None else 0, model, verified)
+
+
+def support(model, camera: WorkCamera, qa: Optional[QAOptions] = None) -> tuple:
+    """Order of preference between models of one clip: plausible focal (by ``qa``), registered,
+    lower error."""
     if model is None:
         return (False, 0, 0.0)
-    ok = camera.given or plausible(model_focal(model), camera)
+    ok = camera.given or plausible(model_focal(model), camera, qa)
     return (ok, model.num_reg_images(), -float(model.compute_mean_reprojection_error()))
 
 
-def needs_restart(model, camera: WorkCamera) -> bool:
-    """An unknown camera that gave no model or an implausible focal. A partial model, or a focal
-    far from its prior, is no reason by itself: restarts cost a mapping each."""
+def needs_restart(model, camera: WorkCamera, qa: Optional[QAOptions] = None) -> bool:
+    """An unknown camera that gave no model or an implausible focal (by ``qa``). A partial model,
+    or a focal far from its prior, is no reason by itself: restarts cost a mapping each."""
     if camera.given:
         return False
-    return model is None or not plausible(model_focal(model), camera)
+    return model is None or not plausible(model_focal(model), camera, qa)
 
 
 def attempt(model, start_focal_px: float, start: str) -> Dict[str, Any]:
@@ -158,10 +185,11 @@ def attempt(model, start_focal_px: float, start: str) -> Dict[str, Any]:
 
 
 def restart(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts: SfmOptions, model,
-            deadline: float = math.inf):
+            deadline: float = math.inf, qa: Optional[QAOptions] = None):
     """Map again from each restart prior (stopping once a restart reaches the same plausible focal
     as the best model so far, or at ``deadline``, a ``time.perf_counter()`` value); returns the
-    best-supported model and the attempts made (a start skipped for time says ``"skipped": "budget"``)."""
+    best-supported model (plausible by ``qa``) and the attempts made (a start skipped for time
+    says ``"skipped": "budget"``)."""
     best, attempts = model, []
     for fov in RESTART_FOVS_DEG:
         start = focal_from_fov(camera.width, fov)
@@ -178,8 +206,8 @@ def restart(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts:
             break
         attempts.append(attempt(candidate, start, f"restart-fov-{fov:g}"))
         agree = (candidate is not None and best is not None and candidate.num_reg_images() == best.num_reg_images()
-                 and abs(model_focal(candidate) / model_focal(best) - 1) < 0.02 and plausible(model_focal(best), camera))
-        if support(candidate, camera) > support(best, camera):
+                 and abs(model_focal(candidate) / model_focal(best) - 1) < 0.02 and plausible(model_focal(best), camera, qa))
+        if support(candidate, camera, qa) > support(best, camera, qa):
             best = candidate
         if agree:  # two starts far apart reach the same plausible focal: the data decide it
             break

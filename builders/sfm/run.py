@@ -11,7 +11,7 @@ from typing import Any, Dict, List
 import numpy as np
 
 from ..intrinsics import SourceCamera
-from ..qa import CameraChecks, CameraFit, camera_problem
+from ..qa import CameraChecks, CameraFit, QAOptions, camera_problem
 from .checks import camera_checks
 from .database import camera_model, clear_matches, fresh_database
 from .features import extract_features
@@ -36,8 +36,10 @@ def run_sfm(job: SfmJob) -> SfmResult:
 
     Matching is sequential (each frame with the next ``overlap``) first; when the largest model
     then registers fewer than ``fallback_share`` of a clip of at most ``exhaustive_max_frames``
-    frames, the clip is matched exhaustively and mapped again, and the model registering more
-    frames wins (the sequential one on ties: it has fewer wrong matches across symmetric sides).
+    frames (or cannot: its matches link too few frames), the clip is matched exhaustively and
+    mapped again, and the model registering more frames wins (the sequential one on ties: it has
+    fewer wrong matches across symmetric sides); see
+    :func:`builders.sfm.mapping.map_sequential_then_exhaustive`.
     An unknown camera is then checked (:mod:`builders.sfm.checks`), and mapped again from other
     priors (:func:`builders.sfm.mapping.restart`) only when it is doubtful: no model, an
     implausible focal, or checks that QA would reject.
@@ -64,19 +66,19 @@ def run_sfm(job: SfmJob) -> SfmResult:
     chosen = max(tried, key=lambda m: (m.registered, m.kind == "sequential"))
     best = chosen.model
     attempts = [attempt(best, frame.camera.focal_prior_px, frame.camera.focal_source)]
-    refined = _checked(best, job.camera, opts, frame.sigma, timings)
-    if needs_restart(best, frame.camera) or _doubtful(refined, job.camera):
+    refined = _checked(best, job, frame.sigma, timings)
+    if needs_restart(best, frame.camera, job.qa) or _doubtful(refined, job.camera, job.qa):
         t1 = time.perf_counter()
         if chosen.kind != tried[-1].kind:  # the database holds the other matching: redo the winner's
             clear_matches(db_path)
             match(chosen.kind)
         first = best
         best, more = restart(db_path, job.image_dir, work / f"sparse-{chosen.kind}-restarts", frame.camera, opts, best,
-                             restart_deadline)
+                             restart_deadline, job.qa)
         attempts += more
         timings["mapping_restarts_s"] = time.perf_counter() - t1
         if best is not first:
-            refined = _checked(best, job.camera, opts, frame.sigma, timings)
+            refined = _checked(best, job, frame.sigma, timings)
     if best is not None and best.num_reg_images() < len(names):
         t3 = time.perf_counter()
         grown = register_leftovers(db_path, job.image_dir, work / "sparse-leftovers", frame.camera, opts, best, len(names),
@@ -84,8 +86,11 @@ def run_sfm(job: SfmJob) -> SfmResult:
         timings["mapping_leftovers_s"] = time.perf_counter() - t3
         if grown is not best:
             attempts.append(dict(attempt(grown, model_focal(best), "leftovers"), registered_before=best.num_reg_images()))
-            best, refined = grown, _checked(grown, job.camera, opts, frame.sigma, timings)
-    label = f"sequential-{opts.overlap}" if chosen.kind == "sequential" else "exhaustive (sequential registered too few)"
+            best, refined = grown, _checked(grown, job, frame.sigma, timings)
+    label = f"sequential-{opts.overlap}"
+    if chosen.kind == "exhaustive":
+        mapped_sequential = any(m.kind == "sequential" for m in tried)
+        label = f"exhaustive (sequential {'registered' if mapped_sequential else 'matches link'} too few)"
     cam_record = _camera_record(job.camera, frame.sigma, attempts_in_source_frame(attempts, frame.sigma))
     if best is None:
         return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
@@ -97,23 +102,24 @@ def run_sfm(job: SfmJob) -> SfmResult:
                      verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record)
 
 
-def _checked(model, source: SourceCamera, opts: SfmOptions, sigma: float, timings: Dict[str, float]) -> Dict[str, Any]:
-    """:func:`_refined_camera` of ``model`` (empty without a model), its time added to
-    ``timings["camera_checks_s"]``."""
+def _checked(model, job: SfmJob, sigma: float, timings: Dict[str, float]) -> Dict[str, Any]:
+    """:func:`_refined_camera` of ``model`` (empty without a model) under ``job``'s camera, SfM
+    options and QA settings, its time added to ``timings["camera_checks_s"]``."""
     if model is None:
         return {}
     t = time.perf_counter()
-    refined = _refined_camera(model, source, opts, sigma)
+    refined = _refined_camera(model, job.camera, job.opts, sigma, job.qa)
     timings["camera_checks_s"] = timings.get("camera_checks_s", 0.0) + time.perf_counter() - t
     return refined
 
 
-def _doubtful(refined: Dict[str, Any], source: SourceCamera) -> bool:
-    """An unknown camera whose checks fail QA's camera judgement (:func:`builders.qa.camera_problem`)."""
+def _doubtful(refined: Dict[str, Any], source: SourceCamera, qa: QAOptions) -> bool:
+    """An unknown camera whose checks fail QA's camera judgement (:func:`builders.qa.camera_problem`)
+    under the build's QA settings ``qa``."""
     if not refined or source.given:
         return False
     fit = CameraFit(False, refined["focal_refined_px"], CameraChecks.from_dict(refined["checks"]), source.distortion)
-    return camera_problem(fit) is not None
+    return camera_problem(fit, qa) is not None
 
 
 def _camera_record(source: SourceCamera, sigma: float, attempts: List[Dict[str, Any]]) -> Dict[str, Any]:
@@ -123,11 +129,11 @@ def _camera_record(source: SourceCamera, sigma: float, attempts: List[Dict[str, 
             "attempts": attempts}
 
 
-def _refined_camera(model, source: SourceCamera, opts: SfmOptions, sigma: float) -> Dict[str, Any]:
+def _refined_camera(model, source: SourceCamera, opts: SfmOptions, sigma: float, qa: QAOptions) -> Dict[str, Any]:
     """The model's camera in source-frame pixels (``focal_refined_px``, ``K``, ``extra_params``)
-    and its camera checks."""
+    and its camera checks (fixed-focal refits placed by ``qa``)."""
     (cam,) = model.cameras.values()
     K_source = np.diag([1 / sigma, 1 / sigma, 1.0]) @ np.asarray(cam.calibration_matrix())
     return {"focal_refined_px": model_focal(model) / sigma, "K": K_source.tolist(),
             "extra_params": [float(cam.params[i]) for i in cam.extra_params_idxs()],
-            "checks": camera_checks(model, source, opts, sigma).to_dict()}
+            "checks": camera_checks(model, source, opts, sigma, qa).to_dict()}
