@@ -108,3 +108,48 @@ def test_stage1_trains_with_both_priors_and_records_them(tmp_path):
     losses = [float(line.split(",")[3]) for line in (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]]
     assert len(losses) == 2 and all(np.isfinite(losses))
     assert ck.is_file()
+
+
+def test_clip_groups_are_distinct_frames_of_one_clip_and_seeded():
+    from acciturn_data.baseline.stages import clip_groups
+
+    vids = ["a"] * 10 + ["b"] * 7 + ["c"] * 3  # c is shorter than a group
+    g = clip_groups(vids, 4, None, seed=0, epoch=0)
+    assert g.shape == (10 // 4 + 7 // 4, 4)
+    for row in g:
+        assert len(set(row.tolist())) == 4 and len({vids[i] for i in row}) == 1
+    np.testing.assert_array_equal(g, clip_groups(vids, 4, None, seed=0, epoch=0))
+    assert not np.array_equal(g, clip_groups(vids, 4, None, seed=0, epoch=1))
+    assert clip_groups(vids, 4, 5, seed=0, epoch=0).shape == (10, 4)
+
+
+def test_groups_train_every_pair_of_a_group(tmp_path):
+    """frames_per_clip=4: items are (4, 3, S, S) crops of one clip; the loss of a group whose
+    predictions are right up to one rotation is ~0 and is not for a wrong one."""
+    from acciturn_data.baseline.stages import Stage1
+
+    rel = make_release(tmp_path / "rel", videos=3, frames=8, seed=0, image_size=32, calibrated=False)
+    cfg = TrainConfig(**tiny_train(frames_per_clip=4, batch_size=2, epochs=1, steps_per_epoch=2, pair_flip=True))
+    ck = train("stage1", str(rel), tmp_path / "run", cfg)
+    assert ck.is_file()
+    import acciturn_data
+
+    ds = acciturn_data.load(split="train", source=str(rel))
+    stage = Stage1()
+    order = stage.epoch_order(stage.sampler(ds, cfg), 0)
+    x, R, up = stage.items(ds, order, cfg, 0)[0]
+    assert x.shape == (4, 3, cfg.image_size, cfg.image_size) and R.shape == (4, 3, 3) and up.shape == (4, 3)
+    S = torch.from_numpy(so3.random_rotations(1, np.random.default_rng(0))[0]).float()
+
+    class Fixed(torch.nn.Module):  # outputs the 6D form of given rotations, whatever the images
+        def __init__(self, rotations):
+            super().__init__()
+            self.out = torch.cat([rotations[:, :, 0], rotations[:, :, 1]], 1)
+
+        def forward(self, images):
+            return self.out
+
+    batch = [x[None], R[None], up[None]]
+    assert stage.loss(Fixed(R @ S), batch, cfg)[0].item() < 2e-3  # right up to a frame
+    wrong = R @ torch.from_numpy(so3.rot_x(np.linspace(0, 2, 4))).float()
+    assert stage.loss(Fixed(wrong), batch, cfg)[0].item() > 0.1

@@ -46,6 +46,9 @@ class TrainConfig:
     # stage-1 priors that tie every clip's frame to the object (docs/api.md, "Stage-1 priors"):
     symmetry_weight: float = 0.0  # mirror loss on single crops: f(flip x) = F f(x) G (left-right mirror plane)
     upright_weight: float = 0.0  # turn-axis loss: the object's up axis in the camera is the clip's SfM turn axis
+    # stage 1: frames of one clip per item; 2 is the paper's pairs (cfg.pairs), k > 2 a group of k
+    # frames whose k(k-1)/2 pairs all enter the relative loss (batch_size then counts groups)
+    frames_per_clip: int = 2
 
     def __post_init__(self) -> None:
         if not isinstance(self.pairs, PairOptions):  # the JSON form: missing keys keep their defaults
@@ -84,6 +87,8 @@ class TrainConfig:
         for key in ("epochs", "batch_size", "image_size"):
             if getattr(cfg, key) < 1:
                 raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be at least 1")
+        if cfg.frames_per_clip < 2:
+            raise ConfigError(f"{prefix}frames_per_clip: {cfg.frames_per_clip} must be at least 2 (a pair)")
         for key in ("symmetry_weight", "upright_weight"):
             if not getattr(cfg, key) >= 0.0:
                 raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be a non-negative weight")
@@ -107,7 +112,7 @@ RESUMABLE_CHANGES = ("num_workers", "checkpoint_every")
 
 # the settings only one stage uses; a run's config.json leaves out those of the other stage
 STAGE_ONLY_FIELDS: Dict[str, Tuple[str, ...]] = {
-    "stage1": ("pair_flip", "pairs", "symmetry_weight", "upright_weight"),
+    "stage1": ("pair_flip", "pairs", "symmetry_weight", "upright_weight", "frames_per_clip"),
     "stage2": ("max_cali_err", "flip", "max_inplane_deg"),
 }
 

@@ -8,15 +8,17 @@ degrees (azimuth, elevation, in-plane). Images are ``(B, 3, S, S)`` float32 in [
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
+from PIL import ImageOps
 
 from .. import load
 from ..errors import ConfigError, SelectionError
 from ..loader import IndexSampler
 from ..pairs import PairSampler
+from ..partition import group_positions
 from .bins import encode
 from .config import TrainConfig, changes_appearance
 from .data import MIRROR, appearance, augment, flip_pair, to_tensor, turn_up_vectors
@@ -55,6 +57,52 @@ class PairItems(torch.utils.data.Dataset):
                 ua, ub = MIRROR @ ua, MIRROR @ ub
         t = _float_tensor
         return to_tensor(ia, cfg.image_size), to_tensor(ib, cfg.image_size), t(Ra), t(Rb), t(ua), t(ub)
+
+
+def clip_groups(video_ids: Any, k: int, per_clip: Optional[int], seed: int, epoch: int) -> np.ndarray:
+    """An epoch's groups of ``k`` distinct frames of one clip, ``(G, k)`` dataset positions:
+    per clip (clips of fewer than ``k`` frames have none) ``per_clip`` groups (None: one per
+    ``k`` of its frames), each ``k`` frames drawn without replacement; all groups shuffled. A
+    function of ``(seed, epoch)``."""
+    groups = []
+    for c, (vid, idx) in enumerate(sorted(group_positions(list(video_ids)).items())):
+        if len(idx) < k:
+            continue
+        rng = np.random.default_rng([seed, epoch, c, 7])
+        for _ in range(per_clip if per_clip is not None else len(idx) // k):
+            groups.append(rng.choice(idx, size=k, replace=False))
+    if not groups:
+        return np.zeros((0, k), dtype=np.int64)
+    out = np.stack(groups).astype(np.int64)
+    return out[np.random.default_rng([seed, epoch, 8]).permutation(len(out))]
+
+
+class GroupItems(torch.utils.data.Dataset):
+    """Item g: the ``k`` crops of group g (:func:`clip_groups`), ``(k, 3, S, S)``, their SfM
+    rotations ``(k, 3, 3)`` and turn axes ``(k, 3)`` (as :class:`PairItems`), augmented from
+    ``(seed, epoch, g)``: one mirror coin for the whole group (``pair_flip``), appearance per crop."""
+
+    def __init__(self, ds: Any, groups: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
+        self.ds, self.groups, self.cfg, self.epoch = ds, groups, cfg, epoch
+        self.up = (turn_up_vectors(ds.R_sfm(), ds.video_ids) if cfg.upright_weight > 0
+                   else np.full((len(ds), 3), np.nan))
+
+    def __len__(self) -> int:
+        return len(self.groups)
+
+    def __getitem__(self, g: int):
+        cfg = self.cfg
+        samples = [self.ds[int(i)] for i in self.groups[g]]
+        images = [s["image"] for s in samples]
+        R = np.stack([s["R_sfm"] for s in samples])
+        up = self.up[self.groups[g]]
+        if cfg.pair_flip or changes_appearance(cfg):
+            rng = np.random.default_rng([cfg.seed, self.epoch, g, 1])
+            images = [appearance(im, s.get("mask"), rng, cfg.color_jitter, cfg.background) for im, s in zip(images, samples)]
+            if cfg.pair_flip and rng.random() < 0.5:
+                images = [ImageOps.mirror(im) for im in images]
+                R, up = MIRROR @ R @ MIRROR, up @ MIRROR
+        return torch.stack([to_tensor(im, cfg.image_size) for im in images]), _float_tensor(R), _float_tensor(up)
 
 
 class EulerItems(torch.utils.data.Dataset):
@@ -118,10 +166,11 @@ class Stage:
 
 
 class Stage1(Stage):
-    """Relative pose: seeded same-clip pairs (``cfg.pairs``), the relative-rotation loss on the
-    6D outputs; rotations are in the network's own frame. With ``symmetry_weight`` the mirrored
-    crops go through the network too, adding their pairs' relative loss (rotations ``M R M``)
-    and the mirror loss; with ``upright_weight`` the turn-axis loss (:mod:`.losses`)."""
+    """Relative pose: seeded same-clip pairs (``cfg.pairs``), or groups of ``frames_per_clip``
+    frames of one clip with all their pairs, and the relative-rotation loss on the 6D outputs;
+    rotations are in the network's own frame. With ``symmetry_weight`` the mirrored crops go
+    through the network too, adding their pairs' relative loss (rotations ``M R M``) and the
+    mirror loss; with ``upright_weight`` the turn-axis loss (:mod:`.losses`)."""
 
     name = "stage1"
 
@@ -129,38 +178,63 @@ class Stage1(Stage):
         ds = load(split=cfg.split, source=release, decode_mask=cfg.background != "keep")
         return self._nonempty(ds, release, f"split={cfg.split!r}")
 
-    def sampler(self, ds: Any, cfg: TrainConfig) -> PairSampler:
+    def sampler(self, ds: Any, cfg: TrainConfig) -> Any:
+        if cfg.frames_per_clip > 2:
+            per_clip = None if cfg.pairs.pairs_per_video is None else max(1, round(2 * cfg.pairs.pairs_per_video / cfg.frames_per_clip))
+            return _GroupSampler(ds.video_ids, cfg.frames_per_clip, per_clip, cfg.seed)
         return PairSampler.from_dataset(ds, options=cfg.pairs, seed=cfg.seed, rank=0, world_size=1)
 
-    def epoch_order(self, sampler: PairSampler, epoch: int) -> np.ndarray:
+    def epoch_order(self, sampler: Any, epoch: int) -> np.ndarray:
+        if isinstance(sampler, _GroupSampler):
+            return sampler.epoch(epoch)
         sampler.set_epoch(epoch)
         return sampler.epoch_pairs()
 
     def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
-        return PairItems(ds, share, cfg, epoch)
+        return GroupItems(ds, share, cfg, epoch) if cfg.frames_per_clip > 2 else PairItems(ds, share, cfg, epoch)
 
     def loss(self, net: torch.nn.Module, data: List[torch.Tensor], cfg: TrainConfig) -> Tuple[torch.Tensor, int]:
-        xi, xj, Ri, Rj, ui, uj = data
-        n = len(xi)
-        x = torch.cat([xi, xj])
+        if len(data) == 3:  # groups: (B, k, ...) laid out group by group, every pair of a group
+            x, R, up = data
+            b, k = x.shape[:2]
+            x, R, up = x.flatten(0, 1), R.flatten(0, 1), up.flatten(0, 1)
+            a, c = np.triu_indices(k, 1)
+            first = torch.from_numpy((np.arange(b)[:, None] * k + a).ravel())
+            second = torch.from_numpy((np.arange(b)[:, None] * k + c).ravel())
+        else:  # pairs: the first crops, then the second ones
+            xi, xj, Ri, Rj, ui, uj = data
+            n = len(xi)
+            x, R, up = torch.cat([xi, xj]), torch.cat([Ri, Rj]), torch.cat([ui, uj])
+            first, second = torch.arange(n), torch.arange(n, 2 * n)
+        m = len(x)
         if cfg.symmetry_weight > 0:
             x = torch.cat([x, x.flip(3)])  # the mirrored crops (width is the last axis)
         R_hat = rotation_from_6d(net(x).double())
-        Ri, Rj = Ri.double(), Rj.double()
-        loss = relative_loss(R_hat[:n], R_hat[n:2 * n], Ri, Rj)
+        R, up = R.double(), up.double()
+        loss = relative_loss(R_hat[first], R_hat[second], R[first], R[second])
         if cfg.symmetry_weight > 0:
             M = torch.from_numpy(MIRROR).to(R_hat)
-            loss = (loss + relative_loss(R_hat[2 * n:3 * n], R_hat[3 * n:], M @ Ri @ M, M @ Rj @ M)) / 2
-            loss = loss + cfg.symmetry_weight * mirror_loss(R_hat[:2 * n], R_hat[2 * n:])
+            R_m = M @ R @ M
+            loss = (loss + relative_loss(R_hat[m + first], R_hat[m + second], R_m[first], R_m[second])) / 2
+            loss = loss + cfg.symmetry_weight * mirror_loss(R_hat[:m], R_hat[m:])
         if cfg.upright_weight > 0:
-            up = torch.cat([ui, uj]).double()
-            loss = loss + cfg.upright_weight * upright_loss(R_hat[:2 * n], up)
+            loss = loss + cfg.upright_weight * upright_loss(R_hat[:m], up)
             if cfg.symmetry_weight > 0:
-                loss = loss + cfg.upright_weight * upright_loss(R_hat[2 * n:], up @ torch.from_numpy(MIRROR).to(up))
+                loss = loss + cfg.upright_weight * upright_loss(R_hat[m:], up @ torch.from_numpy(MIRROR).to(up))
         return loss, len(x)
 
     def rotations(self, output: Any) -> np.ndarray:
         return rotation_from_6d(output.double()).numpy()
+
+
+class _GroupSampler:
+    """The epoch order of groups (:func:`clip_groups`) for ``frames_per_clip > 2``."""
+
+    def __init__(self, video_ids: Any, k: int, per_clip: Optional[int], seed: int) -> None:
+        self.video_ids, self.k, self.per_clip, self.seed = list(video_ids), k, per_clip, seed
+
+    def epoch(self, epoch: int) -> np.ndarray:
+        return clip_groups(self.video_ids, self.k, self.per_clip, self.seed, epoch)
 
 
 class Stage2(Stage):
