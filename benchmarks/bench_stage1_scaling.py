@@ -237,10 +237,11 @@ def scaling_run(n: int, entries: List[VideoEntry], args: argparse.Namespace, hel
     """Train on the first ``n`` clips for ``steps`` (default ``args.steps``, the fixed budget) and
     measure (see the module docstring)."""
     out = Path(args.out)
-    tag = (f"N{n}" if steps is None else f"N{n}-s{steps}") + run_suffix(args)
+    steps = steps or args.steps
+    tag = (f"N{n}" if steps == 1000 else f"N{n}-s{steps}") + run_suffix(args)  # 1000: the default budget
     release = write_entries(out / f"release-N{n}", entries[:n], f"stage1-scaling-n{n}",
                             {"study": "stage1-scaling", "n_clips": n, **_data_settings(args)})
-    tr = train_stage1(release, out / f"run-{tag}", args, steps or args.steps)
+    tr = train_stage1(release, out / f"run-{tag}", args, steps)
     fn = model_fn(tr["checkpoint"])
     p = predict_release_split(fn, release, "train")
     cali = clip_calibration_errors(p)
@@ -289,7 +290,7 @@ def crossfit_run(entries: List[VideoEntry], args: argparse.Namespace, heldout: P
 
 def run_suffix(args: argparse.Namespace) -> str:
     """What sets a run's training apart from the default one, for its folder and results names:
-    ``-aug``, ``-lr<lr>``, ``-<key><value>`` per ``--stage1`` setting (e.g. ``-symmetry_weight1``)."""
+    ``-aug``, ``-lr<lr>``, ``-<key><value>`` per ``--stage1`` setting (e.g. ``-upright_weight1``)."""
     return (("-aug" if args.augment else "") + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
             + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}" for k, v in sorted(args.stage1.items())))
 
@@ -392,7 +393,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                     help="train with stage-1 augmentation (pair flip, colour jitter 0.3, random background); "
                          "results in results-aug.json / scaling-aug.png")
     ap.add_argument("--stage1", default="{}", metavar="JSON",
-                    help='stage-1 TrainConfig settings, e.g. \'{"symmetry_weight": 1, "upright_weight": 1}\' '
+                    help='stage-1 TrainConfig settings, e.g. \'{"upright_weight": 1, "frames_per_clip": 8, "batch_size": 4}\' '
                          "(runs and results are named after them)")
     args = ap.parse_args(argv)
     try:
@@ -425,7 +426,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         write_heldout(heldout, args.heldout_test, args.heldout_cal, image_size=args.heldout_size, overwrite=True)
     results: Dict[str, Any] = {"settings": vars(args), "sizes": sizes, "render_s": render_s,
                                "constant_baseline_acc_at_30": constant_baseline(heldout), "scaling": []}
-    suffix = run_suffix(args)
+    suffix = run_suffix(args) + ("" if args.steps == 1000 else f"-s{args.steps}")
     path = out / f"results{suffix}.json"
     for n in tqdm(sizes, desc="scaling", unit="N", disable=None):
         results["scaling"].append(scaling_run(n, entries, args, heldout))

@@ -1,5 +1,5 @@
-"""Stage-1 priors: the mirror loss (bilateral symmetry on single crops) and the turn-axis loss
-(the object's up axis in the camera is its clip's SfM turn axis)."""
+"""Stage-1 options: the turn-axis prior (the object's up axis in the camera is its clip's SfM
+turn axis) and groups of frames of one clip (``frames_per_clip``)."""
 
 import numpy as np
 import pytest
@@ -8,45 +8,12 @@ torch = pytest.importorskip("torch")
 
 from acciturn_data import so3  # noqa: E402
 from acciturn_data.baseline.data import MIRROR, turn_up_vectors  # noqa: E402
-from acciturn_data.baseline.losses import CAMERA_MIRROR, OBJECT_MIRROR, mirror_loss, upright_loss  # noqa: E402
+from acciturn_data.baseline.losses import upright_loss  # noqa: E402
 from acciturn_data.baseline.stages import PairItems  # noqa: E402
 from acciturn_data.baseline.train import TrainConfig, train  # noqa: E402
 from acciturn_data.errors import ConfigError  # noqa: E402
 from acciturn_data.testing import make_release  # noqa: E402
 from helpers import tiny_train  # noqa: E402
-
-
-def _project(R, X):
-    P = (R @ X.T).T + np.array([0, 0, 10.0])
-    return P[:, :2] / P[:, 2:]
-
-
-def test_a_mirrored_image_of_a_symmetric_object_is_the_view_from_F_R_G():
-    """Points symmetric about the object's x-z plane (vehicle frame: y left), seen under R and
-    mirrored in the image (u -> -u), are the same point set as seen under F R G."""
-    rng = np.random.default_rng(0)
-    half = rng.normal(size=(40, 3))
-    X = np.concatenate([half, half * [1, -1, 1]])  # y -> -y: the left-right mirror image
-    F, G = CAMERA_MIRROR.numpy(), OBJECT_MIRROR.numpy()
-    for R in so3.random_rotations(5, rng):
-        flipped = _project(R, X) * [-1, 1]
-        seen = _project(F @ R @ G, X)
-        assert np.linalg.det(F @ R @ G) == pytest.approx(1.0)
-        d = np.linalg.norm(flipped[:, None] - seen[None], axis=2)
-        assert d.min(1).max() < 1e-9  # every mirrored point is a projected one
-
-
-def test_mirror_loss_keeps_the_object_frame_up_to_the_front_rear_half_turn_only():
-    rng = np.random.default_rng(1)
-    R = torch.from_numpy(so3.random_rotations(16, rng))
-    F, G = CAMERA_MIRROR, OBJECT_MIRROR
-    floor = 2e-3  # geodesic() clamps cos to 1 - 1e-6 so its gradient stays finite: acos of that
-    assert mirror_loss(R, F @ R @ G).item() < floor
-    # a frame turned about the object's up axis: only the half-turn (front <-> rear) keeps the loss at 0
-    for deg, zero in ((180.0, True), (30.0, False), (90.0, False)):
-        C = torch.from_numpy(so3.rot_z(np.radians(deg)))
-        value = mirror_loss(R @ C, F @ R @ G @ C).item()
-        assert (value < floor) == zero and (zero or value > 0.1), (deg, value)
 
 
 def test_turn_up_vectors_are_the_object_up_axis_in_each_camera_whatever_the_sfm_frame():
@@ -90,21 +57,21 @@ def test_mirrored_pairs_carry_the_mirrored_up_vectors(tmp_path):
     assert 0 < flipped < len(pairs)
 
 
-def test_weights_are_checked():
-    with pytest.raises(ConfigError, match="symmetry_weight"):
-        TrainConfig.checked(tiny_train(symmetry_weight=-1.0))
+def test_settings_are_checked():
     with pytest.raises(ConfigError, match="upright_weight"):
         TrainConfig.checked(tiny_train(upright_weight=float("nan")))
+    with pytest.raises(ConfigError, match="frames_per_clip"):
+        TrainConfig.checked(tiny_train(frames_per_clip=1))
 
 
-def test_stage1_trains_with_both_priors_and_records_them(tmp_path):
+def test_stage1_trains_with_the_turn_axis_prior_and_records_it(tmp_path):
     import json
 
     rel = make_release(tmp_path / "rel", videos=4, frames=8, seed=0, image_size=32, calibrated=False)
-    cfg = TrainConfig(**tiny_train(epochs=1, steps_per_epoch=2, symmetry_weight=1.0, upright_weight=0.5))
+    cfg = TrainConfig(**tiny_train(epochs=1, steps_per_epoch=2, upright_weight=0.5))
     ck = train("stage1", str(rel), tmp_path / "run", cfg)
     record = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert record["symmetry_weight"] == 1.0 and record["upright_weight"] == 0.5
+    assert record["upright_weight"] == 0.5 and record["frames_per_clip"] == 2
     losses = [float(line.split(",")[3]) for line in (tmp_path / "run" / "metrics.csv").read_text().splitlines()[1:]]
     assert len(losses) == 2 and all(np.isfinite(losses))
     assert ck.is_file()

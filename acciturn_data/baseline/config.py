@@ -43,8 +43,7 @@ class TrainConfig:
     color_jitter: float = 0.0  # both stages: brightness/contrast/saturation ±s, hue ±s/2
     background: Literal["keep", "random"] = "keep"  # both stages: "random" replaces the background outside the mask
     pairs: PairOptions = field(default_factory=PairOptions)  # stage 1; a JSON object of its keys in configs
-    # stage-1 priors that tie every clip's frame to the object (docs/api.md, "Stage-1 priors"):
-    symmetry_weight: float = 0.0  # mirror loss on single crops: f(flip x) = F f(x) G (left-right mirror plane)
+    # stage-1 prior that ties every clip's frame to the object (docs/api.md, "Stage-1 priors"):
     upright_weight: float = 0.0  # turn-axis loss: the object's up axis in the camera is the clip's SfM turn axis
     # stage 1: frames of one clip per item; 2 is the paper's pairs (cfg.pairs), k > 2 a group of k
     # frames whose k(k-1)/2 pairs all enter the relative loss (batch_size then counts groups)
@@ -89,9 +88,8 @@ class TrainConfig:
                 raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be at least 1")
         if cfg.frames_per_clip < 2:
             raise ConfigError(f"{prefix}frames_per_clip: {cfg.frames_per_clip} must be at least 2 (a pair)")
-        for key in ("symmetry_weight", "upright_weight"):
-            if not getattr(cfg, key) >= 0.0:
-                raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be a non-negative weight")
+        if not cfg.upright_weight >= 0.0:
+            raise ConfigError(f"{prefix}upright_weight: {cfg.upright_weight} must be a non-negative weight")
         if not 0.0 <= cfg.color_jitter < 1.0:
             raise ConfigError(f"{prefix}color_jitter: {cfg.color_jitter} must lie in [0, 1)")
         return cfg
@@ -112,7 +110,7 @@ RESUMABLE_CHANGES = ("num_workers", "checkpoint_every")
 
 # the settings only one stage uses; a run's config.json leaves out those of the other stage
 STAGE_ONLY_FIELDS: Dict[str, Tuple[str, ...]] = {
-    "stage1": ("pair_flip", "pairs", "symmetry_weight", "upright_weight", "frames_per_clip"),
+    "stage1": ("pair_flip", "pairs", "upright_weight", "frames_per_clip"),
     "stage2": ("max_cali_err", "flip", "max_inplane_deg"),
 }
 

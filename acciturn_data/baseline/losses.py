@@ -1,8 +1,7 @@
 """Losses and decoding in torch. Rotations are ``(B, 3, 3)`` camera-from-object matrices.
 
-Stage-1 priors put the network's object frame in the vehicle convention of docs/conventions.md
-(x forward, y left, z up): the mirror plane of a left-right symmetric object is its x-z plane
-(:data:`OBJECT_MIRROR` ``G = diag(1, -1, 1)``) and it turns about its z axis.
+The stage-1 turn-axis prior puts the network's object frame's z axis on the clip's turn axis
+(the vehicle convention of docs/conventions.md: x forward, y left, z up).
 """
 
 from __future__ import annotations
@@ -32,20 +31,6 @@ def geodesic(R1: torch.Tensor, R2: torch.Tensor, eps: float = 1e-6) -> torch.Ten
 def relative_loss(R_hat_i: torch.Tensor, R_hat_j: torch.Tensor, R_i: torch.Tensor, R_j: torch.Tensor) -> torch.Tensor:
     """Mean over pairs of ``dist(R_i R_jᵀ, R̂_i R̂_jᵀ)`` (radians): free of the SfM frame."""
     return geodesic(R_i @ R_j.transpose(1, 2), R_hat_i @ R_hat_j.transpose(1, 2)).mean()
-
-
-CAMERA_MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))  # F: a horizontal image flip, OpenCV axes
-OBJECT_MIRROR = torch.diag(torch.tensor([1.0, -1.0, 1.0], dtype=torch.float64))  # G: the object's left-right mirror
-
-
-def mirror_loss(R_hat: torch.Tensor, R_hat_flipped: torch.Tensor) -> torch.Tensor:
-    """Mean of ``dist(f(flip x), F f(x) G)`` (radians) over single crops ``x``: a mirrored image
-    of a left-right symmetric object is the object seen from the mirrored camera, ``F R G``
-    (a rotation: two reflections). It holds in the object's own frame only when that frame's
-    y axis is the mirror plane's normal, the same plane on every instance; the rotations that
-    keep it are those about y and the half-turns about axes in the x-z plane."""
-    F_, G_ = CAMERA_MIRROR.to(R_hat), OBJECT_MIRROR.to(R_hat)
-    return geodesic(R_hat_flipped, F_ @ R_hat @ G_).mean()
 
 
 def upright_loss(R_hat: torch.Tensor, up_cam: torch.Tensor) -> torch.Tensor:

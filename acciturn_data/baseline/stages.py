@@ -22,7 +22,7 @@ from ..partition import group_positions
 from .bins import encode
 from .config import TrainConfig, changes_appearance
 from .data import MIRROR, appearance, augment, flip_pair, to_tensor, turn_up_vectors
-from .losses import bin_loss, mirror_loss, relative_loss, rotation_from_6d, upright_loss
+from .losses import bin_loss, relative_loss, rotation_from_6d, upright_loss
 
 
 def _float_tensor(v: np.ndarray) -> torch.Tensor:
@@ -168,9 +168,8 @@ class Stage:
 class Stage1(Stage):
     """Relative pose: seeded same-clip pairs (``cfg.pairs``), or groups of ``frames_per_clip``
     frames of one clip with all their pairs, and the relative-rotation loss on the 6D outputs;
-    rotations are in the network's own frame. With ``symmetry_weight`` the mirrored crops go
-    through the network too, adding their pairs' relative loss (rotations ``M R M``) and the
-    mirror loss; with ``upright_weight`` the turn-axis loss (:mod:`.losses`)."""
+    rotations are in the network's own frame. With ``upright_weight`` the turn-axis loss
+    (:mod:`.losses`)."""
 
     name = "stage1"
 
@@ -206,21 +205,11 @@ class Stage1(Stage):
             n = len(xi)
             x, R, up = torch.cat([xi, xj]), torch.cat([Ri, Rj]), torch.cat([ui, uj])
             first, second = torch.arange(n), torch.arange(n, 2 * n)
-        m = len(x)
-        if cfg.symmetry_weight > 0:
-            x = torch.cat([x, x.flip(3)])  # the mirrored crops (width is the last axis)
         R_hat = rotation_from_6d(net(x).double())
         R, up = R.double(), up.double()
         loss = relative_loss(R_hat[first], R_hat[second], R[first], R[second])
-        if cfg.symmetry_weight > 0:
-            M = torch.from_numpy(MIRROR).to(R_hat)
-            R_m = M @ R @ M
-            loss = (loss + relative_loss(R_hat[m + first], R_hat[m + second], R_m[first], R_m[second])) / 2
-            loss = loss + cfg.symmetry_weight * mirror_loss(R_hat[:m], R_hat[m:])
         if cfg.upright_weight > 0:
-            loss = loss + cfg.upright_weight * upright_loss(R_hat[:m], up)
-            if cfg.symmetry_weight > 0:
-                loss = loss + cfg.upright_weight * upright_loss(R_hat[m:], up @ torch.from_numpy(MIRROR).to(up))
+            loss = loss + cfg.upright_weight * upright_loss(R_hat, up)
         return loss, len(x)
 
     def rotations(self, output: Any) -> np.ndarray:
