@@ -120,7 +120,7 @@ def register(sub: Any) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace a release written earlier at --out")
 
     def run(args: argparse.Namespace) -> int:
-        from acciturn_data.cli import release_summary
+        from acciturn_data.summary import release_summary
 
         out = calibrate_with_checkpoint(args.release, args.out, args.checkpoint, version=args.version, refine=args.refine,
                                         overwrite=args.overwrite)
