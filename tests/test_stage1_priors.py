@@ -120,3 +120,19 @@ def test_groups_train_every_pair_of_a_group(tmp_path):
     assert stage.loss(Fixed(R @ S), batch, cfg)[0].item() < 2e-3  # right up to a frame
     wrong = R @ torch.from_numpy(so3.rot_x(np.linspace(0, 2, 4))).float()
     assert stage.loss(Fixed(wrong), batch, cfg)[0].item() > 0.1
+
+
+def test_cosine_schedule_falls_from_lr_to_zero_and_a_run_records_it(tmp_path):
+    import json
+
+    from acciturn_data.baseline.train import cosine_lr
+
+    assert cosine_lr(1e-3, 0, 100) == pytest.approx(1e-3)
+    assert cosine_lr(1e-3, 50, 100) == pytest.approx(5e-4)
+    assert cosine_lr(1e-3, 100, 100) == pytest.approx(0.0, abs=1e-12)
+    rel = make_release(tmp_path / "rel", videos=3, frames=6, seed=0, image_size=32, calibrated=False)
+    cfg = TrainConfig(**tiny_train(epochs=2, steps_per_epoch=2, lr_schedule="cosine"))
+    train("stage1", str(rel), tmp_path / "run", cfg)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["lr_schedule"] == "cosine"
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        TrainConfig.checked(tiny_train(lr_schedule="step"))

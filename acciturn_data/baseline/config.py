@@ -29,6 +29,7 @@ class TrainConfig:
     image_size: int = 224
     batch_size: int = 32
     lr: float = 1e-4
+    lr_schedule: Literal["constant", "cosine"] = "constant"  # cosine: lr · (1 + cos(π t / T)) / 2 over the run's T steps
     weight_decay: float = 5e-4
     epochs: int = 10
     seed: int = 0

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -47,7 +48,7 @@ from .stages import STAGES, EulerItems, PairItems, Stage, Stage1, Stage2, get_st
 
 __all__ = ["TrainConfig", "shipped_configs", "CONFIG_DIR", "STAGE_ONLY_FIELDS", "RESUMABLE_CHANGES", "stage_fields",
            "Stage", "Stage1", "Stage2", "STAGES", "get_stage", "RUN_CONFIG", "FINAL", "LAST", "METRICS", "run_record",
-           "run_differences", "epoch_steps", "train", "load_checkpoint", "predict_images"]
+           "run_differences", "epoch_steps", "cosine_lr", "train", "load_checkpoint", "predict_images"]
 
 # the names these pieces had when they lived in this module
 _changes_appearance, _PairBatches, _EulerItems = changes_appearance, PairItems, EulerItems
@@ -94,6 +95,12 @@ class _RunLog:
             self.file.close()
         if self.tb:
             self.tb.close()
+
+
+def cosine_lr(lr: float, step: int, total: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) of ``total``: ``lr`` at the start,
+    falling along half a cosine to 0 at the end."""
+    return lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
 
 
 def epoch_steps(n_items: int, cfg: TrainConfig) -> Tuple[int, int]:
@@ -166,6 +173,9 @@ def _train_epochs(run: RunState, net: torch.nn.Module, log: _RunLog, ds: Any, sa
                            desc=f"{stage.name} epoch {epoch + 1}/{cfg.epochs}", disable=rank != 0)
         for step, data in enumerate(bar, start=first):
             t0 = time.perf_counter()
+            if cfg.lr_schedule == "cosine":  # a function of the global step: a resumed run continues it
+                for group in run.opt.param_groups:
+                    group["lr"] = cosine_lr(cfg.lr, p.global_step, n_steps * cfg.epochs)
             loss, n_images = stage.loss(net, [d.to(run.device) for d in data], cfg)
             run.opt.zero_grad(set_to_none=True)
             loss.backward()
