@@ -77,10 +77,10 @@ SIZES: Dict[str, Dict[str, Any]] = {
                              max_turn_deg=300.0, motion_shares=[0.5, 0.5, 0.0], seed=0),
               "corrupt": {"share": 0.3, "seed": 0}, "heldout": dict(n_test=300, n_calibration=100, image_size=224),
               # the levers that measured as gains (docs/benchmarks.md, "Stage-1 levers"): the narrow
-              # backbone, groups of 8 frames per clip (4 groups = 32 crops a step), the turn-axis prior
-              # and a cosine learning-rate schedule
+              # backbone, groups of 8 frames per clip (4 groups = 32 crops a step) and the turn-axis
+              # prior; the cosine schedule, a gain on 96 clips, scored lower on this run's val clips
               "stage1": dict(_TRAIN_COMMON, backbone="resnet18-narrow", image_size=48, batch_size=4, frames_per_clip=8,
-                             upright_weight=1.0, lr_schedule="cosine", epochs=4, pairs={"pairs_per_video": 300}),
+                             upright_weight=1.0, epochs=4, pairs={"pairs_per_video": 300}),
               "stage2": dict(_TRAIN_COMMON, backbone="resnet18-narrow", image_size=48, batch_size=32, epochs=8, flip=True,
                              max_inplane_deg=10.0)},
     "full": {"recipe": dict(n_instances=150, frames=60, image_size=256, val_share=0.1, seed=0),
