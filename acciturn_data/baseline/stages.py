@@ -29,6 +29,12 @@ def _float_tensor(v: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(v)).float()
 
 
+def _up_vectors(ds: Any, cfg: TrainConfig) -> np.ndarray:
+    """Per sample, its clip's turn axis in its camera (:func:`~.data.turn_up_vectors`), ``(N, 3)``;
+    all NaN when ``upright_weight`` is 0 (the turn-axis loss is off)."""
+    return turn_up_vectors(ds.R_sfm(), ds.video_ids) if cfg.upright_weight > 0 else np.full((len(ds), 3), np.nan)
+
+
 class PairItems(torch.utils.data.Dataset):
     """Item k: the two crops of pair k, their SfM rotations and their clip's turn axis in each
     camera (:func:`~.data.turn_up_vectors`, NaN when ``upright_weight`` is 0 or the clip hardly
@@ -36,8 +42,7 @@ class PairItems(torch.utils.data.Dataset):
 
     def __init__(self, ds: Any, pairs: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
         self.ds, self.pairs, self.cfg, self.epoch = ds, pairs, cfg, epoch
-        self.up = (turn_up_vectors(ds.R_sfm(), ds.video_ids) if cfg.upright_weight > 0
-                   else np.full((len(ds), 3), np.nan))
+        self.up = _up_vectors(ds, cfg)
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -84,8 +89,7 @@ class GroupItems(torch.utils.data.Dataset):
 
     def __init__(self, ds: Any, groups: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
         self.ds, self.groups, self.cfg, self.epoch = ds, groups, cfg, epoch
-        self.up = (turn_up_vectors(ds.R_sfm(), ds.video_ids) if cfg.upright_weight > 0
-                   else np.full((len(ds), 3), np.nan))
+        self.up = _up_vectors(ds, cfg)
 
     def __len__(self) -> int:
         return len(self.groups)
