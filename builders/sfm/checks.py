@@ -10,7 +10,6 @@ between consecutive frames) and of the focal length are recorded as a
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import numpy as np
 
@@ -100,12 +99,10 @@ def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: flo
         checks.fixed_focal_px, checks.fixed_focal_error_ratio, checks.fixed_focal_turn_change = best
 
 
-def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float = 1.0,
-                  qa: Optional[QAOptions] = None) -> CameraChecks:
+def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, qa: QAOptions) -> CameraChecks:
     """The statistics of :class:`builders.qa.CameraChecks` for ``model``, whose camera is in
     work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera,
-    ``qa`` the QA settings that will judge them (default :class:`builders.qa.QAOptions`)."""
-    qa = QAOptions() if qa is None else qa
+    ``qa`` the build's QA settings that will judge them."""
     f = model_focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
     checks = CameraChecks(fov_deg=fov_from_focal(camera.width, f / sigma),

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Any, Dict, List, NamedTuple, Optional
+from typing import Any, Dict, List, NamedTuple
 
 import numpy as np
 
@@ -34,12 +34,11 @@ def at_bound(focal_px: float, camera: SourceCamera, ratio_lo: float = 0.1, ratio
     return r <= ratio_lo * 1.05 or r >= ratio_hi / 1.05
 
 
-def plausible(focal_px: float, camera: SourceCamera, qa: Optional[QAOptions] = None) -> bool:
-    """The focal's horizontal field of view lies in the range QA accepts (``qa.min_fov_deg`` to
-    ``qa.max_fov_deg``, or ``qa.max_fov_with_distortion_deg`` with a radial term; by default
-    :data:`builders.intrinsics.PLAUSIBLE_FOV_DEG` and ``MAX_FOV_WITH_DISTORTION_DEG``), not at a
-    bound (``focal_px`` and ``camera`` in the same frame)."""
-    qa = QAOptions() if qa is None else qa
+def plausible(focal_px: float, camera: SourceCamera, qa: QAOptions) -> bool:
+    """The focal's horizontal field of view lies in the range the build's QA accepts
+    (``qa.min_fov_deg`` to ``qa.max_fov_deg``, or ``qa.max_fov_with_distortion_deg`` with a
+    radial term), not at a bound (``focal_px`` and ``camera`` in the same frame). ``qa`` has no
+    default: SfM judges its camera by the build's settings, never by silent defaults."""
     fov = fov_from_focal(camera.width, focal_px)
     top = qa.max_fov_with_distortion_deg if camera.distortion else qa.max_fov_deg
     return qa.min_fov_deg <= fov <= top and not at_bound(focal_px, camera)
@@ -160,7 +159,7 @@ def _mapped(kind: str, db_path: Path, image_dir: Path, work: Path, opts: SfmOpti
     return Mapping(kind, model.num_reg_images() if model is not None else 0, model, verified)
 
 
-def support(model, camera: WorkCamera, qa: Optional[QAOptions] = None) -> tuple:
+def support(model, camera: WorkCamera, qa: QAOptions) -> tuple:
     """Order of preference between models of one clip: plausible focal (by ``qa``), registered,
     lower error."""
     if model is None:
@@ -169,7 +168,7 @@ def support(model, camera: WorkCamera, qa: Optional[QAOptions] = None) -> tuple:
     return (ok, model.num_reg_images(), -float(model.compute_mean_reprojection_error()))
 
 
-def needs_restart(model, camera: WorkCamera, qa: Optional[QAOptions] = None) -> bool:
+def needs_restart(model, camera: WorkCamera, qa: QAOptions) -> bool:
     """An unknown camera that gave no model or an implausible focal (by ``qa``). A partial model,
     or a focal far from its prior, is no reason by itself: restarts cost a mapping each."""
     if camera.given:
@@ -185,7 +184,7 @@ def attempt(model, start_focal_px: float, start: str) -> Dict[str, Any]:
 
 
 def restart(db_path: Path, image_dir: Path, out: Path, camera: WorkCamera, opts: SfmOptions, model,
-            deadline: float = math.inf, qa: Optional[QAOptions] = None):
+            deadline: float, qa: QAOptions):
     """Map again from each restart prior (stopping once a restart reaches the same plausible focal
     as the best model so far, or at ``deadline``, a ``time.perf_counter()`` value); returns the
     best-supported model (plausible by ``qa``) and the attempts made (a start skipped for time
