@@ -115,10 +115,12 @@ VIDEO_SCHEMA = pa.schema(
         ("qa_focal_perturb_turn_change", pa.float64()),
         ("qa_given_focal_free_ratio", pa.float64()),
         ("frames_unregistered", pa.int64()),
+        ("frames_inconsistent", pa.int64()),
         ("qa_failed_check", pa.string()),
         ("qa_turn_span_deg", pa.float64()),
         ("qa_turn_path_ratio", pa.float64()),
         ("qa_fixed_focal_error_ratio", pa.float64()),
+        ("qa_fixed_focal_chi2", pa.float64()),
         ("cali_err_deg", pa.float64()),
         ("delta_R", MATRIX),
     ]

@@ -16,7 +16,7 @@ import jsonschema
 
 from .errors import AcciturnError
 
-SCHEMA_VERSION = "1.3.0"
+SCHEMA_VERSION = "1.4.0"
 SCHEMA_MAJOR = int(SCHEMA_VERSION.split(".")[0])
 SCHEMA_NAMES = ("sample", "video", "manifest", "prediction")
 SCHEMA_DIR = Path(__file__).resolve().parent / "schemas"

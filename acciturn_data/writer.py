@@ -80,10 +80,12 @@ class VideoEntry:
     qa_focal_perturb_turn_change: Optional[float] = None
     qa_given_focal_free_ratio: Optional[float] = None
     frames_unregistered: Optional[int] = None
+    frames_inconsistent: Optional[int] = None
     qa_failed_check: Optional[str] = None
     qa_turn_span_deg: Optional[float] = None
     qa_turn_path_ratio: Optional[float] = None
     qa_fixed_focal_error_ratio: Optional[float] = None
+    qa_fixed_focal_chi2: Optional[float] = None
     delta_R: Optional[np.ndarray] = None
     cali_err_deg: Optional[float] = None
 
@@ -220,10 +222,12 @@ def _video_record(video: VideoEntry) -> Dict[str, Any]:
         "qa_focal_perturb_turn_change": _finite_or_none(video.qa_focal_perturb_turn_change),
         "qa_given_focal_free_ratio": _finite_or_none(video.qa_given_focal_free_ratio),
         "frames_unregistered": None if video.frames_unregistered is None else int(video.frames_unregistered),
+        "frames_inconsistent": None if video.frames_inconsistent is None else int(video.frames_inconsistent),
         "qa_failed_check": video.qa_failed_check,
         "qa_turn_span_deg": _finite_or_none(video.qa_turn_span_deg),
         "qa_turn_path_ratio": _finite_or_none(video.qa_turn_path_ratio),
         "qa_fixed_focal_error_ratio": _finite_or_none(video.qa_fixed_focal_error_ratio),
+        "qa_fixed_focal_chi2": _finite_or_none(video.qa_fixed_focal_chi2),
         "cali_err_deg": None if video.cali_err_deg is None else float(video.cali_err_deg),
         "delta_R": _matrix(video.delta_R),
     }

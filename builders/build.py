@@ -155,9 +155,11 @@ def _entries(clips: List[Clip], work: Path) -> List[VideoEntry]:
                       qa_step_half_ratio=qa.get("step_half_ratio"),
                       qa_focal_perturb_turn_change=qa.get("focal_perturb_turn_change"),
                       qa_given_focal_free_ratio=qa.get("given_focal_free_ratio"),
-                      frames_unregistered=r.get("frames_unregistered"), qa_failed_check=qa.get("failed_check"),
+                      frames_unregistered=r.get("frames_unregistered"), frames_inconsistent=r.get("frames_inconsistent"),
+                      qa_failed_check=qa.get("failed_check"),
                       qa_turn_span_deg=qa.get("turn_span_deg"), qa_turn_path_ratio=qa.get("turn_path_ratio"),
-                      qa_fixed_focal_error_ratio=qa.get("fixed_focal_error_ratio"))
+                      qa_fixed_focal_error_ratio=qa.get("fixed_focal_error_ratio"),
+                      qa_fixed_focal_chi2=qa.get("fixed_focal_chi2"))
         if r["status"] != "ok":
             entries.append(VideoEntry(**common, status=r["status"], failure_reason=r["reason"],
                                       sfm_registered=sfm.get("registered"), sfm_num_points3d=sfm.get("num_points3d"),

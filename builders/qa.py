@@ -1,7 +1,13 @@
 """Geometric quality checks of a clip's SfM rotations (a full registration count can hide
 wrong poses).
 
-* registered share ≥ ``min_registered_share``;
+Before the checks, :func:`consistent_frames` cuts the registered rotations at every *break*: a
+step whose rotation vector fits none of its neighbours' (two right runs of poses joined by a
+wrong relative pose, which would put an error into every relative rotation across it); only the
+largest run goes on, the other frames are dropped and counted. Then:
+
+* registered share (of the run kept) ≥ ``min_registered_share``, or else a turn of at least
+  ``min_partial_turn_deg`` (a partial clip);
 * mean reprojection error ≤ ``max_reproj_error_px``;
 * rotation steps between consecutive registered frames agree with their neighbours: the share
   of steps differing from the median of the 11-step window around them by more than ``max(step_abs_tol_deg,
@@ -12,7 +18,9 @@ wrong poses).
   resultant length of the sign-aligned unit axes ≥ ``min_axis_consistency``;
 * for turning clips, the median steps of the first and the second half of the clip agree within a
   factor ``max_step_half_ratio`` (a reconstruction bent or split between its halves; real speed
-  changes of a turning car stay well within it).
+  changes of a turning car stay well within it);
+* for turning clips, the relative angle grows with frame distance as the turn adds up
+  (:func:`turn_path_ratio` ≥ ``min_turn_path_ratio``; a drifting or folded reconstruction).
 
 Camera checks (:class:`CameraChecks`, measured by :func:`builders.sfm.camera_checks`; a wrong focal length gives a
 smooth, consistent turn of the wrong size that the checks above accept):
@@ -24,6 +32,10 @@ smooth, consistent turn of the wrong size that the checks above accept):
   most ``max_focal_perturb_turn_change`` (relative; changes below
   ``min_focal_perturb_turn_change_deg`` always pass); otherwise the images do not determine the
   rotation;
+* unknown camera, turning clip: bundle adjustment with the focal *fixed* ``fixed_focal_factor``
+  away explains the images as well (``fixed_focal_chi2`` ≤ ``max_ambiguous_chi2``, a
+  likelihood-ratio test over the model's observations) with a turn per frame at least
+  ``min_ambiguous_turn_change`` different: the images do not determine the rotations;
 * given camera: with its focal set free, bundle adjustment keeps it within
   ``max_given_focal_disagreement`` (relative) of the given value; or the move explains the images
   hardly better (the relative drop of the reprojection error per unit of ``|ln(focal ratio)|``
@@ -73,19 +85,28 @@ class QAOptions:
     min_given_focal_error_gain: float = 0.01  # ... counted only with at least this drop of the reprojection error
     max_fov_with_distortion_deg: float = MAX_FOV_WITH_DISTORTION_DEG  # the upper bound when a radial term is fitted
     # unknown camera: bundle adjustment with the focal fixed at f·factor and f/factor; a refit that
-    # explains the images as well (error ratio ≤ this) but turns them differently is ambiguity
+    # explains the images as well (its rise of the squared error, in units of the model's own noise
+    # per observation, ≤ this: the 99% quantile of χ² with one degree of freedom) but turns them
+    # differently is ambiguity
     fixed_focal_factor: float = 1.5
-    max_ambiguous_error_ratio: float = 1.005
+    max_ambiguous_chi2: float = 6.63
     min_ambiguous_turn_change: float = 0.05
     # steps between registered frames further apart than this many frames are not steps
     max_step_gap: int = 3
     # direct over summed turn between frames whose summed turn is 20-150°: the 5th percentile must reach 0.85
+    # (the turn summed over chords of about 20°, see turn_path_ratio)
     path_ratio_min_deg: float = 20.0
+    path_ratio_chord_deg: float = 20.0
     path_ratio_quantile: float = 0.05
     min_turn_path_ratio: float = 0.85
     # a clip with fewer than min_registered_share of its frames registered ships them when they pass
     # every check and span at least this turn (degrees, over linked steps)
     min_partial_turn_deg: float = 90.0
+    # a step whose rotation vector (degrees per frame) differs from the median of its neighbours'
+    # by more than max(break_step_deg, break_step_ratio · median step) breaks the chain of poses
+    # (see consistent_frames)
+    break_step_deg: float = 10.0
+    break_step_ratio: float = 2.0
 
 
 def per_frame_turn_deg(R: np.ndarray) -> float:
@@ -115,24 +136,108 @@ def _steps(R: np.ndarray, frame_indices: np.ndarray, max_gap: int
     return pair, so3.angle_of(rel), gaps[pair], rel
 
 
+def _step_vectors(R: np.ndarray, frame_indices: np.ndarray) -> np.ndarray:
+    """Rotation vectors (degrees per frame, camera frame) of the steps ``R_k R_{k-1}ᵀ`` between
+    consecutive registered frames, divided by their gap in frames ``(K-1, 3)``."""
+    gaps = np.maximum(np.diff(frame_indices), 1)
+    return np.degrees(so3.axis_angle_from_matrix(so3.relative(R[1:], R[:-1]))) / gaps[:, None]
+
+
+def _local_median(v: np.ndarray, k: int, usable: np.ndarray, half_window: int = 5) -> Optional[np.ndarray]:
+    """Component-wise median of the usable rows of ``v`` within ``half_window`` rows of row ``k``,
+    row ``k`` left out; None when there are none."""
+    window = [j for j in range(max(0, k - half_window), min(len(v), k + half_window + 1)) if j != k and usable[j]]
+    return np.median(v[window], axis=0) if window else None
+
+
+def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
+                      opts: QAOptions = QAOptions()) -> Tuple[np.ndarray, Dict[str, Any]]:
+    """``(keep, stats)``: which of the registered rotations ``(K, 3, 3)`` (frame order) form the
+    clip's largest run of poses that hang together, as a boolean mask ``(K,)``.
+
+    An object turning about one axis before a still camera (or a camera orbiting a still object)
+    turns each frame by nearly the same rotation in the camera's frame, so the rotation vectors of
+    consecutive steps change slowly. A step whose vector differs from the median of its ±5
+    neighbours by more than ``max(break_step_deg, break_step_ratio · median step)`` per frame is no
+    motion of a rigid object: the mapper joined two runs of poses with a wrong relative pose (a
+    front/rear flip, one misregistered frame). Poses on either side are each right; together they
+    are off by the break. The rotations are cut at every break; frames enclosed by breaks are
+    dropped when the step that bridges them fits the neighbours (one bad frame), and the run with
+    the most frames is kept. The others would poison every relative rotation across the break.
+
+    ``stats``: ``break_steps`` (steps that broke the chain), ``max_step_residual_deg`` (the largest
+    step's difference from its neighbours, degrees per frame) and ``frames_inconsistent`` (frames
+    not kept)."""
+    K = len(R)
+    idx = np.arange(K) if frame_indices is None else np.asarray(frame_indices)
+    keep = np.ones(K, dtype=bool)
+    stats: Dict[str, Any] = {"break_steps": 0, "max_step_residual_deg": 0.0, "frames_inconsistent": 0}
+    if K < 4:
+        return keep, stats
+    v = _step_vectors(R, idx)
+    everyone = np.ones(len(v), dtype=bool)
+    residual = np.array([np.linalg.norm(v[k] - _local_median(v, k, everyone)) for k in range(len(v))])
+    tol = max(opts.break_step_deg, opts.break_step_ratio * float(np.median(np.linalg.norm(v, axis=1))))
+    broken = residual > tol
+    stats.update(break_steps=int(broken.sum()), max_step_residual_deg=float(residual.max()))
+    if not broken.any():
+        return keep, stats
+    run_id = np.zeros(K, dtype=int)  # frames with the same id are joined by unbroken steps
+    k = 0
+    while k < len(v):
+        if not broken[k]:
+            run_id[k + 1] = run_id[k]
+            k += 1
+            continue
+        end = k
+        while end + 1 < len(v) and broken[end + 1]:
+            end += 1
+        # steps k..end are broken: frames k+1..end sit between breaks. Bridge them when the step
+        # from frame k to frame end+1 fits its neighbours; else cut.
+        bridge = None
+        if end > k:
+            b = np.degrees(so3.axis_angle_from_matrix(so3.relative(R[end + 1], R[k]))) / max(idx[end + 1] - idx[k], 1)
+            m = _local_median(v, k, ~broken)
+            bridge = m is not None and np.linalg.norm(b - m) <= tol
+        keep[k + 1:end + 1] = False
+        run_id[k + 1:end + 2] = run_id[k] if bridge else run_id[k] + 1
+        k = end + 1
+    sizes = np.bincount(run_id[keep])
+    keep &= run_id == int(np.argmax(sizes))
+    stats["frames_inconsistent"] = int(K - keep.sum())
+    return keep, stats
+
+
 def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts: "QAOptions") -> Optional[float]:
-    """How well consecutive steps add up: for pairs of registered frames joined by a chain of
-    the steps of :func:`_steps` (``pair``, ``angle_deg``) whose summed angle lies in
-    [``path_ratio_min_deg``, 150°], the direct relative angle over the summed one; the
+    """How well the turn adds up along the clip: for pairs of registered frames joined by a chain
+    of the steps of :func:`_steps` (``pair``, ``angle_deg``) whose path lies in
+    [``path_ratio_min_deg``, 150°], the direct relative angle over the path; the
     ``path_ratio_quantile`` of that ratio. About 1 for an object turning about one axis (the
     relative angle grows with frame distance until the turn's half); well below 1 when the
-    reconstruction drifts or folds back. None when no pair qualifies."""
+    reconstruction drifts or folds back. None when no pair qualifies.
+
+    The path is summed over chords of about ``path_ratio_chord_deg`` (``s`` frames, from the
+    median step), each counted per frame: the angle from frame ``k`` to frame ``k + s``, over ``s``.
+    Summing single steps instead lets every pose's jitter lengthen its two steps, so a right clip
+    of 4-6° steps with 1-2° of jitter sums to 10-25% more than it turned and scores like a
+    folded one; along a chord the jitter is a small part of the angle."""
     if len(pair) < 2:
         return None
-    linked = np.zeros(len(R) - 1, dtype=bool)
+    K = len(R)
+    linked = np.zeros(K - 1, dtype=bool)
     linked[pair] = True
-    angle = np.zeros(len(R) - 1)
-    angle[pair] = angle_deg
-    path = np.concatenate([[0.0], np.cumsum(angle)])  # cumulative turn over the linked steps
     chain = np.concatenate([[0], np.cumsum(~linked)])  # frames with the same chain id are linked
+    s = max(1, int(round(opts.path_ratio_chord_deg / max(float(np.median(angle_deg)), 1e-6))))
+    per_frame = np.zeros(K - 1)  # the turn per frame of the chord starting at each linked frame
+    for k in pair:
+        end = min(k + s, K - 1)
+        while end > k + 1 and chain[end] != chain[k]:  # a chord stays within its chain
+            end -= 1
+        per_frame[k] = so3.angle_of(so3.relative(R[end], R[k])) / (end - k)
+    path = np.concatenate([[0.0], np.cumsum(per_frame)])
     ratios = []
-    for a in range(len(R)):
-        b = np.arange(a + 1, len(R))
+    for a in range(K):
+        b = np.arange(a + 1, K)
         b = b[(chain[b] == chain[a]) & (path[b] - path[a] >= opts.path_ratio_min_deg) & (path[b] - path[a] <= 150.0)]
         if len(b):
             direct = so3.angle_of(so3.relative(R[b], np.broadcast_to(R[a], R[b].shape)))
@@ -194,8 +299,14 @@ class CameraChecks:
       (``fixed_focal_factor``, kept in the plausible range): of the two refits, the one that
       explains the images best gives ``fixed_focal_px`` (source frame), ``fixed_focal_error_ratio``
       (its mean reprojection error over the model's) and ``fixed_focal_turn_change`` (the relative
-      change of the turn per frame). A ratio near 1 with a different turn means the images do
-      not pin the rotations down, however well the refined focal came back from ±20%.
+      change of the turn per frame). ``num_observations`` is the model's count of 2D
+      observations ``n``; :attr:`fixed_focal_chi2` ``= 2 n (ratio² - 1)`` is the rise of the
+      squared reprojection error in units of the model's own noise per coordinate (the mean
+      squared error over two), the likelihood-ratio statistic of the two focals under independent
+      residuals. A rise that one degree of freedom of noise explains, with a different turn,
+      means the images do not pin the rotations down, however well the refined focal came back
+      from ±20%. A ratio alone would not say it: the same ratio is decisive over 5000
+      observations and noise over 300.
 
     Statistics not measured are None and left out of :meth:`to_dict`.
     """
@@ -211,6 +322,15 @@ class CameraChecks:
     fixed_focal_px: Optional[float] = None
     fixed_focal_error_ratio: Optional[float] = None
     fixed_focal_turn_change: Optional[float] = None
+    num_observations: Optional[int] = None
+
+    @property
+    def fixed_focal_chi2(self) -> Optional[float]:
+        """``2 n (ratio² - 1)`` (see above), 0 when the refit fits better; None when either is not
+        measured."""
+        if self.fixed_focal_error_ratio is None or self.num_observations is None:
+            return None
+        return max(0.0, 2.0 * self.num_observations * (self.fixed_focal_error_ratio ** 2 - 1.0))
 
     def to_dict(self) -> Dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if v is not None}
@@ -261,13 +381,14 @@ def camera_problem(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional
             return "focal_perturb_focal_change", (
                 f"the images do not determine the focal length: bundle adjustment restarted from it ±20% "
                 f"ends {back:.0%} away from it (> {opts.max_focal_perturb_focal_change:.0%})")
-    ratio, fixed_change = c.fixed_focal_error_ratio, c.fixed_focal_turn_change
-    if (ratio is not None and fixed_change is not None and turn >= 0.5 and ratio <= opts.max_ambiguous_error_ratio
+    chi2, fixed_change = c.fixed_focal_chi2, c.fixed_focal_turn_change
+    if (chi2 is not None and fixed_change is not None and turn >= 0.5 and chi2 <= opts.max_ambiguous_chi2
             and fixed_change >= opts.min_ambiguous_turn_change):
-        return "fixed_focal_error_ratio", (
+        return "fixed_focal_chi2", (
             f"the images do not determine the rotations: with the focal fixed at {c.fixed_focal_px:.0f} px "
-            f"(refined {focal:.0f} px) bundle adjustment explains them as well (reprojection error x{ratio:.3f}, "
-            f"limit x{opts.max_ambiguous_error_ratio:g}) with a turn per frame {fixed_change:.0%} different")
+            f"(refined {focal:.0f} px) bundle adjustment explains them as well (reprojection error "
+            f"x{c.fixed_focal_error_ratio:.4f} over {c.num_observations} observations: χ² {chi2:.1f} ≤ "
+            f"{opts.max_ambiguous_chi2:g}) with a turn per frame {fixed_change:.0%} different")
     ratio = c.given_focal_free_ratio
     gain = c.given_focal_free_error_gain if c.given_focal_free_error_gain is not None else 1.0
     if ratio is not None and gain < -0.5:
@@ -299,7 +420,8 @@ def camera_stats(camera: CameraFit) -> Dict[str, Any]:
             "focal_perturb_turn_change": c.focal_perturb_turn_change,
             "focal_perturb_focal_change": c.focal_perturb_focal_change,
             "given_focal_free_ratio": c.given_focal_free_ratio, "given_focal_free_error_gain": c.given_focal_free_error_gain,
-            "fixed_focal_error_ratio": c.fixed_focal_error_ratio, "fixed_focal_turn_change": c.fixed_focal_turn_change}
+            "fixed_focal_error_ratio": c.fixed_focal_error_ratio, "fixed_focal_turn_change": c.fixed_focal_turn_change,
+            "fixed_focal_chi2": c.fixed_focal_chi2}
 
 
 def _failed(stat: str, message: str, stats: Dict[str, Any]) -> Tuple[str, Dict[str, Any]]:
@@ -329,7 +451,7 @@ def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray
     partial = share < opts.min_registered_share
     if partial and (len(R) < 3 or stats["turn_span_deg"] < opts.min_partial_turn_deg):
         span = stats.get("turn_span_deg", 0.0)
-        return _failed("turn_span_deg", f"only {registered} of {total} frames registered ({share:.0%} < "
+        return _failed("turn_span_deg", f"only {registered} of {total} frames registered in one consistent run ({share:.0%} < "
                        f"{opts.min_registered_share:.0%}) and they span a turn of {span:.0f}° "
                        f"(< {opts.min_partial_turn_deg:g}°)", stats)
     if reproj_px is not None and reproj_px > opts.max_reproj_error_px:

@@ -49,7 +49,7 @@ def _rows(clips, work: Path) -> List[Dict[str, Any]]:
             "clip_id": c.clip_id, "split": c.split, "status": r["status"], "reason": r.get("reason"),
             "source_frames": r.get("num_source_frames"), "dropped": r.get("dropped", {}),
             "registered": sfm.get("registered"), "sfm_images": sfm.get("num_images"), "matching": sfm.get("matching"),
-            "frames_unregistered": r.get("frames_unregistered"),
+            "frames_unregistered": r.get("frames_unregistered"), "frames_inconsistent": r.get("frames_inconsistent"),
             "mean_reproj_error_px": sfm.get("mean_reproj_error_px"), "qa": r.get("qa"), "gt_error_deg": r.get("gt_error_deg"),
             "camera": {k: (r.get("camera") or {}).get(k) for k in ("given", "focal_source", "focal_prior_px", "focal_refined_px")},
             "timings_s": dict(r.get("timings_s", {}), **{f"sfm_{k}": v for k, v in sfm.get("timings_s", {}).items()}),
@@ -85,14 +85,17 @@ def write_report(folder: Path, clips, work: Path, release: Path) -> Path:
     summary = {"release": str(release), "name": manifest["name"], "version": manifest["version"],
                "calibrated": manifest["calibrated"], "clips": rows,
                "counts": {s: sum(r["status"] == s for r in rows) for s in ("ok", "rejected", "failed")}}
-    summary["partial"] = {"clips_ok": sum(r["status"] == "ok" and bool(r["frames_unregistered"]) for r in rows),
-                          "frames_unregistered": sum(r["frames_unregistered"] or 0 for r in rows if r["status"] == "ok")}
+    summary["partial"] = {
+        "clips_ok": sum(r["status"] == "ok" and bool(r["frames_unregistered"] or r["frames_inconsistent"]) for r in rows),
+        "frames_unregistered": sum(r["frames_unregistered"] or 0 for r in rows if r["status"] == "ok"),
+        "frames_inconsistent": sum(r["frames_inconsistent"] or 0 for r in rows if r["status"] == "ok")}
     summary["gave_up_budget"] = sum((r["reason"] or "").startswith("gave up: budget") for r in rows)
     write_atomic(folder / "build_report.json", json.dumps(summary, indent=1))
     lines = [f"# Build report: {manifest['name']} {manifest['version']}", "",
              f"clips ok {summary['counts']['ok']}, rejected {summary['counts']['rejected']}, failed {summary['counts']['failed']}; "
              f"calibrated: {manifest['calibrated']}; partial clips shipped {summary['partial']['clips_ok']} "
-             f"({summary['partial']['frames_unregistered']} unregistered frames dropped); gave up on the time budget "
+             f"({summary['partial']['frames_unregistered']} unregistered frames and "
+             f"{summary['partial']['frames_inconsistent']} frames cut off at a rotation break dropped); gave up on the time budget "
              f"{summary['gave_up_budget']}", "",
              "| clip | split | status | frames | registered | reproj px | focal px (prior → refined) | FOV ° | "
              "GT median ° | GT p90 ° | SfM s | SfM stages s | reason |",

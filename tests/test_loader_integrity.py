@@ -43,7 +43,8 @@ def _flip_byte_in_place(root, row, at: int) -> None:
 
 def test_the_writer_stores_xxh3_128_of_every_span(fresh_release):
     manifest = json.loads((fresh_release / "manifest.json").read_text())
-    assert manifest["schema_version"] == SCHEMA_VERSION == "1.3.0"
+    assert manifest["schema_version"] == SCHEMA_VERSION
+    assert tuple(int(x) for x in SCHEMA_VERSION.split(".")) >= (1, 3, 0)  # the version that added the column
     table = pq.read_table(fresh_release / "index.parquet")
     assert table.schema.field(SAMPLE_XXH3_128).type == pa.string() == INDEX_SCHEMA.field(SAMPLE_XXH3_128).type
     rows = table.to_pylist()

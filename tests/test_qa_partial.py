@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from acciturn_data import so3
-from builders.qa import CameraChecks, CameraFit, QAOptions, camera_reason, check, geometry_stats
+from builders.qa import CameraChecks, CameraFit, QAOptions, camera_reason, check, consistent_frames, geometry_stats
 
 
 def _turn(frames, deg_per_frame=6.0, elevation=20.0):
@@ -62,11 +62,100 @@ def test_a_collapsed_pinhole_focal_is_rejected_but_a_radial_camera_may_be_wide()
 
 
 def test_a_fixed_focal_refit_that_explains_the_images_as_well_is_ambiguity():
-    ambiguous = _fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.001, fixed_focal_turn_change=0.06)
+    # the hard-case bottle: 887 observations, the refit 1.00033x the model's error (chi2 1.2)
+    ambiguous = _fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.00033, fixed_focal_turn_change=0.06,
+                     num_observations=887)
     assert "do not determine the rotations" in camera_reason(ambiguous)
     R = _turn(np.arange(30), 3.0)
     reason, stats = check(30, 30, 0.5, R, camera=ambiguous)
-    assert stats["failed_check"] == "fixed_focal_error_ratio"
+    assert stats["failed_check"] == "fixed_focal_chi2" and stats["fixed_focal_chi2"] == pytest.approx(1.17, abs=0.01)
     # a clearly worse refit, or one that turns the clip the same, is no evidence
-    assert camera_reason(_fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.013, fixed_focal_turn_change=0.06)) is None
-    assert camera_reason(_fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.001, fixed_focal_turn_change=0.01)) is None
+    assert camera_reason(_fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.013, fixed_focal_turn_change=0.06,
+                              num_observations=887)) is None
+    assert camera_reason(_fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.00033, fixed_focal_turn_change=0.01,
+                              num_observations=887)) is None
+    # a refit that fits better still explains the images as well
+    better = _fit(fixed_focal_px=120.0, fixed_focal_error_ratio=0.999, fixed_focal_turn_change=0.06, num_observations=887)
+    assert better.checks.fixed_focal_chi2 == 0.0 and "do not determine the rotations" in camera_reason(better)
+
+
+def test_the_same_error_ratio_is_decisive_over_many_observations_and_noise_over_few():
+    # synthetic car_0021: a right clip (2.1 degrees) whose refit is 1.0044x over 1621 observations
+    assert camera_reason(_fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.0044, fixed_focal_turn_change=0.052,
+                              num_observations=1621)) is None
+    assert "χ² 5.3" in camera_reason(_fit(fixed_focal_px=120.0, fixed_focal_error_ratio=1.0044,
+                                          fixed_focal_turn_change=0.052, num_observations=300))
+    # without the observation count the statistic is not measured and judges nothing
+    assert _fit(fixed_focal_error_ratio=1.0001, fixed_focal_turn_change=0.2).checks.fixed_focal_chi2 is None
+
+
+def _jittered_turn(n, deg_per_frame, jitter_deg, seed=0):
+    """A turn about one axis with every pose rotated by independent noise of ``jitter_deg`` (rms
+    per axis), as SfM poses of a small, weakly textured object come out."""
+    rng = np.random.default_rng(seed)
+    noise = so3.matrix_from_axis_angle(np.radians(rng.normal(0.0, jitter_deg, size=(n, 3))))
+    return noise @ _turn(np.arange(n), deg_per_frame)
+
+
+def test_pose_jitter_does_not_read_as_a_folded_reconstruction():
+    # 4.5 degrees per frame with 1.2 degrees of jitter per pose: each step's angle carries the
+    # jitter of two poses, so summed steps overstate the turn; chords of about 20 degrees do not
+    R = _jittered_turn(48, 4.5, 1.2)
+    stats = geometry_stats(R)
+    assert stats["turn_path_ratio"] >= QAOptions().min_turn_path_ratio
+    single_steps = geometry_stats(R, QAOptions(path_ratio_chord_deg=0.0))["turn_path_ratio"]
+    assert single_steps < QAOptions().min_turn_path_ratio < stats["turn_path_ratio"], single_steps
+    assert check(48, 48, 0.5, R)[0] is None
+
+
+def _broken_turn(n, deg_per_frame, at, offset_deg):
+    """A turn whose poses from frame ``at`` on are all turned by a further ``offset_deg`` about the
+    camera's x axis: two right runs of poses joined by a wrong relative pose."""
+    R = _turn(np.arange(n), deg_per_frame)
+    R[at:] = so3.rot_x(np.full(n - at, np.radians(offset_deg))) @ R[at:]
+    return R
+
+
+def test_a_rotation_break_cuts_the_clip_and_the_larger_run_ships():
+    R = _broken_turn(48, 4.5, 14, 26.0)  # the synthetic car_0017: a 26-degree break after frame 13
+    keep, stats = consistent_frames(R)
+    assert keep.tolist() == [False] * 14 + [True] * 34
+    assert stats["break_steps"] == 1 and stats["frames_inconsistent"] == 14
+    assert stats["max_step_residual_deg"] > 20.0
+    # judged whole, the clip passes every check (one step among 47 is no outlier share, 26 < 36)
+    assert check(48, 48, 0.5, R)[0] is None
+    reason, qa = check(int(keep.sum()), 48, 0.5, R[keep], frame_indices=np.flatnonzero(keep))
+    assert reason is None and qa["turn_span_deg"] == pytest.approx(33 * 4.5, abs=1e-6)
+
+
+def test_one_misregistered_frame_is_dropped_and_the_run_goes_on_across_it():
+    R = _turn(np.arange(40), 5.0)
+    R[20] = so3.rot_x(np.radians(30.0)) @ R[20]
+    keep, stats = consistent_frames(R)
+    assert np.flatnonzero(~keep).tolist() == [20] and stats["break_steps"] == 2
+    reason, qa = check(int(keep.sum()), 40, 0.5, R[keep], frame_indices=np.flatnonzero(keep))
+    assert reason is None and qa["median_step_deg"] == pytest.approx(5.0)
+
+
+def test_smooth_turns_keep_every_frame():
+    for R in (_jittered_turn(48, 4.5, 1.0), _turn(np.arange(30), 12.0), _turn(np.arange(30), 0.0)):
+        keep, stats = consistent_frames(R)
+        assert keep.all() and stats["break_steps"] == 0
+    # a turn that speeds up smoothly from 2 to 9 degrees per frame is motion, not a break
+    az = np.cumsum(np.linspace(2.0, 9.0, 40))
+    R = so3.euler_to_matrix(az, np.full(40, 20.0), np.zeros(40), degrees=True)
+    assert consistent_frames(R)[0].all()
+    # frames on both sides of a registration gap are judged per frame
+    frames = np.concatenate([np.arange(0, 12), np.arange(40, 60)])
+    assert consistent_frames(_turn(frames), frames)[0].all()
+
+
+def test_a_run_cut_too_short_is_rejected_as_a_partial_clip():
+    R = _broken_turn(40, 6.0, 18, 40.0)  # runs of 18 and 22 frames: 102 and 126 degrees
+    keep, _ = consistent_frames(R)
+    assert keep.sum() == 22
+    assert check(int(keep.sum()), 40, 0.5, R[keep], frame_indices=np.flatnonzero(keep))[0] is None
+    R = _broken_turn(40, 3.0, 18, 40.0)  # 3 degrees per frame: the larger run spans 63 degrees
+    keep, _ = consistent_frames(R)
+    reason, qa = check(int(keep.sum()), 40, 0.5, R[keep], frame_indices=np.flatnonzero(keep))
+    assert qa["failed_check"] == "turn_span_deg" and "in one consistent run" in reason

@@ -123,5 +123,6 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, q
         focal_changes.append(abs(model_focal(m) / f - 1))
     checks.focal_perturb_turn_change = max(turn_changes)
     checks.focal_perturb_focal_change = max(focal_changes)
+    checks.num_observations = int(model.compute_num_observations())
     _fixed_focal_refit(model, camera, opts, sigma, turn, checks, qa)
     return checks

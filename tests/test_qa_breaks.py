@@ -1,0 +1,63 @@
+"""A real SfM chain break through ``acciturn build`` (K withheld): a procedural car of the
+synthetic-cars recipe whose model joins two right runs of poses by a wrong relative pose (a 26°
+step among 4.4° ones, which every other check passes: before the cut the clip shipped at a 6.8°
+median error). The build cuts the clip at the break and ships the larger run as a partial clip,
+counted in the clip's result, its video row and the build report."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pycolmap")
+pytest.importorskip("pybullet")
+
+from acciturn_data import so3  # noqa: E402
+from builders.build import build  # noqa: E402
+
+# car_0017 of the synthetic-cars recipe (generator seed 0, 36 instances of 48 frames at 224 px)
+CAR = {"clip_id": "car_0017_562590", "mesh": "car:562590", "texture": "instance",
+       "background": "photo:stereo_motorcycle:497604660", "frames": 48, "deg_per_frame": 4.7928,
+       "start_azimuth": -161.0, "elevation": 24.68, "wobble": 1.47, "motion": "roundabout", "image_size": 224,
+       "fov_deg": 43.05, "distance": 6.0368, "travel": 1.6, "blur": 0.0, "noise": 4.83, "jpeg_quality": 79,
+       "seed": 198286026, "category": "car", "radius": 0.778, "heading": 90.0, "split": "train"}
+
+
+@pytest.fixture(scope="module")
+def broken_build(tmp_path_factory):
+    root = tmp_path_factory.mktemp("break")
+    recipe = root / "recipe.json"
+    recipe.write_text(json.dumps({
+        "name": "break", "version": "0.1.0", "license": "CC0-1.0", "intrinsics": "withheld", "synthetic": [CAR],
+        "config": {"segmenter": "static-background", "crop_size": 224,
+                   "sfm": {"features": "sift", "overlap": 10, "num_threads": 1}}}))
+    rel = build(str(recipe), root / "out", workers=1)
+    result = json.loads((root / "out.work" / CAR["clip_id"] / "result.json").read_text())
+    report = json.loads((root / "out.work" / "report" / "build_report.json").read_text())
+    return rel, result, report
+
+
+def test_the_clip_is_cut_at_the_break_and_the_larger_run_ships_right(broken_build):
+    _, r, _ = broken_build
+    assert r["status"] == "ok", r["reason"]
+    assert r["qa"]["break_steps"] >= 1 and r["qa"]["max_step_residual_deg"] > 15.0, r["qa"]
+    cut = r["frames_inconsistent"]
+    assert 0 < cut <= 24 and r["dropped"]["separated by a rotation break"] == cut
+    assert len(r["frames"]) == 48 - r["frames_unregistered"] - cut
+    assert r["gt_error_deg"]["median"] <= 5.0, r["gt_error_deg"]
+    # the shipped frames are one run without a break: consecutive frame numbers, and no step
+    # differs from the clip's turn per frame the way the break did
+    idx = [f["frame_index"] for f in r["frames"]]
+    assert idx == list(range(idx[0], idx[0] + len(idx)))
+    R = np.asarray([f["R_sfm"] for f in r["frames"]])
+    assert so3.angle_of(so3.relative(R[1:], R[:-1])).max() < 3 * r["qa"]["median_step_deg"]
+
+
+def test_the_cut_frames_are_counted_in_the_video_row_and_the_report(broken_build):
+    import acciturn_data
+
+    rel, r, report = broken_build
+    (row,) = acciturn_data.open_release(rel).videos.to_pylist()
+    assert row["frames_inconsistent"] == r["frames_inconsistent"] and row["num_samples"] == len(r["frames"])
+    assert row["qa_fixed_focal_chi2"] == pytest.approx(r["qa"]["fixed_focal_chi2"])
+    assert report["partial"]["clips_ok"] == 1 and report["partial"]["frames_inconsistent"] == r["frames_inconsistent"]
