@@ -150,28 +150,6 @@ def train_stage1(release: Path, run: Path, args: argparse.Namespace, steps: int)
     return {"checkpoint": ck, "s": s, "steps": per_epoch * args.epochs}
 
 
-def pretrain_backbone(release: Path, run: Path, args: argparse.Namespace) -> Dict[str, Any]:
-    """Label-free pretraining (``acciturn train pretrain``) on the release's ``train`` crops:
-    ``args.pretrain`` (a JSON object of TrainConfig settings with ``steps`` and the stage-1
-    backbone); its checkpoint becomes stage 1's ``init``. Returns checkpoint and seconds."""
-    from acciturn_data.baseline.train import TrainConfig, train
-
-    settings = dict(args.pretrain)
-    steps = int(settings.pop("steps", 600))
-    base = dict(backbone=args.stage1.get("backbone", "resnet18"), init="random", image_size=args.image_size,
-                batch_size=48, lr=1e-3, weight_decay=5e-4, epochs=4, steps_per_epoch=steps // 4, seed=args.seed,
-                num_workers=0, checkpoint_every=0, color_jitter=0.4, background="random")
-    cfg = TrainConfig.checked({**base, **settings}, where="--pretrain")
-    done, timing = run / "model.pt", run / "wall_s.json"
-    if done.is_file() and timing.is_file():
-        return {"checkpoint": done, "s": json.loads(timing.read_text())["s"], "steps": cfg.steps_per_epoch * cfg.epochs}
-    t = time.perf_counter()
-    ck = train("pretrain", str(release), run, cfg, resume=True)
-    s = time.perf_counter() - t
-    write_atomic(timing, json.dumps({"s": s}))
-    return {"checkpoint": ck, "s": s, "steps": cfg.steps_per_epoch * cfg.epochs}
-
-
 def model_fn(checkpoint: Path) -> Callable[[List[Image.Image]], np.ndarray]:
     """PIL crops → stage-1 rotations ``(B, 3, 3)`` (the network's own frame)."""
     from acciturn_data.baseline.predict import predictor
@@ -263,17 +241,12 @@ def scaling_run(n: int, entries: List[VideoEntry], args: argparse.Namespace, hel
     tag = (f"N{n}" if steps == 1000 else f"N{n}-s{steps}") + run_suffix(args)  # 1000: the default budget
     release = write_entries(out / f"release-N{n}", entries[:n], f"stage1-scaling-n{n}",
                             {"study": "stage1-scaling", "n_clips": n, **_data_settings(args)})
-    pre = None
-    if args.pretrain is not None:
-        pre = pretrain_backbone(release, out / f"run-N{n}-{pretrain_suffix(args)}", args)
-        args = argparse.Namespace(**{**vars(args), "stage1": {**args.stage1, "init": str(pre["checkpoint"])}})
     tr = train_stage1(release, out / f"run-{tag}", args, steps)
     fn = model_fn(tr["checkpoint"])
     p = predict_release_split(fn, release, "train")
     cali = clip_calibration_errors(p)
     return {"n_clips": n, "n_frames": int(len(p["R_pred"])), "steps": tr["steps"], "batch_pairs": args.batch,
-            "wall_s": tr["s"], "pretrain": None if pre is None else {"steps": pre["steps"], "wall_s": pre["s"]},
-            "heldout": heldout_scores(fn, heldout, out / f"eval-{tag}", args.heldout_cal),
+            "wall_s": tr["s"], "heldout": heldout_scores(fn, heldout, out / f"eval-{tag}", args.heldout_cal),
             "train_cali_err_deg": quantiles(cali.values()), "train_cali_err_per_clip": cali,
             "train_images_one_global_rotation": shared_frame_scores(p)}
 
@@ -315,20 +288,11 @@ def crossfit_run(entries: List[VideoEntry], args: argparse.Namespace, heldout: P
                                                      "in_sample_deg": in_sample[v], "cross_fit_deg": cross[v]} for v in ids]}
 
 
-def pretrain_suffix(args: argparse.Namespace) -> str:
-    """``pretrain`` and ``-<key><value>`` per ``--pretrain`` setting (e.g. ``pretrain-steps600``)."""
-    return "pretrain" + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}"
-                                for k, v in sorted((args.pretrain or {}).items()))
-
-
 def run_suffix(args: argparse.Namespace) -> str:
     """What sets a run's training apart from the default one, for its folder and results names:
-    ``-aug``, ``-lr<lr>``, ``-<key><value>`` per ``--stage1`` setting (e.g. ``-upright_weight1``),
-    ``-pretrain...`` with ``--pretrain``."""
-    stage1 = {k: v for k, v in args.stage1.items() if k != "init"}
+    ``-aug``, ``-lr<lr>``, ``-<key><value>`` per ``--stage1`` setting (e.g. ``-upright_weight1``)."""
     return (("-aug" if args.augment else "") + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
-            + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}" for k, v in sorted(stage1.items()))
-            + ("" if args.pretrain is None else "-" + pretrain_suffix(args)))
+            + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}" for k, v in sorted(args.stage1.items())))
 
 
 def _data_settings(args: argparse.Namespace) -> Dict[str, Any]:
@@ -431,21 +395,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--stage1", default="{}", metavar="JSON",
                     help='stage-1 TrainConfig settings, e.g. \'{"upright_weight": 1, "frames_per_clip": 8, "batch_size": 4}\' '
                          "(runs and results are named after them)")
-    ap.add_argument("--pretrain", default=None, metavar="JSON",
-                    help='pretrain the backbone without labels first (acciturn train pretrain on the training crops), '
-                         'e.g. \'{"steps": 600}\'; other keys are TrainConfig settings of the pretraining')
     args = ap.parse_args(argv)
     try:
         args.stage1 = json.loads(args.stage1)
         assert isinstance(args.stage1, dict)
     except (ValueError, AssertionError):
         ap.error(f"--stage1 must be a JSON object of TrainConfig settings, got {args.stage1!r}")
-    if args.pretrain is not None:
-        try:
-            args.pretrain = json.loads(args.pretrain)
-            assert isinstance(args.pretrain, dict)
-        except (ValueError, AssertionError):
-            ap.error(f"--pretrain must be a JSON object of settings, got {args.pretrain!r}")
     try:
         sizes = sorted({int(v) for v in args.sizes.split(",")})
     except ValueError:

@@ -78,7 +78,7 @@ def test_config_mistakes_are_one_line(cli, release, tmp_path):
         (["--set", "epochs=abc"], "epochs: expected an integer, got 'abc'"),
         (["--set", "epochs", "3"], "--set epochs: expected KEY=VALUE"),
         (["--config", "paper_stage3"], "unknown config 'paper_stage3': not a file, and the shipped configs are "
-                                       "cpu_smoke_pretrain, cpu_smoke_stage1, cpu_smoke_stage2, paper_stage1, paper_stage2"),
+                                       "cpu_smoke_stage1, cpu_smoke_stage2, paper_stage1, paper_stage2"),
         (["--set", "nope=1"], "nope: unknown key"),
     ):
         rc, _, err = cli("train", "stage1", "--release", release, "--out", out, *args)

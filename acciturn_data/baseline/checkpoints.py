@@ -172,9 +172,6 @@ def load_checkpoint(path: "str | Path") -> Tuple[torch.nn.Module, Dict[str, Any]
     missing = [k for k in ("model", "stage", "config") if not isinstance(state, dict) or k not in state]
     if missing:
         raise CheckpointError(f"{path}: not a checkpoint written by acciturn train (no {', '.join(missing)})")
-    if state["stage"] == "pretrain":
-        raise CheckpointError(f"{path}: a pretrain checkpoint predicts no poses; use it as init= of stage1 or stage2 "
-                              f"(acciturn train stage1 --set init={path})")
     if state["stage"] not in ("stage1", "stage2"):
         raise CheckpointError(f"{path}: unknown stage {state['stage']!r} (expected stage1 or stage2)")
     cfg = state["config"]

@@ -56,16 +56,14 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 def register_train(sub: Any) -> None:
     p = sub.add_parser("train", help="train the reference baseline (needs torch)")
-    p.add_argument("stage", choices=["stage1", "stage2", "pretrain"],
-                   help="stage1: relative pose; stage2: absolute pose (bins); pretrain: a backbone without labels "
-                        "(contrastive) for --set init=RUN/model.pt of the other two")
+    p.add_argument("stage", choices=["stage1", "stage2"], help="stage1: relative pose; stage2: absolute pose (bins)")
     p.add_argument("--release", required=True, metavar="SOURCE", help="the release to train on")
     p.add_argument("--out", required=True, metavar="DIR", help="run folder (new or empty; see --resume)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out (same stage, release and config; a complete run is left as it is)")
     p.add_argument("--config", metavar="NAME|FILE",
-                   help="JSON file or a shipped name: paper_stage1, paper_stage2, cpu_smoke_stage1, cpu_smoke_stage2, "
-                        "cpu_smoke_pretrain (default: cpu_smoke_<stage>)")
+                   help="JSON file or a shipped name: paper_stage1, paper_stage2, cpu_smoke_stage1, cpu_smoke_stage2 "
+                        "(default: cpu_smoke_<stage>)")
     p.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE",
                    help="override config keys (JSON values), e.g. --set epochs=3 lr=1e-4 max_cali_err=null")
     p.set_defaults(func=_cmd_train)

@@ -49,10 +49,6 @@ class TrainConfig:
     # stage 1: frames of one clip per item; 2 is the paper's pairs (cfg.pairs), k > 2 a group of k
     # frames whose k(k-1)/2 pairs all enter the relative loss (batch_size then counts groups)
     frames_per_clip: int = 2
-    # label-free pretraining (stage "pretrain", :mod:`.stages`): two views of each crop, cut at a
-    # random box of at least this share of its area and recoloured (color_jitter, background)
-    pretrain_temperature: float = 0.2
-    pretrain_min_crop_area: float = 0.6
 
     def __post_init__(self) -> None:
         if not isinstance(self.pairs, PairOptions):  # the JSON form: missing keys keep their defaults
@@ -95,10 +91,6 @@ class TrainConfig:
             raise ConfigError(f"{prefix}frames_per_clip: {cfg.frames_per_clip} must be at least 2 (a pair)")
         if not cfg.upright_weight >= 0.0:
             raise ConfigError(f"{prefix}upright_weight: {cfg.upright_weight} must be a non-negative weight")
-        if not cfg.pretrain_temperature > 0.0:
-            raise ConfigError(f"{prefix}pretrain_temperature: {cfg.pretrain_temperature} must be positive")
-        if not 0.0 < cfg.pretrain_min_crop_area <= 1.0:
-            raise ConfigError(f"{prefix}pretrain_min_crop_area: {cfg.pretrain_min_crop_area} must lie in (0, 1]")
         if not 0.0 <= cfg.color_jitter < 1.0:
             raise ConfigError(f"{prefix}color_jitter: {cfg.color_jitter} must lie in [0, 1)")
         return cfg
@@ -121,7 +113,6 @@ RESUMABLE_CHANGES = ("num_workers", "checkpoint_every")
 STAGE_ONLY_FIELDS: Dict[str, Tuple[str, ...]] = {
     "stage1": ("pair_flip", "pairs", "upright_weight", "frames_per_clip"),
     "stage2": ("max_cali_err", "flip", "max_inplane_deg"),
-    "pretrain": ("pretrain_temperature", "pretrain_min_crop_area"),
 }
 
 

@@ -45,19 +45,6 @@ def upright_loss(R_hat: torch.Tensor, up_cam: torch.Tensor) -> torch.Tensor:
     return torch.acos(cos.clamp(-1 + 1e-6, 1 - 1e-6)).mean()
 
 
-def contrastive_loss(z1: torch.Tensor, z2: torch.Tensor, temperature: float) -> torch.Tensor:
-    """SimCLR's NT-Xent over a batch of ``B`` pairs of embeddings ``(B, D)`` (two views of each
-    image): every view must pick its partner among the other ``2B - 1`` views by cosine
-    similarity over ``temperature``; the mean cross-entropy. Every other crop is a negative, the
-    other frames of the same clip included, so features that tell viewpoints apart are rewarded."""
-    z = F.normalize(torch.cat([z1, z2]), dim=1)
-    n = len(z1)
-    sim = z @ z.T / temperature
-    sim = sim.masked_fill(torch.eye(2 * n, dtype=torch.bool, device=z.device), float("-inf"))
-    target = torch.cat([torch.arange(n, 2 * n), torch.arange(0, n)]).to(z.device)
-    return F.cross_entropy(sim, target)
-
-
 def bin_loss(out: Dict[str, List[torch.Tensor]], idx: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
     """Σ over the three angles of cross-entropy on the bin plus SmoothL1(5·δ̂, 5·δ) at the true bin."""
     total = torch.zeros((), device=idx.device)

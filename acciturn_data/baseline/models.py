@@ -215,30 +215,12 @@ class PoseContrastNet(nn.Module):
         return {"logits": [c(h) for c in self.cls], "offsets": [r(h) for r in self.reg]}
 
 
-class ContrastNet(nn.Module):
-    """Label-free pretraining (``acciturn train pretrain``): image → embedding ``(B, 128)``
-    through a two-layer projection; only the backbone is kept for the later stages."""
-
-    def __init__(self, backbone: str = "resnet50", init: str = "imagenet", weights_path: Optional[str] = None) -> None:
-        super().__init__()
-        self.backbone = make_backbone(backbone, init, weights_path)
-        d = BACKBONES[backbone]
-        self.projection = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, 128))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.projection(self.backbone(x))
-
-
-MODELS = {"stage1": RelativePoseNet, "stage2": PoseContrastNet, "pretrain": ContrastNet}
-
-
 def build_model(stage: str, backbone: str, init: str = "imagenet", weights_path: Optional[str] = None) -> nn.Module:
-    """Model for ``stage`` (``stage1`` | ``stage2`` | ``pretrain``); ``init`` may also be the
-    path of a checkpoint: its ``model`` weights (or a bare state dict) for the whole model, or,
-    from a ``pretrain`` checkpoint, its backbone's weights with the heads left at random. A file
-    that is missing, not a weights file (e.g. a pickle) or of another model or backbone raises
+    """Model for ``stage`` (``stage1`` | ``stage2``); ``init`` may also be the path of a
+    checkpoint (its ``model`` weights, or a bare state dict); a file that is missing, not a
+    weights file (e.g. a pickle) or of another model raises
     :class:`~acciturn_data.errors.CheckpointError` naming it."""
-    cls = MODELS[stage]
+    cls = RelativePoseNet if stage == "stage1" else PoseContrastNet
     if init not in ("imagenet", "random"):
         path = Path(init)
         if not path.is_file():
@@ -247,17 +229,6 @@ def build_model(stage: str, backbone: str, init: str = "imagenet", weights_path:
         state = read_weights(path, "not a checkpoint to initialise from")
         model = cls(backbone, "random")
         weights = state["model"] if isinstance(state, dict) and "model" in state else state
-        if isinstance(state, dict) and state.get("stage") == "pretrain" and stage != "pretrain":
-            made_for = (state.get("config") or {}).get("backbone") if isinstance(state.get("config"), dict) else None
-            if made_for != backbone:
-                raise CheckpointError(f"{path}: pretrained for backbone {made_for!r}, this run's backbone is {backbone!r} "
-                                      "(set backbone to match, or pretrain again)")
-            prefix = "backbone."
-            if not isinstance(weights, dict):
-                raise CheckpointError(f"{path}: a pretrain checkpoint without its model's weights")
-            weights = {k[len(prefix):]: v for k, v in weights.items() if str(k).startswith(prefix)}
-            load_into(model.backbone, weights, path, f"a {backbone} backbone")
-            return model
         load_into(model, weights, path, f"a {stage} {backbone} model")
         return model
     return cls(backbone, init, weights_path)

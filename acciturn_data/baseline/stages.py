@@ -1,7 +1,5 @@
-"""What differs between the training stages: the samples trained on, the order of an epoch,
-its items, the loss of a batch and how network outputs become rotations. Besides stage 1 and
-stage 2, ``pretrain`` trains a backbone without labels (contrastive, :class:`Pretrain`) for
-``init=`` of the other two.
+"""What differs between the two training stages: the samples trained on, the order of an
+epoch, its items, the loss of a batch and how network outputs become rotations.
 
 Rotations are camera-from-object ``(B, 3, 3)`` in OpenCV axes (docs/conventions.md); stage 1
 predicts them in the network's own object frame, stage 2 decodes them from Euler angles in
@@ -24,7 +22,7 @@ from ..partition import group_positions
 from .bins import encode
 from .config import TrainConfig, changes_appearance
 from .data import MIRROR, appearance, augment, flip_pair, to_tensor, turn_up_vectors
-from .losses import bin_loss, contrastive_loss, relative_loss, rotation_from_6d, upright_loss
+from .losses import bin_loss, relative_loss, rotation_from_6d, upright_loss
 
 
 def _float_tensor(v: np.ndarray) -> torch.Tensor:
@@ -134,43 +132,8 @@ class EulerItems(torch.utils.data.Dataset):
         return to_tensor(image, self.cfg.image_size), torch.from_numpy(idx[0]), torch.from_numpy(off[0]).float()
 
 
-def random_box_view(image: Any, rng: np.random.Generator, min_area: float) -> Any:
-    """A crop of ``image`` at a random box of ``[min_area, 1]`` of its area, aspect ratio in
-    [3/4, 4/3], placed uniformly: the object moves and scales in the frame, its viewpoint does
-    not (no flip, no in-plane rotation: both would change the pose the features should keep)."""
-    w, h = image.size
-    area = rng.uniform(min_area, 1.0) * w * h
-    aspect = float(np.exp(rng.uniform(np.log(3 / 4), np.log(4 / 3))))
-    bw = int(round(min(w, max(1.0, np.sqrt(area * aspect)))))
-    bh = int(round(min(h, max(1.0, np.sqrt(area / aspect)))))
-    x0, y0 = int(rng.integers(0, w - bw + 1)), int(rng.integers(0, h - bh + 1))
-    return image.crop((x0, y0, x0 + bw, y0 + bh))
-
-
-class ContrastItems(torch.utils.data.Dataset):
-    """Item k: two views ``(3, S, S)`` of crop ``order[k]``, each cut at a random box
-    (:func:`random_box_view`) and recoloured (``color_jitter``, ``background``), from
-    ``(seed, epoch, k, view)``. No labels are read."""
-
-    def __init__(self, ds: Any, order: np.ndarray, cfg: TrainConfig, epoch: int) -> None:
-        self.ds, self.order, self.cfg, self.epoch = ds, order, cfg, epoch
-
-    def __len__(self) -> int:
-        return len(self.order)
-
-    def __getitem__(self, k: int):
-        cfg = self.cfg
-        s = self.ds[int(self.order[k])]
-        views = []
-        for view in (0, 1):
-            rng = np.random.default_rng([cfg.seed, self.epoch, k, 11, view])
-            image = appearance(s["image"], s.get("mask"), rng, cfg.color_jitter, cfg.background)
-            views.append(to_tensor(random_box_view(image, rng, cfg.pretrain_min_crop_area), cfg.image_size))
-        return views[0], views[1]
-
-
 class Stage:
-    """What differs between the stages, chosen once per run (:func:`get_stage`): the samples
+    """What differs between the two stages, chosen once per run (:func:`get_stage`): the samples
     trained on, the order of an epoch, its items, the loss of a batch and how network outputs
     become camera-from-object rotations ``(B, 3, 3)``."""
 
@@ -295,40 +258,11 @@ class Stage2(Stage):
         return so3.euler_to_matrix(ang[:, 0], ang[:, 1], ang[:, 2], degrees=True)
 
 
-class Pretrain(Stage):
-    """Label-free pretraining of the backbone (SimCLR-style): two views of every crop of the
-    split (:class:`ContrastItems`), shuffled, and the contrastive loss of
-    :func:`~.losses.contrastive_loss` at ``pretrain_temperature``. Needs neither rotations nor
-    downloaded weights; its ``model.pt`` is an ``init=`` for stage 1 or stage 2, which take its
-    backbone. A crop's mask, when the release has masks, lets ``background="random"`` replace
-    the backdrop, so that a clip's background cannot identify a crop."""
-
-    name = "pretrain"
-
-    def samples(self, release: str, cfg: TrainConfig) -> Any:
-        ds = load(split=cfg.split, source=release, decode_mask=cfg.background != "keep")
-        return self._nonempty(ds, release, f"split={cfg.split!r}")
-
-    def sampler(self, ds: Any, cfg: TrainConfig) -> IndexSampler:
-        return IndexSampler(len(ds), rank=0, world_size=1, shuffle=True, seed=cfg.seed)
-
-    def items(self, ds: Any, share: np.ndarray, cfg: TrainConfig, epoch: int) -> torch.utils.data.Dataset:
-        return ContrastItems(ds, share, cfg, epoch)
-
-    def loss(self, net: torch.nn.Module, data: List[torch.Tensor], cfg: TrainConfig) -> Tuple[torch.Tensor, int]:
-        x1, x2 = data
-        z = net(torch.cat([x1, x2]))
-        return contrastive_loss(z[: len(x1)], z[len(x1):], cfg.pretrain_temperature), 2 * len(x1)
-
-    def rotations(self, output: Any) -> np.ndarray:
-        raise ConfigError("a pretrain model predicts no rotations: use its model.pt as init= of stage1 or stage2")
-
-
-STAGES: Dict[str, Stage] = {"stage1": Stage1(), "stage2": Stage2(), "pretrain": Pretrain()}
+STAGES: Dict[str, Stage] = {"stage1": Stage1(), "stage2": Stage2()}
 
 
 def get_stage(name: str) -> Stage:
-    """The :class:`Stage` called ``name`` (``stage1`` | ``stage2`` | ``pretrain``)."""
+    """The :class:`Stage` called ``name`` (``stage1`` | ``stage2``)."""
     if name not in STAGES:
-        raise ConfigError(f"stage must be stage1, stage2 or pretrain, not {name!r}")
+        raise ConfigError(f"stage must be stage1 or stage2, not {name!r}")
     return STAGES[name]
