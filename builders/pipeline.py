@@ -223,7 +223,7 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         if registered and all(r["R_gt"] is not None for r in registered):
             err = so3.pairwise_relative_errors_deg(R, np.asarray([r["R_gt"] for r in registered]))
             base["gt_error_deg"] = {"median": float(np.median(err)), "p90": float(np.percentile(err, 90)),
-                                    "registered_share": len(registered) / len(kept)}
+                                    "registered_share": len(registered) / len(kept)}  # judged: registered, in the run kept
         base["frames"] = registered
         if reason:
             return _write_result(folder, dict(base, status="rejected", reason=reason))

@@ -107,6 +107,7 @@ class QAOptions:
     # (see consistent_frames)
     break_step_deg: float = 10.0
     break_step_ratio: float = 2.0
+    break_max_bridged_frames: int = 3  # misregistered frames dropped alone when the step across them fits
 
 
 def per_frame_turn_deg(R: np.ndarray) -> float:
@@ -136,11 +137,11 @@ def _steps(R: np.ndarray, frame_indices: np.ndarray, max_gap: int
     return pair, so3.angle_of(rel), gaps[pair], rel
 
 
-def _step_vectors(R: np.ndarray, frame_indices: np.ndarray) -> np.ndarray:
-    """Rotation vectors (degrees per frame, camera frame) of the steps ``R_k R_{k-1}ᵀ`` between
-    consecutive registered frames, divided by their gap in frames ``(K-1, 3)``."""
+def _step_vectors(R: np.ndarray, frame_indices: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """``(v, gaps)``: rotation vectors (degrees, camera frame) of the steps ``R_k R_{k-1}ᵀ``
+    between consecutive registered frames ``(K-1, 3)``, and their gaps in frames ``(K-1,)``."""
     gaps = np.maximum(np.diff(frame_indices), 1)
-    return np.degrees(so3.axis_angle_from_matrix(so3.relative(R[1:], R[:-1]))) / gaps[:, None]
+    return np.degrees(so3.axis_angle_from_matrix(so3.relative(R[1:], R[:-1]))), gaps
 
 
 def _local_median(v: np.ndarray, k: int, usable: np.ndarray, half_window: int = 5) -> Optional[np.ndarray]:
@@ -157,53 +158,75 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
 
     An object turning about one axis before a still camera (or a camera orbiting a still object)
     turns each frame by nearly the same rotation in the camera's frame, so the rotation vectors of
-    consecutive steps change slowly. A step whose vector differs from the median of its ±5
-    neighbours by more than ``max(break_step_deg, break_step_ratio · median step)`` per frame is no
-    motion of a rigid object: the mapper joined two runs of poses with a wrong relative pose (a
-    front/rear flip, one misregistered frame). Poses on either side are each right; together they
-    are off by the break. The rotations are cut at every break; frames enclosed by breaks are
-    dropped when the step that bridges them fits the neighbours (one bad frame), and the run with
-    the most frames is kept. The others would poison every relative rotation across the break.
+    consecutive steps change slowly. A step across ``g`` frames whose rotation vector differs from
+    ``g`` times the median per-frame vector of its ±5 neighbours by more than ``max(break_step_deg,
+    break_step_ratio · median step)`` is no motion of a rigid object: the mapper joined two runs of
+    poses with a wrong relative pose (a front/rear flip, misregistered frames). A wrong relative
+    pose is one angle whatever the gap, so the difference is in degrees, not per frame. Poses on
+    either side are each right; together they are off by the break. Steps across more than
+    ``max_step_gap`` frames are not judged (the turn may pass half a revolution there).
+
+    The rotations are cut at every break into runs. A run of at most
+    ``break_max_bridged_frames`` frames between two others is dropped when the step from the run
+    before it to the run after it fits (misregistered frames in a right clip); the run with the
+    most frames is kept. The others would poison every relative rotation across the break.
 
     ``stats``: ``break_steps`` (steps that broke the chain), ``max_step_residual_deg`` (the largest
-    step's difference from its neighbours, degrees per frame) and ``frames_inconsistent`` (frames
-    not kept)."""
+    step's difference from its neighbours, degrees) and ``frames_inconsistent`` (frames not kept)."""
     K = len(R)
     idx = np.arange(K) if frame_indices is None else np.asarray(frame_indices)
     keep = np.ones(K, dtype=bool)
     stats: Dict[str, Any] = {"break_steps": 0, "max_step_residual_deg": 0.0, "frames_inconsistent": 0}
     if K < 4:
         return keep, stats
-    v = _step_vectors(R, idx)
-    everyone = np.ones(len(v), dtype=bool)
-    residual = np.array([np.linalg.norm(v[k] - _local_median(v, k, everyone)) for k in range(len(v))])
-    tol = max(opts.break_step_deg, opts.break_step_ratio * float(np.median(np.linalg.norm(v, axis=1))))
-    broken = residual > tol
-    stats.update(break_steps=int(broken.sum()), max_step_residual_deg=float(residual.max()))
+    v, gaps = _step_vectors(R, idx)
+    judged = gaps <= opts.max_step_gap
+    per_frame = v / gaps[:, None]
+
+    def residual(step: np.ndarray, gap: int, k: int, usable: np.ndarray) -> float:
+        m = _local_median(per_frame, k, usable)
+        return math.inf if m is None else float(np.linalg.norm(step - gap * m))
+
+    res = np.array([residual(v[k], gaps[k], k, judged) if judged[k] else 0.0 for k in range(len(v))])
+    calm = judged & (res <= opts.break_step_deg)  # the turn per frame from steps that are no break
+    norms = np.linalg.norm(per_frame[calm if calm.any() else judged], axis=1) if judged.any() else np.zeros(1)
+    tol = max(opts.break_step_deg, opts.break_step_ratio * float(np.median(norms)))
+    broken = judged & (res > tol)
+    stats.update(break_steps=int(broken.sum()), max_step_residual_deg=float(res.max()))
     if not broken.any():
         return keep, stats
-    run_id = np.zeros(K, dtype=int)  # frames with the same id are joined by unbroken steps
-    k = 0
-    while k < len(v):
-        if not broken[k]:
-            run_id[k + 1] = run_id[k]
-            k += 1
-            continue
-        end = k
-        while end + 1 < len(v) and broken[end + 1]:
-            end += 1
-        # steps k..end are broken: frames k+1..end sit between breaks. Bridge them when the step
-        # from frame k to frame end+1 fits its neighbours; else cut.
-        bridge = None
-        if end > k:
-            b = np.degrees(so3.axis_angle_from_matrix(so3.relative(R[end + 1], R[k]))) / max(idx[end + 1] - idx[k], 1)
-            m = _local_median(v, k, ~broken)
-            bridge = m is not None and np.linalg.norm(b - m) <= tol
-        keep[k + 1:end + 1] = False
-        run_id[k + 1:end + 2] = run_id[k] if bridge else run_id[k] + 1
-        k = end + 1
-    sizes = np.bincount(run_id[keep])
-    keep &= run_id == int(np.argmax(sizes))
+    cuts = np.flatnonzero(broken) + 1  # a run starts after every broken step
+    runs = [list(r) for r in np.split(np.arange(K), cuts)]
+    fine = ~broken
+
+    def bridges(a: int, c: int) -> bool:
+        """Whether the step from frame ``a`` to frame ``c`` (positions) fits the turn around ``a``."""
+        gap = int(idx[c] - idx[a])
+        if gap > opts.max_step_gap + opts.break_max_bridged_frames:
+            return False
+        step = np.degrees(so3.axis_angle_from_matrix(so3.relative(R[c], R[a])))
+        return residual(step, gap, min(a, len(v) - 1), fine & judged) <= tol
+
+    joined = [runs[0]]
+    i = 1
+    while i < len(runs):
+        skipped, nxt = 0, None
+        for j in range(i + 1, len(runs)):  # drop runs[i:j] if the step across them fits
+            skipped += len(runs[j - 1])
+            if skipped > opts.break_max_bridged_frames:
+                break
+            if bridges(joined[-1][-1], runs[j][0]):
+                nxt = j
+                break
+        if nxt is None:
+            joined.append(runs[i])
+            i += 1
+        else:
+            joined[-1] = joined[-1] + runs[nxt]
+            i = nxt + 1
+    best = max(joined, key=len)  # the first of the largest
+    keep[:] = False
+    keep[best] = True
     stats["frames_inconsistent"] = int(K - keep.sum())
     return keep, stats
 
@@ -216,8 +239,9 @@ def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts
     relative angle grows with frame distance until the turn's half); well below 1 when the
     reconstruction drifts or folds back. None when no pair qualifies.
 
-    The path is summed over chords of about ``path_ratio_chord_deg`` (``s`` frames, from the
-    median step), each counted per frame: the angle from frame ``k`` to frame ``k + s``, over ``s``.
+    The path is summed over chords of about ``path_ratio_chord_deg`` (``s`` registered steps,
+    from the median step), each counted per step: the angle from registered frame ``k`` to
+    ``k + s`` (within its chain), over ``s``.
     Summing single steps instead lets every pose's jitter lengthen its two steps, so a right clip
     of 4-6° steps with 1-2° of jitter sums to 10-25% more than it turned and scores like a
     folded one; along a chord the jitter is a small part of the angle."""

@@ -159,3 +159,40 @@ def test_a_run_cut_too_short_is_rejected_as_a_partial_clip():
     keep, _ = consistent_frames(R)
     reason, qa = check(int(keep.sum()), 40, 0.5, R[keep], frame_indices=np.flatnonzero(keep))
     assert qa["failed_check"] == "turn_span_deg" and "in one consistent run" in reason
+
+
+def test_a_break_across_a_registration_gap_is_one_angle_not_one_per_frame():
+    # frames 0-19 and 22-47 registered, the second run turned a further 26 degrees: a wrong
+    # relative pose across a 3-frame gap is still 26 degrees, not 26 / 3 per frame
+    frames = np.concatenate([np.arange(0, 20), np.arange(22, 48)])
+    R = _turn(frames, 4.5)
+    R[20:] = so3.rot_x(np.full(len(frames) - 20, np.radians(26.0))) @ R[20:]
+    keep, stats = consistent_frames(R, frames)
+    assert stats["break_steps"] == 1 and np.flatnonzero(~keep).tolist() == list(range(20))
+    # the same gap without the offset is no break
+    assert consistent_frames(_turn(frames, 4.5), frames)[0].all()
+
+
+@pytest.mark.parametrize("bad", [1, 2, 3])
+def test_a_few_misregistered_frames_in_a_row_are_dropped_alone(bad):
+    R = _turn(np.arange(40), 5.0)
+    R[20:20 + bad] = so3.rot_x(np.full(bad, np.radians(30.0))) @ R[20:20 + bad]
+    keep, _ = consistent_frames(R)
+    assert np.flatnonzero(~keep).tolist() == list(range(20, 20 + bad))
+
+
+def test_frames_between_two_different_breaks_are_not_bridged():
+    # frame 20 off by 30 degrees and every frame after it by 60: the step from frame 19 to 21
+    # does not fit, so the clip is cut there and the larger side (frames 0-19) is kept
+    R = _turn(np.arange(40), 5.0)
+    R[20] = so3.rot_x(np.radians(30.0)) @ R[20]
+    R[21:] = so3.rot_x(np.full(19, np.radians(60.0))) @ R[21:]
+    keep, stats = consistent_frames(R)
+    assert keep.tolist() == [True] * 20 + [False] * 20 and stats["break_steps"] == 2
+
+
+def test_a_bad_frame_in_a_short_clip_does_not_raise_its_own_tolerance():
+    R = _turn(np.arange(5), 5.0)
+    R[2] = so3.rot_x(np.radians(40.0)) @ R[2]
+    keep, _ = consistent_frames(R)
+    assert np.flatnonzero(~keep).tolist() == [2]
