@@ -290,8 +290,10 @@ def crossfit_run(entries: List[VideoEntry], args: argparse.Namespace, heldout: P
 
 def run_suffix(args: argparse.Namespace) -> str:
     """What sets a run's training apart from the default one, for its folder and results names:
-    ``-aug``, ``-lr<lr>``, ``-<key><value>`` per ``--stage1`` setting (e.g. ``-upright_weight1``)."""
+    ``-aug``, ``-lr<lr>``, ``-img<side>`` for an input side other than 48, ``-<key><value>`` per
+    ``--stage1`` setting (e.g. ``-upright_weight1``)."""
     return (("-aug" if args.augment else "") + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
+            + ("" if args.image_size == 48 else f"-img{args.image_size}")
             + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}" for k, v in sorted(args.stage1.items())))
 
 
