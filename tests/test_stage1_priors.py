@@ -90,26 +90,6 @@ def test_clip_groups_are_distinct_frames_of_one_clip_and_seeded():
     assert clip_groups(vids, 4, 5, seed=0, epoch=0).shape == (10, 4)
 
 
-def test_a_curriculum_keeps_early_groups_near_each_other_and_ends_on_the_whole_clip():
-    from acciturn_data.baseline.stages import _GroupSampler, clip_groups, curriculum_span
-
-    vids = ["a"] * 40 + ["b"] * 24
-    assert [curriculum_span(0.25, e, 4) for e in range(4)] == [0.25, 0.5, 0.75, 1.0]
-    assert curriculum_span(1.0, 0, 4) == 1.0 and curriculum_span(0.25, 0, 1) == 1.0
-    sampler = _GroupSampler(vids, 4, 30, seed=0, curriculum_start=0.25, epochs=4)
-    first = sampler.epoch(0)
-    for row in first:  # within a window of ceil(0.25 n) consecutive frames of the clip
-        n = 40 if vids[row[0]] == "a" else 24
-        assert row.max() - row.min() < int(np.ceil(0.25 * n))
-    spread = lambda g: np.mean([r.max() - r.min() for r in g])  # noqa: E731
-    assert spread(first) < spread(sampler.epoch(3)) / 2
-    # the last epoch, and no curriculum, draw exactly the groups of the plain sampler
-    np.testing.assert_array_equal(sampler.epoch(3), clip_groups(vids, 4, 30, seed=0, epoch=3))
-    np.testing.assert_array_equal(_GroupSampler(vids, 4, 30, seed=0).epoch(0), clip_groups(vids, 4, 30, seed=0, epoch=0))
-    with pytest.raises(ConfigError, match="curriculum_start"):
-        TrainConfig.checked(tiny_train(curriculum_start=0.0))
-
-
 def test_groups_train_every_pair_of_a_group(tmp_path):
     """frames_per_clip=4: items are (4, 3, S, S) crops of one clip; the loss of a group whose
     predictions are right up to one rotation is ~0 and is not for a wrong one."""

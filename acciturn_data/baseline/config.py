@@ -49,9 +49,6 @@ class TrainConfig:
     # stage 1: frames of one clip per item; 2 is the paper's pairs (cfg.pairs), k > 2 a group of k
     # frames whose k(k-1)/2 pairs all enter the relative loss (batch_size then counts groups)
     frames_per_clip: int = 2
-    # stage 1 with groups (frames_per_clip > 2): a group spans at most this share of its clip in
-    # the first epoch, growing linearly to the whole clip in the last (near pairs first); 1: off
-    curriculum_start: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.pairs, PairOptions):  # the JSON form: missing keys keep their defaults
@@ -92,8 +89,6 @@ class TrainConfig:
                 raise ConfigError(f"{prefix}{key}: {getattr(cfg, key)} must be at least 1")
         if cfg.frames_per_clip < 2:
             raise ConfigError(f"{prefix}frames_per_clip: {cfg.frames_per_clip} must be at least 2 (a pair)")
-        if not 0.0 < cfg.curriculum_start <= 1.0:
-            raise ConfigError(f"{prefix}curriculum_start: {cfg.curriculum_start} must lie in (0, 1]")
         if not cfg.upright_weight >= 0.0:
             raise ConfigError(f"{prefix}upright_weight: {cfg.upright_weight} must be a non-negative weight")
         if not 0.0 <= cfg.color_jitter < 1.0:
@@ -116,7 +111,7 @@ RESUMABLE_CHANGES = ("num_workers", "checkpoint_every")
 
 # the settings only one stage uses; a run's config.json leaves out those of the other stage
 STAGE_ONLY_FIELDS: Dict[str, Tuple[str, ...]] = {
-    "stage1": ("pair_flip", "pairs", "upright_weight", "frames_per_clip", "curriculum_start"),
+    "stage1": ("pair_flip", "pairs", "upright_weight", "frames_per_clip"),
     "stage2": ("max_cali_err", "flip", "max_inplane_deg"),
 }
 

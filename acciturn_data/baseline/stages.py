@@ -64,24 +64,18 @@ class PairItems(torch.utils.data.Dataset):
         return to_tensor(ia, cfg.image_size), to_tensor(ib, cfg.image_size), t(Ra), t(Rb), t(ua), t(ub)
 
 
-def clip_groups(video_ids: Any, k: int, per_clip: Optional[int], seed: int, epoch: int,
-                span: float = 1.0) -> np.ndarray:
+def clip_groups(video_ids: Any, k: int, per_clip: Optional[int], seed: int, epoch: int) -> np.ndarray:
     """An epoch's groups of ``k`` distinct frames of one clip, ``(G, k)`` dataset positions:
     per clip (clips of fewer than ``k`` frames have none) ``per_clip`` groups (None: one per
-    ``k`` of its frames), each ``k`` frames drawn without replacement from a window of
-    ``max(k, ceil(span · n))`` consecutive of the clip's ``n`` frames (dataset order, which is
-    frame order) placed at random; ``span`` 1: the whole clip. All groups shuffled. A function
-    of ``(seed, epoch, span)``."""
+    ``k`` of its frames), each ``k`` frames drawn without replacement; all groups shuffled. A
+    function of ``(seed, epoch)``."""
     groups = []
     for c, (vid, idx) in enumerate(sorted(group_positions(list(video_ids)).items())):
         if len(idx) < k:
             continue
         rng = np.random.default_rng([seed, epoch, c, 7])
-        idx = np.asarray(idx)
-        width = min(len(idx), max(k, int(np.ceil(span * len(idx)))))
         for _ in range(per_clip if per_clip is not None else len(idx) // k):
-            start = int(rng.integers(0, len(idx) - width + 1)) if width < len(idx) else 0
-            groups.append(rng.choice(idx[start:start + width], size=k, replace=False))
+            groups.append(rng.choice(idx, size=k, replace=False))
     if not groups:
         return np.zeros((0, k), dtype=np.int64)
     out = np.stack(groups).astype(np.int64)
@@ -190,7 +184,7 @@ class Stage1(Stage):
     def sampler(self, ds: Any, cfg: TrainConfig) -> Any:
         if cfg.frames_per_clip > 2:
             per_clip = None if cfg.pairs.pairs_per_video is None else max(1, round(2 * cfg.pairs.pairs_per_video / cfg.frames_per_clip))
-            return _GroupSampler(ds.video_ids, cfg.frames_per_clip, per_clip, cfg.seed, cfg.curriculum_start, cfg.epochs)
+            return _GroupSampler(ds.video_ids, cfg.frames_per_clip, per_clip, cfg.seed)
         return PairSampler.from_dataset(ds, options=cfg.pairs, seed=cfg.seed, rank=0, world_size=1)
 
     def epoch_order(self, sampler: Any, epoch: int) -> np.ndarray:
@@ -226,24 +220,14 @@ class Stage1(Stage):
         return rotation_from_6d(output.double()).numpy()
 
 
-def curriculum_span(start: float, epoch: int, epochs: int) -> float:
-    """The share of a clip that groups span in ``epoch`` (0-based) of ``epochs``: ``start`` in
-    the first, growing linearly to 1 in the last (near pairs first, then far ones)."""
-    return 1.0 if epochs <= 1 or start >= 1.0 else start + (1.0 - start) * min(epoch, epochs - 1) / (epochs - 1)
-
-
 class _GroupSampler:
-    """The epoch order of groups (:func:`clip_groups`) for ``frames_per_clip > 2``, spanning
-    :func:`curriculum_span` of their clip."""
+    """The epoch order of groups (:func:`clip_groups`) for ``frames_per_clip > 2``."""
 
-    def __init__(self, video_ids: Any, k: int, per_clip: Optional[int], seed: int, curriculum_start: float = 1.0,
-                 epochs: int = 1) -> None:
+    def __init__(self, video_ids: Any, k: int, per_clip: Optional[int], seed: int) -> None:
         self.video_ids, self.k, self.per_clip, self.seed = list(video_ids), k, per_clip, seed
-        self.curriculum_start, self.epochs = curriculum_start, epochs
 
     def epoch(self, epoch: int) -> np.ndarray:
-        return clip_groups(self.video_ids, self.k, self.per_clip, self.seed, epoch,
-                           curriculum_span(self.curriculum_start, epoch, self.epochs))
+        return clip_groups(self.video_ids, self.k, self.per_clip, self.seed, epoch)
 
 
 class Stage2(Stage):
