@@ -102,9 +102,9 @@ class QAOptions:
     # a clip with fewer than min_registered_share of its frames registered ships them when they pass
     # every check and span at least this turn (degrees, over linked steps)
     min_partial_turn_deg: float = 90.0
-    # a step whose rotation vector (degrees per frame) differs from the median of its neighbours'
-    # by more than max(break_step_deg, break_step_ratio · median step) breaks the chain of poses
-    # (see consistent_frames)
+    # a step across g frames whose rotation vector differs from g times its neighbours' median
+    # per-frame vector by more than max(break_step_deg, break_step_ratio · median step per frame)
+    # degrees breaks the chain of poses (see consistent_frames)
     break_step_deg: float = 10.0
     break_step_ratio: float = 2.0
     break_max_bridged_frames: int = 3  # misregistered frames dropped alone when the step across them fits
@@ -135,13 +135,6 @@ def _steps(R: np.ndarray, frame_indices: np.ndarray, max_gap: int
     pair = np.nonzero((gaps >= 1) & (gaps <= max_gap))[0]
     rel = so3.relative(R[pair + 1], R[pair])  # camera k-1 to camera k
     return pair, so3.angle_of(rel), gaps[pair], rel
-
-
-def _step_vectors(R: np.ndarray, frame_indices: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """``(v, gaps)``: rotation vectors (degrees, camera frame) of the steps ``R_k R_{k-1}ᵀ``
-    between consecutive registered frames ``(K-1, 3)``, and their gaps in frames ``(K-1,)``."""
-    gaps = np.maximum(np.diff(frame_indices), 1)
-    return np.degrees(so3.axis_angle_from_matrix(so3.relative(R[1:], R[:-1]))), gaps
 
 
 def _local_median(v: np.ndarray, k: int, usable: np.ndarray, half_window: int = 5) -> Optional[np.ndarray]:
@@ -179,8 +172,11 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     stats: Dict[str, Any] = {"break_steps": 0, "max_step_residual_deg": 0.0, "frames_inconsistent": 0}
     if K < 4:
         return keep, stats
-    v, gaps = _step_vectors(R, idx)
-    judged = gaps <= opts.max_step_gap
+    pair, _, pair_gaps, rel = _steps(R, idx, opts.max_step_gap)  # the steps judged; the others are not
+    judged = np.zeros(K - 1, dtype=bool)
+    judged[pair] = True
+    v, gaps = np.zeros((K - 1, 3)), np.ones(K - 1, dtype=int)
+    v[pair], gaps[pair] = np.degrees(so3.axis_angle_from_matrix(rel)), pair_gaps  # rotation vectors, degrees
     per_frame = v / gaps[:, None]
 
     def residual(step: np.ndarray, gap: int, k: int, usable: np.ndarray) -> float:
@@ -197,7 +193,7 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
         return keep, stats
     cuts = np.flatnonzero(broken) + 1  # a run starts after every broken step
     runs = [list(r) for r in np.split(np.arange(K), cuts)]
-    fine = ~broken
+    fine = judged & ~broken
 
     def bridges(a: int, c: int) -> bool:
         """Whether the step from frame ``a`` to frame ``c`` (positions) fits the turn around ``a``."""
@@ -205,7 +201,7 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
         if gap > opts.max_step_gap + opts.break_max_bridged_frames:
             return False
         step = np.degrees(so3.axis_angle_from_matrix(so3.relative(R[c], R[a])))
-        return residual(step, gap, min(a, len(v) - 1), fine & judged) <= tol
+        return residual(step, gap, min(a, len(v) - 1), fine) <= tol
 
     joined = [runs[0]]
     i = 1
@@ -252,13 +248,13 @@ def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts
     linked[pair] = True
     chain = np.concatenate([[0], np.cumsum(~linked)])  # frames with the same chain id are linked
     s = max(1, int(round(opts.path_ratio_chord_deg / max(float(np.median(angle_deg)), 1e-6))))
-    per_frame = np.zeros(K - 1)  # the turn per frame of the chord starting at each linked frame
+    per_step = np.zeros(K - 1)  # the turn per registered step of the chord starting at each linked frame
     for k in pair:
         end = min(k + s, K - 1)
         while end > k + 1 and chain[end] != chain[k]:  # a chord stays within its chain
             end -= 1
-        per_frame[k] = so3.angle_of(so3.relative(R[end], R[k])) / (end - k)
-    path = np.concatenate([[0.0], np.cumsum(per_frame)])
+        per_step[k] = so3.angle_of(so3.relative(R[end], R[k])) / (end - k)
+    path = np.concatenate([[0.0], np.cumsum(per_step)])
     ratios = []
     for a in range(K):
         b = np.arange(a + 1, K)
