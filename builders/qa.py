@@ -157,7 +157,8 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     poses with a wrong relative pose (a front/rear flip, misregistered frames). A wrong relative
     pose is one angle whatever the gap, so the difference is in degrees, not per frame. Poses on
     either side are each right; together they are off by the break. Steps across more than
-    ``max_step_gap`` frames are not judged (the turn may pass half a revolution there).
+    ``max_step_gap`` frames are not judged (the turn may pass half a revolution there), nor is a
+    step with no judged step among its ±5 neighbours (nothing to compare it with).
 
     The rotations are cut at every break into runs. A run of at most
     ``break_max_bridged_frames`` frames between two others is dropped when the step from the run
@@ -184,6 +185,8 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
         return math.inf if m is None else float(np.linalg.norm(step - gap * m))
 
     res = np.array([residual(v[k], gaps[k], k, judged) if judged[k] else 0.0 for k in range(len(v))])
+    judged &= np.isfinite(res)  # a step with no judged neighbour has nothing to be judged against
+    res[~judged] = 0.0
     calm = judged & (res <= opts.break_step_deg)  # the turn per frame from steps that are no break
     norms = np.linalg.norm(per_frame[calm if calm.any() else judged], axis=1) if judged.any() else np.zeros(1)
     tol = max(opts.break_step_deg, opts.break_step_ratio * float(np.median(norms)))

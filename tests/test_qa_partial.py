@@ -196,3 +196,17 @@ def test_a_bad_frame_in_a_short_clip_does_not_raise_its_own_tolerance():
     R[2] = so3.rot_x(np.radians(40.0)) @ R[2]
     keep, _ = consistent_frames(R)
     assert np.flatnonzero(~keep).tolist() == [2]
+
+
+def test_a_step_with_no_judged_neighbour_is_not_judged():
+    # frames 70 and 71 are one step apart, but every step within five of theirs spans more than
+    # max_step_gap frames: nothing to compare the step with, so it is no break
+    frames = np.concatenate([np.arange(0, 20), [30, 40, 50, 60, 70, 71]])
+    keep, stats = consistent_frames(_turn(frames, 3.0), frames)
+    assert keep.all() and stats["break_steps"] == 0 and np.isfinite(stats["max_step_residual_deg"])
+    # the same step among judged neighbours is judged: turned 30 degrees off, it breaks
+    frames = np.arange(0, 30)
+    R = _turn(frames, 3.0)
+    R[29] = so3.rot_x(np.radians(30.0)) @ R[29]
+    keep, stats = consistent_frames(R, frames)
+    assert np.flatnonzero(~keep).tolist() == [29] and stats["break_steps"] == 1
