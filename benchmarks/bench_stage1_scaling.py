@@ -241,17 +241,12 @@ def scaling_run(n: int, entries: List[VideoEntry], args: argparse.Namespace, hel
     tag = (f"N{n}" if steps == 1000 else f"N{n}-s{steps}") + run_suffix(args)  # 1000: the default budget
     release = write_entries(out / f"release-N{n}", entries[:n], f"stage1-scaling-n{n}",
                             {"study": "stage1-scaling", "n_clips": n, **_data_settings(args)})
-    pre = None
-    if args.fractal is not None:
-        pre = fractal_backbone(out / f"fractal-{fractal_suffix(args)}", args)
-        args = argparse.Namespace(**{**vars(args), "stage1": {**args.stage1, "init": str(pre["checkpoint"])}})
     tr = train_stage1(release, out / f"run-{tag}", args, steps)
     fn = model_fn(tr["checkpoint"])
     p = predict_release_split(fn, release, "train")
     cali = clip_calibration_errors(p)
     return {"n_clips": n, "n_frames": int(len(p["R_pred"])), "steps": tr["steps"], "batch_pairs": args.batch,
-            "wall_s": tr["s"], "fractal_pretraining": pre and {k: v for k, v in pre.items() if k != "checkpoint"},
-            "heldout": heldout_scores(fn, heldout, out / f"eval-{tag}", args.heldout_cal),
+            "wall_s": tr["s"], "heldout": heldout_scores(fn, heldout, out / f"eval-{tag}", args.heldout_cal),
             "train_cali_err_deg": quantiles(cali.values()), "train_cali_err_per_clip": cali,
             "train_images_one_global_rotation": shared_frame_scores(p)}
 
@@ -293,33 +288,13 @@ def crossfit_run(entries: List[VideoEntry], args: argparse.Namespace, heldout: P
                                                      "in_sample_deg": in_sample[v], "cross_fit_deg": cross[v]} for v in ids]}
 
 
-def fractal_backbone(run: Path, args: argparse.Namespace) -> Dict[str, Any]:
-    """Formula-driven pretraining (:mod:`acciturn_data.baseline.fractals`) of stage 1's backbone
-    at its input size, ``args.fractal`` overriding :class:`FractalOptions`; its checkpoint becomes
-    stage 1's ``init``. Returns the checkpoint and the pretraining's own record."""
-    from acciturn_data.baseline.fractals import FractalOptions, pretrain
-
-    opts = FractalOptions(**{"backbone": args.stage1.get("backbone", "resnet18"), "image_size": args.image_size,
-                             "seed": args.seed, **args.fractal})
-    ck = pretrain(run, opts)
-    return {"checkpoint": ck, **json.loads((run / "pretrain.json").read_text())}
-
-
-def fractal_suffix(args: argparse.Namespace) -> str:
-    """``fractal`` and ``-<key><value>`` per ``--fractal`` setting (e.g. ``fractal-steps2000``)."""
-    return "fractal" + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}"
-                               for k, v in sorted((args.fractal or {}).items()))
-
-
 def run_suffix(args: argparse.Namespace) -> str:
     """What sets a run's training apart from the default one, for its folder and results names:
     ``-aug``, ``-lr<lr>``, ``-img<side>`` for an input side other than 48, ``-<key><value>`` per
-    ``--stage1`` setting (e.g. ``-upright_weight1``), ``-fractal...`` with ``--fractal``."""
-    stage1 = {k: v for k, v in args.stage1.items() if k != "init"}
+    ``--stage1`` setting (e.g. ``-upright_weight1``)."""
     return (("-aug" if args.augment else "") + ("" if args.lr == 1e-3 else f"-lr{args.lr:g}")
             + ("" if args.image_size == 48 else f"-img{args.image_size}")
-            + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}" for k, v in sorted(stage1.items()))
-            + ("" if args.fractal is None else "-" + fractal_suffix(args)))
+            + "".join(f"-{k}{v:g}" if isinstance(v, (int, float)) else f"-{k}{v}" for k, v in sorted(args.stage1.items())))
 
 
 def _data_settings(args: argparse.Namespace) -> Dict[str, Any]:
@@ -422,16 +397,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     ap.add_argument("--stage1", default="{}", metavar="JSON",
                     help='stage-1 TrainConfig settings, e.g. \'{"upright_weight": 1, "frames_per_clip": 8, "batch_size": 4}\' '
                          "(runs and results are named after them)")
-    ap.add_argument("--fractal", default=None, metavar="JSON",
-                    help='pretrain the backbone on formula-driven fractal images first (FractalDB), e.g. '
-                         '\'{"steps": 2000}\'; keys are FractalOptions settings')
     args = ap.parse_args(argv)
-    if args.fractal is not None:
-        try:
-            args.fractal = json.loads(args.fractal)
-            assert isinstance(args.fractal, dict)
-        except (ValueError, AssertionError):
-            ap.error(f"--fractal must be a JSON object of FractalOptions settings, got {args.fractal!r}")
     try:
         args.stage1 = json.loads(args.stage1)
         assert isinstance(args.stage1, dict)

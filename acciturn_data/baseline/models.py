@@ -215,23 +215,6 @@ class PoseContrastNet(nn.Module):
         return {"logits": [c(h) for c in self.cls], "offsets": [r(h) for r in self.reg]}
 
 
-BACKBONE_PRETRAINING = ("fractaldb",)  # checkpoint stages whose backbone alone is an init (see .fractals)
-
-
-def pretrained_backbone(state: Dict[str, Any], backbone: str, path: Path) -> Dict[str, Any]:
-    """The backbone's weights from a backbone pretraining checkpoint ``state`` (its ``model``
-    entries under ``backbone.``); one made for another backbone is a one-line ``CheckpointError``."""
-    config = state.get("config")
-    made_for = config.get("backbone") if isinstance(config, dict) else None
-    if made_for != backbone:
-        raise CheckpointError(f"{path}: pretrained for backbone {made_for!r}, this run's backbone is {backbone!r} "
-                              "(set backbone to match, or pretrain again)")
-    weights = state.get("model")
-    if not isinstance(weights, dict):
-        raise CheckpointError(f"{path}: a {state.get('stage')} pretraining checkpoint without its model's weights")
-    return {k[len("backbone."):]: v for k, v in weights.items() if str(k).startswith("backbone.")}
-
-
 def build_model(stage: str, backbone: str, init: str = "imagenet", weights_path: Optional[str] = None) -> nn.Module:
     """Model for ``stage`` (``stage1`` | ``stage2``); ``init`` may also be the path of a
     checkpoint (its ``model`` weights, or a bare state dict); a file that is missing, not a
@@ -246,9 +229,6 @@ def build_model(stage: str, backbone: str, init: str = "imagenet", weights_path:
         state = read_weights(path, "not a checkpoint to initialise from")
         model = cls(backbone, "random")
         weights = state["model"] if isinstance(state, dict) and "model" in state else state
-        if isinstance(state, dict) and state.get("stage") in BACKBONE_PRETRAINING:
-            load_into(model.backbone, pretrained_backbone(state, backbone, path), path, f"a {backbone} backbone")
-            return model
         load_into(model, weights, path, f"a {stage} {backbone} model")
         return model
     return cls(backbone, init, weights_path)
