@@ -361,8 +361,10 @@ def write_release(
     shard_sets: Dict[str, _ShardSet] = {}
     try:
         rows, video_rows, split_counts = _write_shards(tmp, entries, shard_sets, shard_target_bytes)
-        pq.write_table(pa.Table.from_pylist(rows, schema=INDEX_SCHEMA), tmp / INDEX)
-        pq.write_table(pa.Table.from_pylist(video_rows, schema=VIDEO_SCHEMA), tmp / VIDEOS)
+        # zstd, not pyarrow's default snappy: every open reads the index whole (its sha256 is
+        # checked), and its hex checksums, a third of it, shrink by half only under an entropy coder
+        pq.write_table(pa.Table.from_pylist(rows, schema=INDEX_SCHEMA), tmp / INDEX, compression="zstd")
+        pq.write_table(pa.Table.from_pylist(video_rows, schema=VIDEO_SCHEMA), tmp / VIDEOS, compression="zstd")
         manifest = {
             "format": "acciturn-data",
             "name": name,
