@@ -199,6 +199,7 @@ def test_killed_build_resumes_to_the_same_release_and_ray_matches(tmp_path):
     assert file_hashes(ref) == file_hashes(via_ray)
 
 
+@pytest.mark.slow  # 1.5 minutes; the same renders without intrinsics (test_unknown_intrinsics.py) stay in the default suite
 def test_synthetic_textured_accuracy(tmp_path):
     """≥ 3 meshes, 100 frames, 3°/frame, photo backgrounds, static-background segmentation."""
     recipe = json.loads(_recipe(tmp_path, [("box", "box", "photo:chelsea", "train"), ("duck", "duck", "photo:astronaut", "train"),
