@@ -42,7 +42,11 @@ smooth, consistent turn of the wrong size that the checks above accept):
   stays below ``min_given_focal_error_slope``) *and* either leaves the rotations as they were (the
   turn per frame changes by at most ``max_given_focal_free_turn_change``) or lowers the error by
   less than ``min_given_focal_error_gain`` (a free focal that drifts on a flat cost). Otherwise the
-  given intrinsics disagree with the images and the rotations depend on them. Measured on renders
+  given intrinsics disagree with the images and the rotations depend on them. A free focal more
+  than ``max_given_focal_free_ratio`` away either way is disagreement whatever the error: on the
+  nearly orthographic views of a small object, a depth-reversed model (the object turning the
+  other way, 90° off on synthetic-cars) fits the tracks about as well, and only with a focal 5-10x
+  the given one; right clips of the same builds moved it at most 3.3x, so the bound is 4. Measured on renders
   and templeSparseRing: true focals that drift when freed gave error drops of 0.2-2.8%, slopes
   0.005-0.03 and, where the drop exceeded 1%, turn changes of 1%; focals given at half the truth
   gave drops of 2.8-65%, slopes 0.04-1.0 and turn changes of 5.4-26%.
@@ -79,6 +83,9 @@ class QAOptions:
     min_focal_perturb_turn_change_deg: float = 0.02  # below this absolute change the turn counts as stable
     max_focal_perturb_focal_change: float = 0.1  # relative; a focal that does not return is not determined
     max_given_focal_disagreement: float = 0.25
+    # a given focal that, set free, moves further than this factor either way is not the model's
+    # camera, whatever the error says (a depth-reversed model fits only a far longer focal)
+    max_given_focal_free_ratio: float = 4.0
     # reprojection-error drop per unit of |ln(focal ratio)| that makes a moved free focal evidence
     min_given_focal_error_slope: float = 0.06
     max_given_focal_free_turn_change: float = 0.045  # relative change of the turn per frame, focal set free
@@ -321,8 +328,9 @@ class CameraChecks:
     * unknown camera, bundle adjustment with the focal *fixed* at ``f·a`` and ``f/a``
       (``fixed_focal_factor``, kept in the plausible range): of the two refits, the one that
       explains the images best gives ``fixed_focal_px`` (source frame), ``fixed_focal_error_ratio``
-      (its mean reprojection error over the model's) and ``fixed_focal_turn_change`` (the relative
-      change of the turn per frame). ``num_observations`` is the model's count of 2D
+      (its mean reprojection error over the model's, each point's error capped at the mapper's
+      filter threshold: ``builders.sfm.checks.fit_error_px``) and ``fixed_focal_turn_change``
+      (the relative change of the turn per frame). ``num_observations`` is the model's count of 2D
       observations ``n``; :attr:`fixed_focal_chi2` ``= 2 n (ratio² - 1)`` is the rise of the
       squared reprojection error in units of the model's own noise per coordinate (the mean
       squared error over two), the likelihood-ratio statistic of the two focals under independent
@@ -418,6 +426,11 @@ def camera_problem(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional
         return "given_focal_free_error_gain", (
             f"the given intrinsics could not be checked: with the focal set free, bundle adjustment "
             f"diverged (reprojection error x{1 - gain:.1f})")
+    if ratio is not None and abs(math.log(ratio)) > math.log(opts.max_given_focal_free_ratio):
+        return "given_focal_free_ratio", (
+            f"the given intrinsics disagree with the model: set free, bundle adjustment moves the focal "
+            f"from {focal:.0f} px to {ratio * focal:.0f} px (x{ratio:.2f}; beyond x{opts.max_given_focal_free_ratio:g} "
+            f"either way the model fits another camera)")
     turn_change = c.given_focal_free_turn_change if c.given_focal_free_turn_change is not None else 1.0
     if (ratio is not None and abs(ratio - 1) > opts.max_given_focal_disagreement
             and (gain / abs(math.log(ratio)) >= opts.min_given_focal_error_slope

@@ -1,8 +1,9 @@
 """A real SfM chain break through ``acciturn build`` (K withheld): a procedural car of the
-synthetic-cars recipe whose model joins two right runs of poses by a wrong relative pose (a 26°
-step among 4.4° ones, which every other check passes: before the cut the clip shipped at a 6.8°
-median error). The build cuts the clip at the break and ships the larger run as a partial clip,
-counted in the clip's result, its video row and the build report."""
+synthetic-cars recipe whose model, under COLMAP's squared loss, joins two right runs of poses by a
+wrong relative pose (a 26° step among 4.4° ones, which every other check passes: before the cut
+the clip shipped at a 6.8° median error). The build cuts the clip at the break and ships the
+larger run as a partial clip, counted in the clip's result, its video row and the build report.
+With the default robust last bundle adjustment the same clip has no break and ships whole."""
 
 import json
 
@@ -23,18 +24,28 @@ CAR = {"clip_id": "car_0017_562590", "mesh": "car:562590", "texture": "instance"
        "seed": 198286026, "category": "car", "radius": 0.778, "heading": 90.0, "split": "train"}
 
 
-@pytest.fixture(scope="module")
-def broken_build(tmp_path_factory):
-    root = tmp_path_factory.mktemp("break")
+def _build(root, **sfm):
     recipe = root / "recipe.json"
     recipe.write_text(json.dumps({
         "name": "break", "version": "0.1.0", "license": "CC0-1.0", "intrinsics": "withheld", "synthetic": [CAR],
         "config": {"segmenter": "static-background", "crop_size": 224,
-                   "sfm": {"features": "sift", "overlap": 10, "num_threads": 1}}}))
+                   "sfm": {"features": "sift", "overlap": 10, "num_threads": 1, **sfm}}}))
     rel = build(str(recipe), root / "out", workers=1)
     result = json.loads((root / "out.work" / CAR["clip_id"] / "result.json").read_text())
     report = json.loads((root / "out.work" / "report" / "build_report.json").read_text())
     return rel, result, report
+
+
+@pytest.fixture(scope="module")
+def broken_build(tmp_path_factory):
+    return _build(tmp_path_factory.mktemp("break"), robust_loss_px=0.0)  # COLMAP's squared loss: the break
+
+
+def test_the_robust_last_adjustment_removes_the_break(tmp_path):
+    _, r, _ = _build(tmp_path)
+    assert r["status"] == "ok", r["reason"]
+    assert r["qa"]["break_steps"] == 0 and r["frames_inconsistent"] == 0 and len(r["frames"]) == 48, r["qa"]
+    assert r["gt_error_deg"]["median"] <= 3.0, r["gt_error_deg"]
 
 
 def test_the_clip_is_cut_at_the_break_and_the_larger_run_ships_right(broken_build):

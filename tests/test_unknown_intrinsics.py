@@ -104,6 +104,10 @@ CAMERA_CASES = [  # (given, checks, expected substring of the reason or None, wh
     (True, dict(given_focal_free_ratio=1.97, given_focal_free_error_gain=0.028, given_focal_free_turn_change=0.054), "disagree",
      "weak evidence in the error, but the rotations move with the focal"),
     (True, dict(given_focal_free_ratio=1.1), None, "a given focal within 25%"),
+    (True, dict(given_focal_free_ratio=5.3, given_focal_free_error_gain=0.036, given_focal_free_turn_change=0.034),
+     "fits another camera", "a depth-reversed model: the free focal runs 5x long on a flat cost"),
+    (True, dict(given_focal_free_ratio=0.2, given_focal_free_error_gain=0.001, given_focal_free_turn_change=0.0),
+     "fits another camera", "a free focal 5x short, whatever the error"),
     (True, dict(fov_deg=150.0), None, "a given camera is not second-guessed by its field of view"),
 ]
 

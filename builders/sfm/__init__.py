@@ -30,6 +30,8 @@ Stages, top to bottom:
   whose sequential model misses frames (this keeps rings with large gaps, such as Middlebury's
   templeRing, in one model; exhaustive matching adds only the pairs sequential matching left out,
   and the sequential model is not mapped when its matches link too few frames to win); focal restarts;
+* :mod:`.refine`: the model's last bundle adjustment under a Cauchy loss, whose settings the
+  checks' refits share;
 * :mod:`.checks`: whether the data determine the rotations (bundle adjustment re-run around the
   camera), as a typed :class:`builders.qa.CameraChecks`;
 * :mod:`.run`: the stages in order (:func:`run_sfm`);

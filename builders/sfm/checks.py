@@ -2,9 +2,10 @@
 
 Unknown camera: bundle adjustment restarted from the focal perturbed by ``±focal_perturbation``,
 and bundle adjustment with the focal fixed 1.5x away from it; given camera: the given focal set
-free. The changes of the per-frame turn (the median angle
-between consecutive frames) and of the focal length are recorded as a
-:class:`builders.qa.CameraChecks`, which QA judges.
+free. Every refit uses the loss of the model's own last adjustment
+(:func:`builders.sfm.refine.bundle_options`), so that it moves only as far as the data allow.
+The changes of the per-frame turn (the median angle between consecutive frames) and of the focal
+length are recorded as a :class:`builders.qa.CameraChecks`, which QA judges.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from ..intrinsics import SourceCamera, focal_from_fov, fov_from_focal
 from ..qa import CameraChecks, QAOptions, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
+from .refine import bundle_options, filter_max_reproj_error_px
 
 
 def _ordered_rotations(model) -> np.ndarray:
@@ -25,18 +27,18 @@ def _ordered_rotations(model) -> np.ndarray:
     return np.asarray([R[name] for name in sorted(R)], dtype=np.float64)
 
 
-def _ba_options(opts: SfmOptions, refine_focal: bool, distortion: bool):
-    """Bundle adjustment of the checks: principal point fixed, the focal free or not, the radial
-    term free when the camera has one, no summary printed."""
-    import pycolmap
-
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = refine_focal
-    ba.refine_principal_point = False
-    ba.refine_extra_params = distortion
-    ba.print_summary = False
-    ba.ceres.solver_options.num_threads = max(opts.num_threads, 1)
-    return ba
+def fit_error_px(model) -> float:
+    """The model's mean reprojection error as COLMAP reports it (the mean over its points of each
+    point's mean error, pixels of its camera), each point's error capped at the incremental
+    mapper's filter threshold: a refit that carries a few weakly seen points off (behind a camera,
+    where their error is unbounded) is judged by the points that stay, the carried ones counting
+    as outliers. Nothing is removed, so a model and its refits are compared over the same points."""
+    cap = filter_max_reproj_error_px()
+    errors = np.asarray([p.error for p in model.points3D.values()], dtype=np.float64)
+    if not errors.size:
+        return math.inf
+    errors[~np.isfinite(errors)] = cap
+    return float(np.minimum(errors, cap).mean())
 
 
 def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
@@ -52,7 +54,7 @@ def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     else:
         params[0] = start_focal_px
     cam.params = params
-    pycolmap.bundle_adjustment(m, _ba_options(opts, refine_focal=True, distortion=distortion))
+    pycolmap.bundle_adjustment(m, bundle_options(opts, refine_focal=True, distortion=distortion))
     return m
 
 
@@ -65,7 +67,7 @@ def _rebundle_fixed(model, opts: SfmOptions, focal_px: float, distortion: bool, 
     m = pycolmap.Reconstruction(model)
     (cam,) = m.cameras.values()
     start = model_focal(model)
-    ba = _ba_options(opts, refine_focal=False, distortion=distortion)
+    ba = bundle_options(opts, refine_focal=False, distortion=distortion)
     for k in range(1, steps + 1):
         params = list(cam.params)
         params[0] = start * (focal_px / start) ** (k / steps)
@@ -83,14 +85,14 @@ def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: flo
     f = model_focal(model)
     top = qa.max_fov_with_distortion_deg if camera.distortion else qa.max_fov_deg
     lo, hi = focal_from_fov(camera.width, top) * sigma, focal_from_fov(camera.width, qa.min_fov_deg) * sigma
-    err0 = max(float(model.compute_mean_reprojection_error()), 1e-12)
+    err0 = max(fit_error_px(model), 1e-12)
     best = None
     for factor in (qa.fixed_focal_factor, 1 / qa.fixed_focal_factor):
         target = min(max(f * factor, lo), hi)
         if abs(target / f - 1) < 0.2:
             continue
         m = _rebundle_fixed(model, opts, target, camera.distortion)
-        err = float(m.compute_mean_reprojection_error())
+        err = fit_error_px(m)
         ratio = err / err0 if math.isfinite(err) else math.inf
         change = abs(per_frame_turn_deg(_ordered_rotations(m)) / turn - 1)
         if best is None or ratio < best[1]:
@@ -113,8 +115,8 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, q
         free = _rebundle(model, opts, f, camera.distortion)
         checks.given_focal_free_ratio = model_focal(free) / f
         checks.given_focal_free_turn_change = abs(per_frame_turn_deg(_ordered_rotations(free)) / turn - 1)
-        fixed_err = float(model.compute_mean_reprojection_error())
-        checks.given_focal_free_error_gain = 1 - float(free.compute_mean_reprojection_error()) / max(fixed_err, 1e-12)
+        fixed_err = fit_error_px(model)
+        checks.given_focal_free_error_gain = 1 - fit_error_px(free) / max(fixed_err, 1e-12)
         return checks
     turn_changes, focal_changes = [], []
     for factor in (1 - opts.focal_perturbation, 1 + opts.focal_perturbation):

@@ -44,6 +44,10 @@ class SfmOptions:
     aliked_model: str = "aliked-n16"  # or aliked-n16rot (rotation-robust), both shipped
     seed: int = 0
     focal_perturbation: float = 0.2  # camera check: restart bundle adjustment from f·(1 ± this)
+    # scale (work-frame pixels) of the Cauchy loss of the last bundle adjustment and of the camera
+    # checks' refits (builders.sfm.refine); 0 keeps COLMAP's squared loss. On the synthetic-cars
+    # sets 0.35-0.7 px (about the median residual) all cut the median rotation error by a third.
+    robust_loss_px: float = 0.5
     # wall-clock seconds one clip's SfM may take; past it the clip is recorded "gave up: budget".
     # 240 s is 4x the 60 s worst case per 100 frames this stage is held to on 2 cores.
     time_budget_s: float = 240.0

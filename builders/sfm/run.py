@@ -1,4 +1,5 @@
-"""One clip's SfM in this process: features → matching and mapping → restarts → camera checks.
+"""One clip's SfM in this process: features → matching and mapping → robust last adjustment →
+camera checks → restarts (when doubtful) → leftovers registered.
 
 Use :func:`builders.sfm.isolated.run_sfm_isolated` from a builder.
 """
@@ -19,6 +20,7 @@ from .frames import attempts_in_source_frame, work_frame
 from .job import SfmJob, SfmOptions, SfmResult
 from .mapping import (BudgetSpent, attempt, map_sequential_then_exhaustive, model_focal, needs_restart,
                       register_leftovers, registered_rotations, restart)
+from .refine import robust_refit
 
 
 # no restart begins after this share of the clip's time budget: the model in hand and its camera
@@ -40,9 +42,10 @@ def run_sfm(job: SfmJob) -> SfmResult:
     mapped again, and the model registering more frames wins (the sequential one on ties: it has
     fewer wrong matches across symmetric sides); see
     :func:`builders.sfm.mapping.map_sequential_then_exhaustive`.
-    An unknown camera is then checked (:mod:`builders.sfm.checks`), and mapped again from other
-    priors (:func:`builders.sfm.mapping.restart`) only when it is doubtful: no model, an
-    implausible focal, or checks that QA would reject.
+    The chosen model is bundle-adjusted once more under a robust loss
+    (:mod:`builders.sfm.refine`). An unknown camera is then checked (:mod:`builders.sfm.checks`),
+    and mapped again from other priors (:func:`builders.sfm.mapping.restart`) only when it is
+    doubtful: no model, an implausible focal, or checks that QA would reject.
     """
     from PIL import Image  # noqa: F401  (Pillow before pycolmap)
     import pycolmap
@@ -64,20 +67,22 @@ def run_sfm(job: SfmJob) -> SfmResult:
         return SfmResult(False, f"gave up: budget ({exc}; sfm.time_budget_s allows more)", num_images=len(names),
                          timings_s=timings, camera=_camera_record(job.camera, frame.sigma, []))
     chosen = max(tried, key=lambda m: (m.registered, m.kind == "sequential"))
-    best = chosen.model
-    attempts = [attempt(best, frame.camera.focal_prior_px, frame.camera.focal_source)]
+    mapped = chosen.model
+    attempts = [attempt(mapped, frame.camera.focal_prior_px, frame.camera.focal_source)]
+    best = _robust(mapped, job, timings)
     refined = _checked(best, job, frame.sigma, timings)
     if needs_restart(best, frame.camera, job.qa) or _doubtful(refined, job.camera, job.qa):
         t1 = time.perf_counter()
         if chosen.kind != tried[-1].kind:  # the database holds the other matching: redo the winner's
             clear_matches(db_path)
             match(chosen.kind)
-        first = best
-        best, more = restart(db_path, job.image_dir, work / f"sparse-{chosen.kind}-restarts", frame.camera, opts, best,
-                             restart_deadline, job.qa)
+        # restarts compete with the model as mapped, before its robust refit, like with like
+        winner, more = restart(db_path, job.image_dir, work / f"sparse-{chosen.kind}-restarts", frame.camera, opts,
+                               mapped, restart_deadline, job.qa)
         attempts += more
         timings["mapping_restarts_s"] = time.perf_counter() - t1
-        if best is not first:
+        if winner is not mapped:
+            best = _robust(winner, job, timings)
             refined = _checked(best, job, frame.sigma, timings)
     if best is not None and best.num_reg_images() < len(names):
         t3 = time.perf_counter()
@@ -86,7 +91,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
         timings["mapping_leftovers_s"] = time.perf_counter() - t3
         if grown is not best:
             attempts.append(dict(attempt(grown, model_focal(best), "leftovers"), registered_before=best.num_reg_images()))
-            best, refined = grown, _checked(grown, job, frame.sigma, timings)
+            best = _robust(grown, job, timings)
+            refined = _checked(best, job, frame.sigma, timings)
     label = f"sequential-{opts.overlap}"
     if chosen.kind == "exhaustive":
         mapped_sequential = any(m.kind == "sequential" for m in tried)
@@ -100,6 +106,16 @@ def run_sfm(job: SfmJob) -> SfmResult:
     return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
                      mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
                      verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record)
+
+
+def _robust(model, job: SfmJob, timings: Dict[str, float]):
+    """:func:`builders.sfm.refine.robust_refit` of ``model`` under ``job``'s camera (focal free
+    when unknown) and options, its time added to ``timings["robust_adjustment_s"]``."""
+    t = time.perf_counter()
+    refit = robust_refit(model, job.opts, not job.camera.given, job.camera.distortion)
+    if refit is not model:
+        timings["robust_adjustment_s"] = timings.get("robust_adjustment_s", 0.0) + time.perf_counter() - t
+    return refit
 
 
 def _checked(model, job: SfmJob, sigma: float, timings: Dict[str, float]) -> Dict[str, Any]:
