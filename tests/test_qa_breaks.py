@@ -5,7 +5,9 @@ the clip shipped at a 6.8° median error). The build cuts the clip at the break 
 larger run as a partial clip, counted in the clip's result, its video row and the build report.
 With the default robust last bundle adjustment the same clip has no break and ships whole."""
 
+import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -46,6 +48,15 @@ def test_the_robust_last_adjustment_removes_the_break(tmp_path):
     assert r["status"] == "ok", r["reason"]
     assert r["qa"]["break_steps"] == 0 and r["frames_inconsistent"] == 0 and len(r["frames"]) == 48, r["qa"]
     assert r["gt_error_deg"]["median"] <= 3.0, r["gt_error_deg"]
+    # benchmarks/score_build.py scores the same build against the renders' truth
+    spec = importlib.util.spec_from_file_location("score_build", Path(__file__).parents[1] / "benchmarks" / "score_build.py")
+    score_build = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(score_build)
+    s = score_build.score(tmp_path / "out.work")
+    assert (s["clips"], s["shipped"], s["rejected"]) == (1, 1, [])
+    assert s["frames_right"] + s["frames_off"] == 48 and s["frames_right"] >= 44, s
+    assert s["median_clip_error_deg"] == pytest.approx(r["gt_error_deg"]["median"]) and s["shipped_above_5deg"] == []
+    assert abs(s["fov_bias_deg"]["mean"]) < 10.0 and s["sfm_s_per_100_frames"]["median"] > 0
 
 
 def test_the_clip_is_cut_at_the_break_and_the_larger_run_ships_right(broken_build):
