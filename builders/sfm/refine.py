@@ -21,7 +21,8 @@ from .job import SfmOptions
 def bundle_options(opts: SfmOptions, refine_focal: bool, distortion: bool):
     """pycolmap bundle-adjustment options of the clip: principal point fixed, the focal free or
     not, the radial term free when the camera has one, the loss of ``opts.robust_loss_px``
-    (squared when 0), no summary printed."""
+    (squared when 0), stopping when an iteration lowers the cost by under 1e-6 of it, no summary
+    printed."""
     import pycolmap
 
     ba = pycolmap.BundleAdjustmentOptions()
@@ -30,6 +31,9 @@ def bundle_options(opts: SfmOptions, refine_focal: bool, distortion: bool):
     ba.refine_extra_params = distortion
     ba.print_summary = False
     ba.ceres.solver_options.num_threads = max(opts.num_threads, 1)
+    # Ceres' own convergence test (COLMAP sets 0 and runs up to 100 iterations): under the robust
+    # loss the last iterations move the focal by under 0.5% and cost 2.5-4x the time
+    ba.ceres.solver_options.function_tolerance = 1e-6
     if opts.robust_loss_px > 0:
         ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
         ba.ceres.loss_function_scale = float(opts.robust_loss_px)
