@@ -6,7 +6,7 @@
 * SIFT and ALIKED+LightGlue side by side on the same synthetic clips (relative-rotation error
   median / p90 in degrees, registered share, seconds), and on templeRing when
   ../shared/realdata is present;
-* stage timings per 100 frames (features, matching, mapping) for SIFT;
+* stage timings per 100 frames (features, matching, mapping, robust adjustment, checks) for SIFT;
 * next-10 sequential matching against exhaustive matching on the same clip.
 
 * SfM seconds per 100 frames through the builder with K withheld, median and worst, on renders,
@@ -169,14 +169,15 @@ def cost_rows(tmp: Path, threads: int, frames: int = 100) -> list:
 
 def cost_table(rows: list) -> list:
     f = lambda v, fmt="{:.2f}": "-" if v is None else fmt.format(v)  # noqa: E731
-    lines = ["| set | clip | frames | status | registered | median ° | SfM s / 100 frames | features | matching | mapping | checks |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| set | clip | frames | status | registered | median ° | SfM s / 100 frames | features | matching | mapping "
+             "| robust adjustment | checks |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         st = r["stages_s_per_100"]
         part = lambda key: sum(v for k, v in st.items() if key in k)  # noqa: E731
         lines.append(f"| {r['kind']} | {r['clip']} | {r['frames']} | {r['status']} | {r['registered']} | {f(r['median_deg'])} | "
                      f"{r['sfm_s_per_100']:.1f} | {part('features'):.1f} | {part('matching'):.1f} | {part('mapping'):.1f} | "
-                     f"{part('checks'):.1f} |")
+                     f"{part('robust_adjustment'):.1f} | {part('checks'):.1f} |")
     per = np.array([r["sfm_s_per_100"] for r in rows])
     lines += ["", f"SfM seconds per 100 frames over {len(rows)} clips: median {np.median(per):.1f}, worst {per.max():.1f} "
               f"({rows[int(per.argmax())]['clip']})"]
