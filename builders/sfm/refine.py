@@ -57,10 +57,11 @@ def adjust(model, ba) -> None:
     own filter, run after each of its global adjustments, removes such points here too."""
     import pycolmap
 
+    max_error = filter_max_reproj_error_px()
     min_tri_angle = pycolmap.IncrementalPipelineOptions().mapper.filter_min_tri_angle
     for _ in range(2):
         pycolmap.bundle_adjustment(model, ba)
-        if not pycolmap.ObservationManager(model).filter_all_points3D(filter_max_reproj_error_px(), min_tri_angle):
+        if not pycolmap.ObservationManager(model).filter_all_points3D(max_error, min_tri_angle):
             break
 
 
