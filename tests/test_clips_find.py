@@ -131,7 +131,8 @@ def test_window_bounds_memory_and_joins_segments(tmp_path):
 
 
 def test_bad_input_gives_a_line_per_video_and_an_empty_clip_list(tmp_path):
-    (tmp_path / "garbage.mp4").write_bytes(os.urandom(4000))
+    # fixed bytes: random ones occasionally probe as a stream of some container and give another message
+    (tmp_path / "garbage.mp4").write_bytes(b"this file is not a video\n" * 160)
     (tmp_path / "empty.mp4").write_bytes(b"")
     turn = write_long_video(tmp_path / "turn.mkv", shots=[ShotSpec("turn", "car:5", 24, 50.0)])
     data = turn.path.read_bytes()
