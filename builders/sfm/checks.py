@@ -6,6 +6,10 @@ free. Every refit uses the loss of the model's own last adjustment
 (:func:`builders.sfm.refine.bundle_options`), so that it moves only as far as the data allow.
 The changes of the per-frame turn (the median angle between consecutive frames) and of the focal
 length are recorded as a :class:`builders.qa.CameraChecks`, which QA judges.
+
+A refit costs in proportion to the model's 2D observations. Past ``MAX_CHECK_OBSERVATIONS`` a
+seeded random subset of the points, adjusted once on its own, stands in for the model in every
+refit (:func:`check_subset`); the counts the statistics are judged by are the subset's.
 """
 
 from __future__ import annotations
@@ -19,6 +23,33 @@ from ..qa import CameraChecks, QAOptions, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
 from .refine import bundle_options, filter_max_reproj_error_px
+
+
+# Observations the refits run on at most. On templeRing (47 views of 640 px, 49.5k observations)
+# a 15k subset gives the fixed-focal error ratios x1.478 / x1.751 for x1.476 / x1.769 and the
+# same perturbation outcome at a third of the time; a decisive refit of 15k observations needs
+# its error within x1.0002 of the model's to reach QA's ambiguity limit (χ² 6.63).
+MAX_CHECK_OBSERVATIONS = 15_000
+
+
+def check_subset(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
+    """``model`` itself when it has at most :data:`MAX_CHECK_OBSERVATIONS` observations; else a
+    copy keeping each point with probability ``MAX / observations`` (seeded by ``opts.seed``),
+    bundle-adjusted once under :func:`bundle_options` (the focal free if ``refine_focal``), so that
+    the refits start from the subset's own optimum."""
+    import pycolmap
+
+    n = int(model.compute_num_observations())
+    if n <= MAX_CHECK_OBSERVATIONS:
+        return model
+    subset = pycolmap.Reconstruction(model)
+    ids = sorted(subset.point3D_ids())
+    keep = np.random.default_rng(opts.seed).random(len(ids)) < MAX_CHECK_OBSERVATIONS / n
+    for point_id, kept in zip(ids, keep):
+        if not kept:
+            subset.delete_point3D(point_id)
+    pycolmap.bundle_adjustment(subset, bundle_options(opts, refine_focal=refine_focal, distortion=distortion))
+    return subset
 
 
 def _ordered_rotations(model) -> np.ndarray:
@@ -104,13 +135,17 @@ def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: flo
 def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, qa: QAOptions) -> CameraChecks:
     """The statistics of :class:`builders.qa.CameraChecks` for ``model``, whose camera is in
     work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera,
-    ``qa`` the build's QA settings that will judge them."""
+    ``qa`` the build's QA settings that will judge them. The field of view, the bound and the
+    turn are the model's; the refits run on :func:`check_subset`."""
     f = model_focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
     checks = CameraChecks(fov_deg=fov_from_focal(camera.width, f / sigma),
                           focal_at_bound=at_bound(f / sigma, camera), turn_per_frame_deg=turn)
     if model.num_reg_images() < 3 or turn <= 0:
         return checks
+    model = check_subset(model, opts, not camera.given, camera.distortion)
+    f = model_focal(model)
+    turn = per_frame_turn_deg(_ordered_rotations(model))
     if camera.given:
         free = _rebundle(model, opts, f, camera.distortion)
         checks.given_focal_free_ratio = model_focal(free) / f

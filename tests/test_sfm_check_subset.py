@@ -1,0 +1,70 @@
+"""The camera checks' refits on a large model run on a seeded subset of its points
+(``builders.sfm.checks.check_subset``): fewer observations, the same statistics within noise, the
+model itself left as it was, and small models checked whole."""
+
+import numpy as np
+import pytest
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from builders.intrinsics import source_camera  # noqa: E402
+from builders.qa import QAOptions  # noqa: E402
+from builders.sfm import checks  # noqa: E402
+from builders.sfm.job import SfmOptions  # noqa: E402
+
+FOCAL = 300.0
+
+
+def _noisy_model(num_points: int):
+    """A 12-view synthetic reconstruction, keypoints moved by 0.3 px noise, the focal started 5%
+    off so that the checks' refits have something to find."""
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 12, num_points
+    o.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
+    o.camera_width = o.camera_height = 224
+    o.camera_params = [FOCAL, 112.0, 112.0]
+    o.num_points2D_without_point3D = 0
+    o.sensor_from_rig_translation_stddev = o.sensor_from_rig_rotation_stddev = 0.0
+    pycolmap.set_random_seed(0)
+    model = pycolmap.synthesize_dataset(o)
+    rng = np.random.default_rng(1)
+    for image in model.images.values():
+        for p in image.points2D:
+            if p.has_point3D():
+                p.xy = p.xy + rng.normal(0, 0.3, 2)
+    pycolmap.bundle_adjustment(model, checks.bundle_options(SfmOptions(), refine_focal=True, distortion=False))
+    return model
+
+
+def _camera():
+    return source_camera(224, 224, fov_deg=40.0)
+
+
+def test_a_large_model_is_checked_on_a_subset_with_the_same_statistics(monkeypatch):
+    model = _noisy_model(2600)
+    n = int(model.compute_num_observations())
+    assert n > 2 * checks.MAX_CHECK_OBSERVATIONS
+    before = model.summary()
+    opts = SfmOptions(num_threads=2)
+    subset = checks.check_subset(model, opts, refine_focal=True, distortion=False)
+    m = int(subset.compute_num_observations())
+    assert 0.8 * checks.MAX_CHECK_OBSERVATIONS < m < 1.2 * checks.MAX_CHECK_OBSERVATIONS
+    again = checks.check_subset(model, opts, refine_focal=True, distortion=False)
+    assert sorted(again.point3D_ids()) == sorted(subset.point3D_ids())  # seeded: the same subset every run
+
+    sub = checks.camera_checks(model, _camera(), opts, 1.0, QAOptions())
+    assert model.summary() == before and int(model.compute_num_observations()) == n
+    monkeypatch.setattr(checks, "MAX_CHECK_OBSERVATIONS", 10 ** 9)
+    whole = checks.camera_checks(model, _camera(), opts, 1.0, QAOptions())
+    assert whole.num_observations == n and sub.num_observations == m
+    assert sub.turn_per_frame_deg == whole.turn_per_frame_deg and sub.fov_deg == whole.fov_deg
+    assert sub.fixed_focal_px == pytest.approx(whole.fixed_focal_px, rel=0.01)
+    assert sub.fixed_focal_error_ratio == pytest.approx(whole.fixed_focal_error_ratio, rel=0.02)
+    assert whole.fixed_focal_error_ratio > 1.05  # the refit is decisive, so the comparison means something
+    assert sub.focal_perturb_focal_change < 0.01 and whole.focal_perturb_focal_change < 0.01
+
+
+def test_a_small_model_is_checked_whole():
+    model = _noisy_model(300)
+    assert model.compute_num_observations() <= checks.MAX_CHECK_OBSERVATIONS
+    assert checks.check_subset(model, SfmOptions(), refine_focal=True, distortion=False) is model
