@@ -32,7 +32,7 @@ from . import segment
 from .clips import IMAGE_SUFFIXES, Clip, iter_frames
 from .crops import crop_transform, drop_reason, make_crop
 from .intrinsics import SourceCamera, image_focal_35mm, source_camera, video_focal_35mm
-from .qa import CameraFit, QAOptions, check, consistent_frames
+from .qa import CameraFit, QAOptions, judge
 from .sfm import SfmJob, SfmOptions, run_sfm_isolated
 
 
@@ -210,16 +210,15 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         base["frames_unregistered"] = unregistered
         if unregistered:  # a partial clip ships only its registered frames (when QA passes them)
             base["dropped"]["not registered by SfM"] = unregistered
-        together, breaks = consistent_frames(np.asarray([r["R_sfm"] for r in registered]),
-                                             np.asarray([r["frame_index"] for r in registered]), cfg.qa)
-        registered = [r for r, ok in zip(registered, together) if ok]
-        base["frames_inconsistent"] = breaks["frames_inconsistent"]
-        if breaks["frames_inconsistent"]:  # ... and only the largest run of poses that hang together
-            base["dropped"]["separated by a rotation break"] = breaks["frames_inconsistent"]
+        verdict = judge(np.asarray([r["R_sfm"] for r in registered]), np.asarray([r["frame_index"] for r in registered]),
+                        len(kept), sfm.mean_reproj_error_px, cfg.qa, CameraFit.from_record(sfm.camera))
+        registered = [r for r, ok in zip(registered, verdict.keep) if ok]
+        base["frames_inconsistent"] = verdict.frames_inconsistent
+        if verdict.frames_inconsistent:  # ... and only the largest run of poses that hang together
+            base["dropped"]["separated by a rotation break"] = verdict.frames_inconsistent
         R = np.asarray([r["R_sfm"] for r in registered])
-        reason, stats = check(len(registered), len(kept), sfm.mean_reproj_error_px, R, cfg.qa,
-                              CameraFit.from_record(sfm.camera), [r["frame_index"] for r in registered])
-        base["qa"] = dict(stats, break_steps=breaks["break_steps"], max_step_residual_deg=breaks["max_step_residual_deg"])
+        reason = verdict.reason
+        base["qa"] = verdict.stats
         if registered and all(r["R_gt"] is not None for r in registered):
             err = so3.pairwise_relative_errors_deg(R, np.asarray([r["R_gt"] for r in registered]))
             base["gt_error_deg"] = {"median": float(np.median(err)), "p90": float(np.percentile(err, 90)),

@@ -329,7 +329,7 @@ class CameraChecks:
       (``fixed_focal_factor``, kept in the plausible range): of the two refits, the one that
       explains the images best gives ``fixed_focal_px`` (source frame), ``fixed_focal_error_ratio``
       (its mean reprojection error over the model's, each point's error capped at the mapper's
-      filter threshold: ``builders.sfm.checks.fit_error_px``) and ``fixed_focal_turn_change``
+      filter threshold: ``builders.sfm.refine.fit_error_px``) and ``fixed_focal_turn_change``
       (the relative change of the turn per frame). ``num_observations`` is the model's count of 2D
       observations ``n``; :attr:`fixed_focal_chi2` ``= 2 n (ratio² - 1)`` is the rise of the
       squared reprojection error in units of the model's own noise per coordinate (the mean
@@ -517,3 +517,28 @@ def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray
             stat, message = found
             return _failed(stat, message, stats)
     return None, stats
+
+
+@dataclass
+class Judgement:
+    """QA's verdict on one model of a clip: ``keep`` (boolean ``(K,)`` over the registered frames
+    given, the largest run of poses that hang together), the break statistics of
+    :func:`consistent_frames`, and the ``reason`` (None: it passes) and ``stats`` of :func:`check`
+    on the frames kept (with ``break_steps`` and ``max_step_residual_deg`` added)."""
+
+    keep: np.ndarray
+    frames_inconsistent: int
+    reason: Optional[str]
+    stats: Dict[str, Any]
+
+
+def judge(R: np.ndarray, frame_indices: np.ndarray, total: int, reproj_px: Optional[float],
+          opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None) -> Judgement:
+    """:func:`consistent_frames`, then :func:`check` on the run kept: what a clip's model ships as.
+    ``R``: the registered frames' rotations ``(K, 3, 3)`` in frame order, ``frame_indices`` their
+    frame numbers, ``total`` the clip's usable frames."""
+    R, idx = np.asarray(R, dtype=np.float64), np.asarray(frame_indices)
+    keep, breaks = consistent_frames(R, idx, opts)
+    reason, stats = check(int(keep.sum()), total, reproj_px, R[keep], opts, camera, idx[keep])
+    stats.update(break_steps=breaks["break_steps"], max_step_residual_deg=breaks["max_step_residual_deg"])
+    return Judgement(keep, breaks["frames_inconsistent"], reason, stats)
