@@ -75,3 +75,91 @@ def test_robust_refit_keeps_a_given_focal_and_can_be_switched_off():
     assert options.ceres.loss_function_scale == pytest.approx(0.7)
     assert bundle_options(SfmOptions(robust_loss_px=0.0), True, False).ceres.loss_function_type == \
         pycolmap.LossFunctionType.TRIVIAL
+
+
+def test_refocused_moves_a_given_cameras_focals_and_keeps_the_rotations():
+    """``refocused`` sets fx and fy of a PINHOLE camera to the targets (the focal fixed there) and
+    the cameras follow: starting 30% off the truth, the rotations end within noise of it."""
+    from builders.sfm.refine import refocused
+
+    truth = _truth()
+    pinhole = pycolmap.Reconstruction(_observed(truth, outlier_share=0.0))
+    (cam,) = pinhole.cameras.values()
+    cam.model = pycolmap.CameraModelId.PINHOLE
+    cam.params = [TRUE_FOCAL * 0.7, TRUE_FOCAL * 0.7, 112.0, 112.0]
+    pycolmap.bundle_adjustment(pinhole, bundle_options(SfmOptions(), refine_focal=False, distortion=False))
+    off = np.median(so3.pairwise_relative_errors_deg(_rotations(pinhole), _rotations(truth)))
+    back = refocused(pinhole, SfmOptions(), [TRUE_FOCAL, TRUE_FOCAL * 1.001], distortion=False)
+    (moved,) = back.cameras.values()
+    assert list(moved.params[:2]) == pytest.approx([TRUE_FOCAL, TRUE_FOCAL * 1.001], rel=1e-12)
+    assert list(cam.params[:2]) == [TRUE_FOCAL * 0.7, TRUE_FOCAL * 0.7]  # the input is left as it was
+    err = np.median(so3.pairwise_relative_errors_deg(_rotations(back), _rotations(truth)))
+    assert err < 0.2 * off, (err, off)
+
+
+def _turntable_truth(focal: float = 1400.0, steps_deg: float = 5.0):
+    """A small object turning before a distant camera (a 9° field of view at the default focal):
+    12 views 5° apart about the vertical axis, the object's points within 0.5 of its centre at a
+    distance of 10. Nearly orthographic views: a model and its depth-reversed twin project almost
+    alike. Built by moving the points and cameras of a synthetic dataset and projecting again."""
+    from scipy.spatial.transform import Rotation
+
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 12, 200
+    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    o.camera_width = o.camera_height = 224
+    o.camera_params = [focal, focal, 112.0, 112.0]
+    o.num_points2D_without_point3D = 0
+    o.sensor_from_rig_translation_stddev = o.sensor_from_rig_rotation_stddev = 0.0
+    pycolmap.set_random_seed(0)
+    model = pycolmap.synthesize_dataset(o)
+    for point_id in list(model.point3D_ids()):  # a point the dataset let one view see alone
+        if model.point3D(point_id).track.length() < 2:
+            model.delete_point3D(point_id)
+    rng = np.random.default_rng(2)
+    for point_id in model.point3D_ids():
+        d = rng.normal(size=3)
+        model.point3D(point_id).xyz = 0.5 * d / np.linalg.norm(d) * rng.random() ** (1 / 3)
+    tilt = Rotation.from_euler("x", 20.0, degrees=True).as_matrix()
+    (cam,) = model.cameras.values()
+    for k, image_id in enumerate(sorted(model.images)):
+        image = model.images[image_id]
+        R = tilt @ Rotation.from_euler("y", steps_deg * k, degrees=True).as_matrix()
+        model.frame(image.frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), np.array([0.0, 0.0, 10.0]))
+    for image in model.images.values():
+        pose = image.cam_from_world()
+        R, t = np.asarray(pose.rotation.matrix()), np.asarray(pose.translation)
+        for p in image.points2D:
+            if p.has_point3D():
+                X = R @ np.asarray(model.point3D(p.point3D_id).xyz) + t
+                p.xy = np.asarray(cam.img_from_cam(X)).ravel()
+    return model
+
+
+def test_the_depth_reversed_twin_turns_the_other_way_and_loses_to_the_right_model():
+    from builders.sfm.refine import better_of_twins, depth_reversed
+
+    truth = _observed(_truth(), outlier_share=0.0)
+    twin = depth_reversed(truth)
+    R, T = _rotations(truth), _rotations(twin)
+    S = np.diag([1.0, 1.0, -1.0])
+    for i in range(1, len(R)):
+        rel, rel_twin = R[i] @ R[0].T, T[i] @ T[0].T
+        assert np.allclose(rel_twin, S @ rel @ S, atol=1e-9)  # the same angle about an axis mirrored in depth
+    assert np.median(so3.pairwise_relative_errors_deg(T, R)) > 20.0
+    kept, ratio = better_of_twins(truth, SfmOptions(), refine_focal=False, distortion=False)
+    assert kept is truth and ratio > 1.5, ratio
+
+
+def test_a_depth_reversed_model_is_replaced_by_its_twin():
+    from builders.sfm.refine import better_of_twins, depth_reversed
+
+    truth = _turntable_truth()
+    noisy = _observed(truth, outlier_share=0.0, noise_px=0.2)
+    reversed_model = depth_reversed(noisy)
+    pycolmap.bundle_adjustment(reversed_model, bundle_options(SfmOptions(), refine_focal=False, distortion=False))
+    wrong = np.median(so3.pairwise_relative_errors_deg(_rotations(reversed_model), _rotations(truth)))
+    chosen, ratio = better_of_twins(reversed_model, SfmOptions(), refine_focal=False, distortion=False)
+    right = np.median(so3.pairwise_relative_errors_deg(_rotations(chosen), _rotations(truth)))
+    assert chosen is not reversed_model and ratio < 1.0, ratio
+    assert wrong > 5.0 and right < 0.2 * wrong, (wrong, right)

@@ -22,7 +22,7 @@ from ..intrinsics import SourceCamera, focal_from_fov, fov_from_focal
 from ..qa import CameraChecks, QAOptions, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
-from .refine import bundle_options, filter_max_reproj_error_px
+from .refine import bundle_options, fit_error_px, refocused
 
 
 # Observations the refits run on at most. On templeRing (47 views of 640 px, 49.5k observations)
@@ -58,20 +58,6 @@ def _ordered_rotations(model) -> np.ndarray:
     return np.asarray([R[name] for name in sorted(R)], dtype=np.float64)
 
 
-def fit_error_px(model) -> float:
-    """The model's mean reprojection error as COLMAP reports it (the mean over its points of each
-    point's mean error, pixels of its camera), each point's error capped at the incremental
-    mapper's filter threshold: a refit that carries a few weakly seen points off (behind a camera,
-    where their error is unbounded) is judged by the points that stay, the carried ones counting
-    as outliers. Nothing is removed, so a model and its refits are compared over the same points."""
-    cap = filter_max_reproj_error_px()
-    errors = np.asarray([p.error for p in model.points3D.values()], dtype=np.float64)
-    if not errors.size:
-        return math.inf
-    errors[~np.isfinite(errors)] = cap
-    return float(np.minimum(errors, cap).mean())
-
-
 def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
     """A copy of ``model`` re-adjusted from ``start_focal_px`` with the focal length free."""
     import pycolmap
@@ -86,24 +72,6 @@ def _rebundle(model, opts: SfmOptions, start_focal_px: float, distortion: bool):
         params[0] = start_focal_px
     cam.params = params
     pycolmap.bundle_adjustment(m, bundle_options(opts, refine_focal=True, distortion=distortion))
-    return m
-
-
-def _rebundle_fixed(model, opts: SfmOptions, focal_px: float, distortion: bool, steps: int = 2):
-    """A copy of ``model`` re-adjusted with the focal *fixed*, moved to ``focal_px`` in
-    ``steps`` geometric steps (each followed by bundle adjustment, so that the points follow the
-    camera instead of landing behind it)."""
-    import pycolmap
-
-    m = pycolmap.Reconstruction(model)
-    (cam,) = m.cameras.values()
-    start = model_focal(model)
-    ba = bundle_options(opts, refine_focal=False, distortion=distortion)
-    for k in range(1, steps + 1):
-        params = list(cam.params)
-        params[0] = start * (focal_px / start) ** (k / steps)
-        cam.params = params
-        pycolmap.bundle_adjustment(m, ba)
     return m
 
 
@@ -122,7 +90,7 @@ def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: flo
         target = min(max(f * factor, lo), hi)
         if abs(target / f - 1) < 0.2:
             continue
-        m = _rebundle_fixed(model, opts, target, camera.distortion)
+        m = refocused(model, opts, [target], camera.distortion)
         err = fit_error_px(m)
         ratio = err / err0 if math.isfinite(err) else math.inf
         change = abs(per_frame_turn_deg(_ordered_rotations(m)) / turn - 1)

@@ -11,9 +11,17 @@ for little and the rotations and the focal follow the observations that agree. M
 docs/benchmarks.md ("A robust last bundle adjustment").
 
 The principal point stays fixed (as in mapping); the focal is free only for an unknown camera.
+
+The adjusted model is then compared with its depth-reversed twin (:func:`better_of_twins`):
+on nearly orthographic views both explain the images almost alike and the mapper can settle into
+either; the one that fits better ships.
 """
 
 from __future__ import annotations
+
+import math
+
+import numpy as np
 
 from .job import SfmOptions
 
@@ -47,6 +55,20 @@ def filter_max_reproj_error_px() -> float:
     return float(pycolmap.IncrementalPipelineOptions().mapper.filter_max_reproj_error)
 
 
+def fit_error_px(model) -> float:
+    """The model's mean reprojection error as COLMAP reports it (the mean over its points of each
+    point's mean error, pixels of its camera), each point's error capped at the incremental
+    mapper's filter threshold: a refit that carries a few weakly seen points off (behind a camera,
+    where their error is unbounded) is judged by the points that stay, the carried ones counting
+    as outliers. Nothing is removed, so a model and its refits are compared over the same points."""
+    cap = filter_max_reproj_error_px()
+    errors = np.asarray([p.error for p in model.points3D.values()], dtype=np.float64)
+    if not errors.size:
+        return math.inf
+    errors[~np.isfinite(errors)] = cap
+    return float(np.minimum(errors, cap).mean())
+
+
 def adjust(model, ba) -> None:
     """Bundle-adjust ``model`` in place under the options ``ba``, then drop the points the
     incremental mapper would drop (reprojection error or triangulation angle past its filter, or
@@ -75,3 +97,71 @@ def robust_refit(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
     refit = pycolmap.Reconstruction(model)
     adjust(refit, bundle_options(opts, refine_focal, distortion))
     return refit
+
+
+def refocused(model, opts: SfmOptions, focal_params, distortion: bool, steps: int = 2):
+    """A copy of ``model`` whose camera's focal parameters (``f``, or ``fx, fy``; work-frame
+    pixels) are moved to ``focal_params`` in ``steps`` geometric steps, each followed by bundle
+    adjustment under :func:`bundle_options` with the focal *fixed*, so that the points follow the
+    camera instead of landing behind it."""
+    import pycolmap
+
+    m = pycolmap.Reconstruction(model)
+    (cam,) = m.cameras.values()
+    idxs = list(cam.focal_length_idxs())
+    start = [float(cam.params[i]) for i in idxs]
+    ba = bundle_options(opts, refine_focal=False, distortion=distortion)
+    for k in range(1, steps + 1):
+        params = list(cam.params)
+        for i, s, t in zip(idxs, start, focal_params):
+            params[i] = s * (t / s) ** (k / steps)
+        cam.params = params
+        pycolmap.bundle_adjustment(m, ba)
+    return m
+
+
+def depth_reversed(model):
+    """The model's depth-reversed (Necker) twin, a copy: the world reflected in depth about the
+    points' median ``c`` (``X → S (X - c)``, ``S = diag(1, 1, -1)``) and every camera turned to
+    match (``R → S R S``, ``t → t + R c``, cam_from_world). In each camera the twin's points lie
+    where the model's do, mirrored in depth about the object's centre: under orthographic
+    projection both project every point alike, the twin turning the other way about an axis
+    mirrored in depth. Only perspective tells them apart, weakly on the nearly orthographic views
+    of a small object, so the mapper can settle into either."""
+    import pycolmap
+
+    twin = pycolmap.Reconstruction(model)
+    S = np.diag([1.0, 1.0, -1.0])
+    c = np.median(np.asarray([p.xyz for p in twin.points3D.values()]), axis=0)
+    for point_id in twin.point3D_ids():
+        point = twin.point3D(point_id)
+        point.xyz = S @ (np.asarray(point.xyz) - c)
+    for image in twin.images.values():
+        if not image.has_pose:
+            continue
+        pose = image.cam_from_world()
+        R = np.asarray(pose.rotation.matrix())
+        twin.frame(image.frame_id).rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(S @ R @ S), np.asarray(pose.translation) + R @ c)
+    return twin
+
+
+def better_of_twins(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
+    """``(model or its twin, twin_error_ratio)``: the :func:`depth_reversed` twin of ``model``
+    bundle-adjusted under :func:`bundle_options` (no point dropped), its mean reprojection error
+    over the model's (each point's capped, :func:`fit_error_px`); when the
+    twin fits better it replaces the model, adjusted as :func:`adjust` does. ``model`` is not
+    changed. On synthetic-cars with K given the right models' twins fit 1.1-2.1x worse, and a
+    depth-reversed model 80° off has a twin 5% better and 1.3° off."""
+    import pycolmap
+
+    if model is None or model.num_reg_images() < 3 or model.num_points3D() < 3:
+        return model, None
+    ba = bundle_options(opts, refine_focal, distortion)
+    twin = depth_reversed(model)
+    pycolmap.bundle_adjustment(twin, ba)
+    ratio = fit_error_px(twin) / max(fit_error_px(model), 1e-12)
+    if not ratio < 1.0:
+        return model, ratio
+    adjust(twin, ba)
+    return twin, ratio

@@ -1,5 +1,6 @@
-"""One clip's SfM in this process: features → matching and mapping → robust last adjustment →
-camera checks → restarts (when doubtful) → leftovers registered.
+"""One clip's SfM in this process: features → matching and mapping → robust last adjustment and
+the depth-reversed twin → camera checks → restarts (when doubtful) → leftovers registered → for a
+given camera whose model QA rejects, a mapping with the focal freed.
 
 Use :func:`builders.sfm.isolated.run_sfm_isolated` from a builder.
 """
@@ -7,20 +8,20 @@ Use :func:`builders.sfm.isolated.run_sfm_isolated` from a builder.
 from __future__ import annotations
 
 import time
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
 from ..intrinsics import SourceCamera
-from ..qa import CameraChecks, CameraFit, QAOptions, camera_problem
+from ..qa import CameraChecks, CameraFit, QAOptions, camera_problem, judge
 from .checks import camera_checks
 from .database import camera_model, clear_matches, fresh_database
 from .features import extract_features
 from .frames import attempts_in_source_frame, work_frame
 from .job import SfmJob, SfmOptions, SfmResult
-from .mapping import (BudgetSpent, attempt, map_sequential_then_exhaustive, model_focal, needs_restart,
+from .mapping import (BudgetSpent, attempt, map_once, map_sequential_then_exhaustive, model_focal, needs_restart,
                       register_leftovers, registered_rotations, restart)
-from .refine import robust_refit
+from .refine import better_of_twins, refocused, robust_refit
 
 
 # no restart begins after this share of the clip's time budget: the model in hand and its camera
@@ -42,10 +43,12 @@ def run_sfm(job: SfmJob) -> SfmResult:
     mapped again, and the model registering more frames wins (the sequential one on ties: it has
     fewer wrong matches across symmetric sides); see
     :func:`builders.sfm.mapping.map_sequential_then_exhaustive`.
-    The chosen model is bundle-adjusted once more under a robust loss
-    (:mod:`builders.sfm.refine`). An unknown camera is then checked (:mod:`builders.sfm.checks`),
+    The chosen model is bundle-adjusted once more under a robust loss and replaced by its
+    depth-reversed twin when that fits better (:mod:`builders.sfm.refine`). An unknown camera is then checked (:mod:`builders.sfm.checks`),
     and mapped again from other priors (:func:`builders.sfm.mapping.restart`) only when it is
-    doubtful: no model, an implausible focal, or checks that QA would reject.
+    doubtful: no model, an implausible focal, or checks that QA would reject. A given camera whose
+    model QA rejects is mapped once more with its focal free, then brought back to it
+    (:func:`_given_focal_freed`).
     """
     from PIL import Image  # noqa: F401  (Pillow before pycolmap)
     import pycolmap
@@ -69,7 +72,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
     chosen = max(tried, key=lambda m: (m.registered, m.kind == "sequential"))
     mapped = chosen.model
     attempts = [attempt(mapped, frame.camera.focal_prior_px, frame.camera.focal_source)]
-    best = _robust(mapped, job, timings)
+    twins: List[Dict[str, Any]] = []
+    best = _robust(mapped, job, timings, twins)
     refined = _checked(best, job, frame.sigma, timings)
     if needs_restart(best, frame.camera, job.qa) or _doubtful(refined, job.camera, job.qa):
         t1 = time.perf_counter()
@@ -82,7 +86,7 @@ def run_sfm(job: SfmJob) -> SfmResult:
         attempts += more
         timings["mapping_restarts_s"] = time.perf_counter() - t1
         if winner is not mapped:
-            best = _robust(winner, job, timings)
+            best = _robust(winner, job, timings, twins)
             refined = _checked(best, job, frame.sigma, timings)
     if best is not None and best.num_reg_images() < len(names):
         t3 = time.perf_counter()
@@ -91,8 +95,12 @@ def run_sfm(job: SfmJob) -> SfmResult:
         timings["mapping_leftovers_s"] = time.perf_counter() - t3
         if grown is not best:
             attempts.append(dict(attempt(grown, model_focal(best), "leftovers"), registered_before=best.num_reg_images()))
-            best = _robust(grown, job, timings)
+            best = _robust(grown, job, timings, twins)
             refined = _checked(best, job, frame.sigma, timings)
+    if job.camera.given and best is not None and _rejected(best, refined, job):
+        t4 = time.perf_counter()
+        best, refined = _given_focal_freed(db_path, work, job, frame, best, refined, attempts, deadline, timings, twins)
+        timings["mapping_given_focal_freed_s"] = time.perf_counter() - t4
     label = f"sequential-{opts.overlap}"
     if chosen.kind == "exhaustive":
         mapped_sequential = any(m.kind == "sequential" for m in tried)
@@ -101,21 +109,68 @@ def run_sfm(job: SfmJob) -> SfmResult:
     if best is None:
         return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
                          verified_pairs=chosen.verified, timings_s=timings, camera=cam_record)
-    cam_record.update(refined)
+    cam_record.update(refined, depth_reversal=twins)
     R = registered_rotations(best)
     return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
                      mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
                      verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record)
 
 
-def _robust(model, job: SfmJob, timings: Dict[str, float]):
+def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
+    """QA's reason for rejecting ``model`` as the clip would ship it (:func:`builders.qa.judge`
+    under the build's QA settings; positions in ``job.names`` stand for the frame numbers), or
+    None when it passes."""
+    R = registered_rotations(model)
+    order = [i for i, name in enumerate(job.names) if name in R]
+    if not order:
+        return "no registered frames"
+    fit = CameraFit(job.camera.given, refined["focal_refined_px"], CameraChecks.from_dict(refined["checks"]),
+                    job.camera.distortion)
+    return judge(np.asarray([R[job.names[i]] for i in order]), np.asarray(order), len(job.names),
+                 float(model.compute_mean_reprojection_error()), job.qa, fit).reason
+
+
+def _given_focal_freed(db_path, work, job: SfmJob, frame, model, refined: Dict[str, Any],
+                       attempts: List[Dict[str, Any]], deadline: float, timings: Dict[str, float],
+                       twins: List[Dict[str, Any]]):
+    """A given camera whose model QA rejects: map again with the focal free from the given value,
+    then bring the focal back to the given one (:func:`builders.sfm.refine.refocused`, then a
+    robust adjustment with it fixed). On nearly orthographic views a mapping held at the true
+    focal can settle into a wrong model (depth-reversed, folded) that a free focal escapes; the
+    rotations shipped are still those of the given camera. Returns the model and its camera record
+    that ship: the new one when QA passes it, else ``model`` and ``refined``."""
+    opts, cam = job.opts, frame.camera
+    try:
+        freed = map_once(db_path, job.image_dir, work / "sparse-given-focal-freed", opts, True, cam.distortion, deadline)
+    except BudgetSpent:
+        attempts.append(dict(attempt(None, cam.fx, "given-focal-freed"), skipped="budget"))
+        return model, refined
+    attempts.append(attempt(freed, cam.fx, "given-focal-freed"))
+    if freed is None:
+        return model, refined
+    back = _robust(refocused(robust_refit(freed, opts, True, cam.distortion), opts, [cam.fx, cam.fy], cam.distortion),
+                   job, timings, twins)
+    checked = _checked(back, job, frame.sigma, timings)
+    if _rejected(back, checked, job):
+        return model, refined
+    attempts[-1]["shipped"] = True
+    return back, checked
+
+
+def _robust(model, job: SfmJob, timings: Dict[str, float], twins: List[Dict[str, Any]]):
     """:func:`builders.sfm.refine.robust_refit` of ``model`` under ``job``'s camera (focal free
-    when unknown) and options, its time added to ``timings["robust_adjustment_s"]``."""
+    when unknown) and options, then the better fitting of it and its depth-reversed twin
+    (:func:`builders.sfm.refine.better_of_twins`, recorded in ``twins``); the time is added to
+    ``timings["robust_adjustment_s"]``."""
+    if model is None:
+        return None
     t = time.perf_counter()
     refit = robust_refit(model, job.opts, not job.camera.given, job.camera.distortion)
-    if refit is not model:
-        timings["robust_adjustment_s"] = timings.get("robust_adjustment_s", 0.0) + time.perf_counter() - t
-    return refit
+    chosen, ratio = better_of_twins(refit, job.opts, not job.camera.given, job.camera.distortion)
+    if ratio is not None:
+        twins.append({"twin_error_ratio": ratio, "twin_shipped": chosen is not refit})
+    timings["robust_adjustment_s"] = timings.get("robust_adjustment_s", 0.0) + time.perf_counter() - t
+    return chosen
 
 
 def _checked(model, job: SfmJob, sigma: float, timings: Dict[str, float]) -> Dict[str, Any]:
