@@ -115,6 +115,12 @@ class QAOptions:
     break_step_deg: float = 10.0
     break_step_ratio: float = 2.0
     break_max_bridged_frames: int = 3  # misregistered frames dropped alone when the step across them fits
+    # a step where the turn per frame (median over the break_rate_window judged steps before it
+    # against the same after it) changes by more than this factor breaks the chain as well: a
+    # turning object's rate changes over many frames, a model whose far side turns at half the
+    # rate from one step on joined a right run to a wrong one (see consistent_frames)
+    break_rate_ratio: float = 2.0
+    break_rate_window: int = 5
 
 
 def per_frame_turn_deg(R: np.ndarray) -> float:
@@ -167,17 +173,27 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     ``max_step_gap`` frames are not judged (the turn may pass half a revolution there), nor is a
     step with no judged step among its ±5 neighbours (nothing to compare it with).
 
+    A *rate jump* breaks the chain too (:func:`_rate_jumps`): in a turning clip, the step where
+    the turn per frame over the ``break_rate_window`` judged steps before it and over as many
+    after it differ by more than ``break_rate_ratio`` (the step of largest ratio where several
+    neighbours exceed it). A car's rate of turn changes over many frames; a model whose far side
+    turns at half the rate from one step on, each side smooth, has no single step out of line
+    with its neighbours, yet joins a right run to a wrong one.
+
     The rotations are cut at every break into runs. A run of at most
     ``break_max_bridged_frames`` frames between two others is dropped when the step from the run
     before it to the run after it fits (misregistered frames in a right clip); the run with the
     most frames is kept. The others would poison every relative rotation across the break.
 
-    ``stats``: ``break_steps`` (steps that broke the chain), ``max_step_residual_deg`` (the largest
-    step's difference from its neighbours, degrees) and ``frames_inconsistent`` (frames not kept)."""
+    ``stats``: ``break_steps`` (steps that broke the chain, rate jumps included),
+    ``max_step_residual_deg`` (the largest step's difference from its neighbours, degrees),
+    ``max_rate_ratio`` (the largest change of the turn per frame across a step, as a factor ≥ 1)
+    and ``frames_inconsistent`` (frames not kept)."""
     K = len(R)
     idx = np.arange(K) if frame_indices is None else np.asarray(frame_indices)
     keep = np.ones(K, dtype=bool)
-    stats: Dict[str, Any] = {"break_steps": 0, "max_step_residual_deg": 0.0, "frames_inconsistent": 0}
+    stats: Dict[str, Any] = {"break_steps": 0, "max_step_residual_deg": 0.0, "max_rate_ratio": 1.0,
+                             "frames_inconsistent": 0}
     if K < 4:
         return keep, stats
     pair, _, pair_gaps, rel = _steps(R, idx, opts.max_step_gap)  # the steps judged; the others are not
@@ -198,7 +214,9 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     norms = np.linalg.norm(per_frame[calm if calm.any() else judged], axis=1) if judged.any() else np.zeros(1)
     tol = max(opts.break_step_deg, opts.break_step_ratio * float(np.median(norms)))
     broken = judged & (res > tol)
-    stats.update(break_steps=int(broken.sum()), max_step_residual_deg=float(res.max()))
+    jumps, max_rate_ratio = _rate_jumps(np.linalg.norm(per_frame, axis=1), judged & ~broken, opts)
+    broken |= jumps
+    stats.update(break_steps=int(broken.sum()), max_step_residual_deg=float(res.max()), max_rate_ratio=max_rate_ratio)
     if not broken.any():
         return keep, stats
     cuts = np.flatnonzero(broken) + 1  # a run starts after every broken step
@@ -208,8 +226,8 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     def bridges(a: int, c: int) -> bool:
         """Whether the step from frame ``a`` to frame ``c`` (positions) fits the turn around ``a``."""
         gap = int(idx[c] - idx[a])
-        if gap > opts.max_step_gap + opts.break_max_bridged_frames:
-            return False
+        if gap > opts.max_step_gap + opts.break_max_bridged_frames or jumps[a:c].any():
+            return False  # too far, or across a change of the rate: the runs do not turn alike
         step = np.degrees(so3.axis_angle_from_matrix(so3.relative(R[c], R[a])))
         return residual(step, gap, min(a, len(v) - 1), fine) <= tol
 
@@ -235,6 +253,44 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     keep[best] = True
     stats["frames_inconsistent"] = int(K - keep.sum())
     return keep, stats
+
+
+def _rate_jumps(rate: np.ndarray, usable: np.ndarray, opts: "QAOptions") -> Tuple[np.ndarray, float]:
+    """``(jumps, max_ratio)``: the steps (boolean over ``rate``, the turn per frame of each step in
+    degrees) where the turn per frame jumps, and the largest ratio seen. For each usable step with
+    ``w = break_rate_window`` usable steps on either side, the ratio of the larger to the smaller
+    of the two sides' median rates. Where consecutive usable steps exceed ``break_rate_ratio``
+    (windows that straddle the change all do; a dip under it of fewer than ``w`` steps does not
+    part them), the jump is the step, within ``w`` of them, that splits the steps around
+    them into two runs of the most uniform rates (least absolute deviation of the log rates from
+    each side's median). Clips turning less than 0.5° per frame (still ones,
+    whose steps are noise) have none."""
+    jumps = np.zeros(len(rate), dtype=bool)
+    u, w = np.flatnonzero(usable), opts.break_rate_window
+    if len(u) < 2 * w + 1 or float(np.median(rate[u])) < 0.5:
+        return jumps, 1.0
+    ratios = np.ones(len(u))
+    for p in range(w, len(u) - w):
+        a, b = float(np.median(rate[u[p - w:p]])), float(np.median(rate[u[p + 1:p + 1 + w]]))
+        ratios[p] = max(a, b) / max(min(a, b), 1e-9)
+    over = ratios > opts.break_rate_ratio
+    for p in np.flatnonzero(over[1:] < over[:-1]):  # windows dipping under the ratio between two that
+        nxt = np.flatnonzero(over[p + 1:p + 1 + w])  # exceed it straddle one change, not two
+        if nxt.size:
+            over[p + 1:p + 1 + nxt[0]] = True
+    log_rate = np.log(np.maximum(rate, 1e-3))
+    for segment in np.split(np.arange(len(u)), np.flatnonzero(np.diff(over.astype(int))) + 1):
+        if not over[segment[0]]:
+            continue
+        lo, hi = max(segment[0] - w, 0), min(segment[-1] + w, len(u) - 1)  # the change lies within w steps
+        region = u[lo:hi + 1]
+
+        def misfit(p: int) -> float:  # steps of the region on either side of u[p] about their side's median
+            sides = (log_rate[region[region < u[p]]], log_rate[region[region > u[p]]])
+            return sum(float(np.abs(x - np.median(x)).sum()) for x in sides)
+
+        jumps[u[min(range(lo + 1, hi), key=misfit)]] = True
+    return jumps, float(ratios.max())
 
 
 def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts: "QAOptions") -> Optional[float]:
@@ -524,7 +580,7 @@ class Judgement:
     """QA's verdict on one model of a clip: ``keep`` (boolean ``(K,)`` over the registered frames
     given, the largest run of poses that hang together), the break statistics of
     :func:`consistent_frames`, and the ``reason`` (None: it passes) and ``stats`` of :func:`check`
-    on the frames kept (with ``break_steps`` and ``max_step_residual_deg`` added)."""
+    on the frames kept (with ``break_steps``, ``max_step_residual_deg`` and ``max_rate_ratio`` added)."""
 
     keep: np.ndarray
     frames_inconsistent: int
@@ -540,5 +596,6 @@ def judge(R: np.ndarray, frame_indices: np.ndarray, total: int, reproj_px: Optio
     R, idx = np.asarray(R, dtype=np.float64), np.asarray(frame_indices)
     keep, breaks = consistent_frames(R, idx, opts)
     reason, stats = check(int(keep.sum()), total, reproj_px, R[keep], opts, camera, idx[keep])
-    stats.update(break_steps=breaks["break_steps"], max_step_residual_deg=breaks["max_step_residual_deg"])
+    stats.update(break_steps=breaks["break_steps"], max_step_residual_deg=breaks["max_step_residual_deg"],
+                 max_rate_ratio=breaks["max_rate_ratio"])
     return Judgement(keep, breaks["frames_inconsistent"], reason, stats)

@@ -210,3 +210,41 @@ def test_a_step_with_no_judged_neighbour_is_not_judged():
     R[29] = so3.rot_x(np.radians(30.0)) @ R[29]
     keep, stats = consistent_frames(R, frames)
     assert np.flatnonzero(~keep).tolist() == [29] and stats["break_steps"] == 1
+
+
+def _rate_change_turn(n, before_deg, after_deg, at, jitter_deg=0.0, seed=0):
+    """A turn of ``before_deg`` per frame up to frame ``at``, then ``after_deg`` per frame, each
+    pose jittered by ``jitter_deg`` (standard deviation per axis)."""
+    rates = np.where(np.arange(1, n) <= at, before_deg, after_deg)
+    R = so3.euler_to_matrix(np.concatenate([[0.0], np.cumsum(rates)]), np.full(n, 20.0), np.zeros(n), degrees=True)
+    noise = so3.matrix_from_axis_angle(np.radians(np.random.default_rng(seed).normal(0.0, jitter_deg, size=(n, 3))))
+    return noise @ R
+
+
+def test_a_turn_whose_rate_halves_from_one_step_on_is_cut_and_the_larger_run_ships():
+    # synthetic car_0021: 33 frames at the true 6.4 degrees per frame, then a model turning at
+    # half the rate; no single step is out of line with its neighbours
+    R = _rate_change_turn(48, 6.4, 3.0, 32, jitter_deg=0.3)
+    keep, stats = consistent_frames(R)
+    assert stats["break_steps"] == 1 and stats["max_rate_ratio"] > QAOptions().break_rate_ratio
+    assert stats["max_step_residual_deg"] < QAOptions().break_step_deg  # the residual test alone passes it
+    assert keep[:32].all() and not keep[34:].any(), np.flatnonzero(keep)  # cut at the change
+    reason, qa = check(int(keep.sum()), 48, 0.5, R[keep], frame_indices=np.flatnonzero(keep))
+    assert reason is None and qa["median_step_deg"] == pytest.approx(6.4, abs=0.3)
+    # the same clip judged whole passes every check: its halves differ by x2.1, inside the x3 allowed
+    assert check(48, 48, 0.5, R)[0] is None
+    # with the rate test switched off the clip stays whole
+    assert consistent_frames(R, opts=QAOptions(break_rate_ratio=float("inf")))[0].all()
+
+
+@pytest.mark.parametrize("before, after", [(6.0, 4.0), (3.0, 5.5)])
+def test_a_change_of_speed_within_the_rate_ratio_is_motion_not_a_break(before, after):
+    R = _rate_change_turn(48, before, after, 24, jitter_deg=0.3)
+    keep, stats = consistent_frames(R)
+    assert keep.all() and stats["break_steps"] == 0 and 1.3 < stats["max_rate_ratio"] < 2.0, stats
+
+
+def test_a_still_clip_has_no_rate_jumps():
+    R = _jittered_turn(48, 0.0, 0.1)  # steps of pure noise (about 0.25 degrees): their ratios mean nothing
+    keep, stats = consistent_frames(R)
+    assert keep.all() and stats["max_rate_ratio"] == 1.0
