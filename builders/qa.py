@@ -175,8 +175,8 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
 
     A *rate jump* breaks the chain too (:func:`_rate_jumps`): in a turning clip, the step where
     the turn per frame over the ``break_rate_window`` judged steps before it and over as many
-    after it differ by more than ``break_rate_ratio`` (the step of largest ratio where several
-    neighbours exceed it). A car's rate of turn changes over many frames; a model whose far side
+    after it differ by more than ``break_rate_ratio`` (placed where the steps around it split
+    into two runs of the most uniform rates; a cut across it is never bridged). A car's rate of turn changes over many frames; a model whose far side
     turns at half the rate from one step on, each side smooth, has no single step out of line
     with its neighbours, yet joins a right run to a wrong one.
 
