@@ -11,6 +11,7 @@ from builders.intrinsics import source_camera  # noqa: E402
 from builders.qa import QAOptions  # noqa: E402
 from builders.sfm import checks  # noqa: E402
 from builders.sfm.job import SfmOptions  # noqa: E402
+from helpers import synthetic_reconstruction  # noqa: E402
 
 FOCAL = 300.0
 
@@ -18,15 +19,7 @@ FOCAL = 300.0
 def _noisy_model(num_points: int):
     """A 12-view synthetic reconstruction, keypoints moved by 0.3 px noise, the focal started 5%
     off so that the checks' refits have something to find."""
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 12, num_points
-    o.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
-    o.camera_width = o.camera_height = 224
-    o.camera_params = [FOCAL, 112.0, 112.0]
-    o.num_points2D_without_point3D = 0
-    o.sensor_from_rig_translation_stddev = o.sensor_from_rig_rotation_stddev = 0.0
-    pycolmap.set_random_seed(0)
-    model = pycolmap.synthesize_dataset(o)
+    model = synthetic_reconstruction(num_points, FOCAL)
     rng = np.random.default_rng(1)
     for image in model.images.values():
         for p in image.points2D:

@@ -11,20 +11,13 @@ pycolmap = pytest.importorskip("pycolmap")
 from acciturn_data import so3  # noqa: E402
 from builders.sfm.job import SfmOptions  # noqa: E402
 from builders.sfm.refine import bundle_options, robust_refit  # noqa: E402
+from helpers import synthetic_reconstruction  # noqa: E402
 
 TRUE_FOCAL = 300.0
 
 
 def _truth():
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 12, 200
-    o.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
-    o.camera_width = o.camera_height = 224
-    o.camera_params = [TRUE_FOCAL, 112.0, 112.0]
-    o.num_points2D_without_point3D = 0
-    o.sensor_from_rig_translation_stddev = o.sensor_from_rig_rotation_stddev = 0.0
-    pycolmap.set_random_seed(0)
-    return pycolmap.synthesize_dataset(o)
+    return synthetic_reconstruction(200, TRUE_FOCAL)
 
 
 def _rotations(model) -> np.ndarray:
