@@ -1,5 +1,5 @@
 """The camera checks' refits on a large model run on a seeded subset of its points
-(``builders.sfm.checks.check_subset``): fewer observations, the same statistics within noise, the
+(``builders.sfm.refine.point_subset``): fewer observations, the same statistics within noise, the
 model itself left as it was, and small models checked whole."""
 
 import numpy as np
@@ -9,7 +9,7 @@ pycolmap = pytest.importorskip("pycolmap")
 
 from builders.intrinsics import source_camera  # noqa: E402
 from builders.qa import QAOptions  # noqa: E402
-from builders.sfm import checks  # noqa: E402
+from builders.sfm import checks, refine  # noqa: E402
 from builders.sfm.job import SfmOptions  # noqa: E402
 from helpers import synthetic_reconstruction  # noqa: E402
 
@@ -36,18 +36,18 @@ def _camera():
 def test_a_large_model_is_checked_on_a_subset_with_the_same_statistics(monkeypatch):
     model = _noisy_model(2600)
     n = int(model.compute_num_observations())
-    assert n > 2 * checks.MAX_CHECK_OBSERVATIONS
+    assert n > 2 * refine.MAX_COMPARED_OBSERVATIONS
     before = model.summary()
     opts = SfmOptions(num_threads=2)
-    subset = checks.check_subset(model, opts, refine_focal=True, distortion=False)
+    subset = refine.point_subset(model, opts, refine_focal=True, distortion=False)
     m = int(subset.compute_num_observations())
-    assert 0.8 * checks.MAX_CHECK_OBSERVATIONS < m < 1.2 * checks.MAX_CHECK_OBSERVATIONS
-    again = checks.check_subset(model, opts, refine_focal=True, distortion=False)
+    assert 0.8 * refine.MAX_COMPARED_OBSERVATIONS < m < 1.2 * refine.MAX_COMPARED_OBSERVATIONS
+    again = refine.point_subset(model, opts, refine_focal=True, distortion=False)
     assert sorted(again.point3D_ids()) == sorted(subset.point3D_ids())  # seeded: the same subset every run
 
     sub = checks.camera_checks(model, _camera(), opts, 1.0, QAOptions())
     assert model.summary() == before and int(model.compute_num_observations()) == n
-    monkeypatch.setattr(checks, "MAX_CHECK_OBSERVATIONS", 10 ** 9)
+    monkeypatch.setattr(refine, "MAX_COMPARED_OBSERVATIONS", 10 ** 9)
     whole = checks.camera_checks(model, _camera(), opts, 1.0, QAOptions())
     assert whole.num_observations == n and sub.num_observations == m
     assert sub.turn_per_frame_deg == whole.turn_per_frame_deg and sub.fov_deg == whole.fov_deg
@@ -59,5 +59,5 @@ def test_a_large_model_is_checked_on_a_subset_with_the_same_statistics(monkeypat
 
 def test_a_small_model_is_checked_whole():
     model = _noisy_model(300)
-    assert model.compute_num_observations() <= checks.MAX_CHECK_OBSERVATIONS
-    assert checks.check_subset(model, SfmOptions(), refine_focal=True, distortion=False) is model
+    assert model.compute_num_observations() <= refine.MAX_COMPARED_OBSERVATIONS
+    assert refine.point_subset(model, SfmOptions(), refine_focal=True, distortion=False) is model

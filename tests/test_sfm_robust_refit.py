@@ -90,7 +90,7 @@ def test_refocused_moves_a_given_cameras_focals_and_keeps_the_rotations():
     assert err < 0.2 * off, (err, off)
 
 
-def _turntable_truth(focal: float = 1400.0, steps_deg: float = 5.0):
+def _turntable_truth(focal: float = 1400.0, steps_deg: float = 5.0, num_points: int = 200):
     """A small object turning before a distant camera (a 9° field of view at the default focal):
     12 views 5° apart about the vertical axis, the object's points within 0.5 of its centre at a
     distance of 10. Nearly orthographic views: a model and its depth-reversed twin project almost
@@ -98,7 +98,7 @@ def _turntable_truth(focal: float = 1400.0, steps_deg: float = 5.0):
     from scipy.spatial.transform import Rotation
 
     o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 12, 200
+    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 12, num_points
     o.camera_model_id = pycolmap.CameraModelId.PINHOLE
     o.camera_width = o.camera_height = 224
     o.camera_params = [focal, focal, 112.0, 112.0]
@@ -144,10 +144,12 @@ def test_the_depth_reversed_twin_turns_the_other_way_and_loses_to_the_right_mode
     assert kept is truth and ratio > 1.5, ratio
 
 
-def test_a_depth_reversed_model_is_replaced_by_its_twin():
-    from builders.sfm.refine import better_of_twins, depth_reversed
+@pytest.mark.parametrize("num_points", [200, 16000])  # 16000: past MAX_COMPARED_OBSERVATIONS, compared on a subset
+def test_a_depth_reversed_model_is_replaced_by_its_twin(num_points):
+    from builders.sfm.refine import MAX_COMPARED_OBSERVATIONS, better_of_twins, depth_reversed
 
-    truth = _turntable_truth()
+    truth = _turntable_truth(num_points=num_points)
+    assert (truth.compute_num_observations() > MAX_COMPARED_OBSERVATIONS) == (num_points > 10000)
     noisy = _observed(truth, outlier_share=0.0, noise_px=0.2)
     reversed_model = depth_reversed(noisy)
     pycolmap.bundle_adjustment(reversed_model, bundle_options(SfmOptions(), refine_focal=False, distortion=False))

@@ -7,9 +7,11 @@ free. Every refit uses the loss of the model's own last adjustment
 The changes of the per-frame turn (the median angle between consecutive frames) and of the focal
 length are recorded as a :class:`builders.qa.CameraChecks`, which QA judges.
 
-A refit costs in proportion to the model's 2D observations. Past ``MAX_CHECK_OBSERVATIONS`` a
-seeded random subset of the points, adjusted once on its own, stands in for the model in every
-refit (:func:`check_subset`); the counts the statistics are judged by are the subset's.
+A refit costs in proportion to the model's 2D observations. Past
+:data:`builders.sfm.refine.MAX_COMPARED_OBSERVATIONS` a seeded random subset of the points,
+adjusted once on its own, stands in for the model in every refit
+(:func:`builders.sfm.refine.point_subset`); the counts the statistics are judged by are the
+subset's.
 """
 
 from __future__ import annotations
@@ -22,34 +24,7 @@ from ..intrinsics import SourceCamera, focal_from_fov, fov_from_focal
 from ..qa import CameraChecks, QAOptions, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
-from .refine import bundle_options, fit_error_px, refocused
-
-
-# Observations the refits run on at most. On templeRing (47 views of 640 px, 49.5k observations)
-# a 15k subset gives the fixed-focal error ratios x1.478 / x1.751 for x1.476 / x1.769 and the
-# same perturbation outcome at a third of the time; a decisive refit of 15k observations needs
-# its error within x1.0002 of the model's to reach QA's ambiguity limit (χ² 6.63).
-MAX_CHECK_OBSERVATIONS = 15_000
-
-
-def check_subset(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
-    """``model`` itself when it has at most :data:`MAX_CHECK_OBSERVATIONS` observations; else a
-    copy keeping each point with probability ``MAX / observations`` (seeded by ``opts.seed``),
-    bundle-adjusted once under :func:`bundle_options` (the focal free if ``refine_focal``), so that
-    the refits start from the subset's own optimum."""
-    import pycolmap
-
-    n = int(model.compute_num_observations())
-    if n <= MAX_CHECK_OBSERVATIONS:
-        return model
-    subset = pycolmap.Reconstruction(model)
-    ids = sorted(subset.point3D_ids())
-    keep = np.random.default_rng(opts.seed).random(len(ids)) < MAX_CHECK_OBSERVATIONS / n
-    for point_id, kept in zip(ids, keep):
-        if not kept:
-            subset.delete_point3D(point_id)
-    pycolmap.bundle_adjustment(subset, bundle_options(opts, refine_focal=refine_focal, distortion=distortion))
-    return subset
+from .refine import bundle_options, fit_error_px, point_subset, refocused
 
 
 def _ordered_rotations(model) -> np.ndarray:
@@ -104,14 +79,14 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, q
     """The statistics of :class:`builders.qa.CameraChecks` for ``model``, whose camera is in
     work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera,
     ``qa`` the build's QA settings that will judge them. The field of view, the bound and the
-    turn are the model's; the refits run on :func:`check_subset`."""
+    turn are the model's; the refits run on :func:`builders.sfm.refine.point_subset`."""
     f = model_focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
     checks = CameraChecks(fov_deg=fov_from_focal(camera.width, f / sigma),
                           focal_at_bound=at_bound(f / sigma, camera), turn_per_frame_deg=turn)
     if model.num_reg_images() < 3 or turn <= 0:
         return checks
-    model = check_subset(model, opts, not camera.given, camera.distortion)
+    model = point_subset(model, opts, not camera.given, camera.distortion)
     f = model_focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
     if camera.given:

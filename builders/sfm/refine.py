@@ -99,6 +99,33 @@ def robust_refit(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
     return refit
 
 
+# Observations the camera checks' refits and the twin comparison run on at most. On templeRing (47 views of 640 px, 49.5k observations)
+# a 15k subset gives the fixed-focal error ratios x1.478 / x1.751 for x1.476 / x1.769 and the
+# same perturbation outcome at a third of the time; a decisive refit of 15k observations needs
+# its error within x1.0002 of the model's to reach QA's ambiguity limit (χ² 6.63).
+MAX_COMPARED_OBSERVATIONS = 15_000
+
+
+def point_subset(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
+    """``model`` itself when it has at most :data:`MAX_COMPARED_OBSERVATIONS` observations; else a
+    copy keeping each point with probability ``MAX / observations`` (seeded by ``opts.seed``),
+    bundle-adjusted once under :func:`bundle_options` (the focal free if ``refine_focal``), so that
+    the refits start from the subset's own optimum."""
+    import pycolmap
+
+    n = int(model.compute_num_observations())
+    if n <= MAX_COMPARED_OBSERVATIONS:
+        return model
+    subset = pycolmap.Reconstruction(model)
+    ids = sorted(subset.point3D_ids())
+    keep = np.random.default_rng(opts.seed).random(len(ids)) < MAX_COMPARED_OBSERVATIONS / n
+    for point_id, kept in zip(ids, keep):
+        if not kept:
+            subset.delete_point3D(point_id)
+    pycolmap.bundle_adjustment(subset, bundle_options(opts, refine_focal=refine_focal, distortion=distortion))
+    return subset
+
+
 def refocused(model, opts: SfmOptions, focal_params, distortion: bool, steps: int = 2):
     """A copy of ``model`` whose camera's focal parameters (``f``, or ``fx, fy``; work-frame
     pixels) are moved to ``focal_params`` in ``steps`` geometric steps, each followed by bundle
@@ -149,8 +176,9 @@ def depth_reversed(model):
 def better_of_twins(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
     """``(model or its twin, twin_error_ratio)``: the :func:`depth_reversed` twin of ``model``
     bundle-adjusted under :func:`bundle_options` (no point dropped), its mean reprojection error
-    over the model's (each point's capped, :func:`fit_error_px`); when the
-    twin fits better it replaces the model, adjusted as :func:`adjust` does. ``model`` is not
+    over the model's (each point's capped, :func:`fit_error_px`), compared on
+    :func:`point_subset` for a large model; when the twin fits better it replaces the model,
+    adjusted whole as :func:`adjust` does. ``model`` is not
     changed. On synthetic-cars with K given the right models' twins fit 1.1-2.1x worse, and a
     depth-reversed model 80° off has a twin 5% better and 1.3° off."""
     import pycolmap
@@ -158,10 +186,14 @@ def better_of_twins(model, opts: SfmOptions, refine_focal: bool, distortion: boo
     if model is None or model.num_reg_images() < 3 or model.num_points3D() < 3:
         return model, None
     ba = bundle_options(opts, refine_focal, distortion)
-    twin = depth_reversed(model)
+    probe = point_subset(model, opts, refine_focal, distortion)  # the model itself unless large
+    twin = depth_reversed(probe)
     pycolmap.bundle_adjustment(twin, ba)
-    ratio = fit_error_px(twin) / max(fit_error_px(model), 1e-12)
+    ratio = fit_error_px(twin) / max(fit_error_px(probe), 1e-12)
     if not ratio < 1.0:
         return model, ratio
+    if probe is not model:
+        twin = depth_reversed(model)
+        pycolmap.bundle_adjustment(twin, ba)
     adjust(twin, ba)
     return twin, ratio
