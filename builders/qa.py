@@ -267,7 +267,7 @@ def _rate_jumps(rate: np.ndarray, usable: np.ndarray, opts: "QAOptions") -> Tupl
     whose steps are noise) have none."""
     jumps = np.zeros(len(rate), dtype=bool)
     u, w = np.flatnonzero(usable), opts.break_rate_window
-    if len(u) < 2 * w + 1 or float(np.median(rate[u])) < 0.5:
+    if w < 1 or len(u) < 2 * w + 1 or float(np.median(rate[u])) < 0.5:  # no window, or not turning
         return jumps, 1.0
     ratios = np.ones(len(u))
     for p in range(w, len(u) - w):
