@@ -178,9 +178,9 @@ def better_of_twins(model, opts: SfmOptions, refine_focal: bool, distortion: boo
     bundle-adjusted under :func:`bundle_options` (no point dropped), its mean reprojection error
     over the model's (each point's capped, :func:`fit_error_px`), compared on
     :func:`point_subset` for a large model; when the twin fits better it replaces the model,
-    adjusted whole as :func:`adjust` does. ``model`` is not
-    changed. On synthetic-cars with K given the right models' twins fit 1.1-2.1x worse, and a
-    depth-reversed model 80° off has a twin 5% better and 1.3° off."""
+    adjusted whole as :func:`adjust` does. ``model`` is not changed. On the synthetic-cars
+    builds the right models' twins fit x1.04-2.03 worse, and the twin of a depth-reversed model
+    80° off fits 1% better and ships 4.9° off (docs/benchmarks.md)."""
     import pycolmap
 
     if model is None or model.num_reg_images() < 3 or model.num_points3D() < 3:

@@ -124,10 +124,8 @@ def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
     order = [i for i, name in enumerate(job.names) if name in R]
     if not order:
         return "no registered frames"
-    fit = CameraFit(job.camera.given, refined["focal_refined_px"], CameraChecks.from_dict(refined["checks"]),
-                    job.camera.distortion)
     return judge(np.asarray([R[job.names[i]] for i in order]), np.asarray(order), len(job.names),
-                 float(model.compute_mean_reprojection_error()), job.qa, fit).reason
+                 float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera)).reason
 
 
 def _given_focal_freed(db_path, work, job: SfmJob, frame, model, refined: Dict[str, Any],
@@ -189,8 +187,13 @@ def _doubtful(refined: Dict[str, Any], source: SourceCamera, qa: QAOptions) -> b
     under the build's QA settings ``qa``."""
     if not refined or source.given:
         return False
-    fit = CameraFit(False, refined["focal_refined_px"], CameraChecks.from_dict(refined["checks"]), source.distortion)
-    return camera_problem(fit, qa) is not None
+    return camera_problem(_camera_fit(refined, source), qa) is not None
+
+
+def _camera_fit(refined: Dict[str, Any], source: SourceCamera) -> CameraFit:
+    """The :class:`builders.qa.CameraFit` QA judges: ``refined`` (:func:`_checked`'s record of a
+    model's camera) of the clip's ``source`` camera."""
+    return CameraFit(source.given, refined["focal_refined_px"], CameraChecks.from_dict(refined["checks"]), source.distortion)
 
 
 def _camera_record(source: SourceCamera, sigma: float, attempts: List[Dict[str, Any]]) -> Dict[str, Any]:
