@@ -45,17 +45,23 @@ def manifest_entry(release: "str | os.PathLike", path: str) -> Dict[str, Any]:
     return next(e for e in read_manifest(release)["files"] if e["path"] == path)
 
 
-def synthetic_reconstruction(num_points: int = 200, focal_px: float = 300.0, num_views: int = 12, size_px: int = 224):
+def synthetic_reconstruction(num_points: int = 200, focal_px: float = 300.0, num_views: int = 12, size_px: int = 224,
+                             pinhole: bool = False):
     """A noise-free ``pycolmap.Reconstruction`` (pycolmap's synthetic dataset, seeded): one
-    SIMPLE_PINHOLE camera of ``focal_px`` and ``size_px`` square frames (principal point at the
-    centre), ``num_views`` views of ``num_points`` points, every keypoint observing a point."""
+    SIMPLE_PINHOLE camera (PINHOLE with ``fx = fy`` when ``pinhole``, as a given camera is) of
+    ``focal_px`` and ``size_px`` square frames (principal point at the centre), ``num_views``
+    views of ``num_points`` points, every keypoint observing a point."""
     import pycolmap
 
     o = pycolmap.SyntheticDatasetOptions()
     o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, num_views, num_points
-    o.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
     o.camera_width = o.camera_height = size_px
-    o.camera_params = [focal_px, size_px / 2, size_px / 2]
+    if pinhole:
+        o.camera_model_id = pycolmap.CameraModelId.PINHOLE
+        o.camera_params = [focal_px, focal_px, size_px / 2, size_px / 2]
+    else:
+        o.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
+        o.camera_params = [focal_px, size_px / 2, size_px / 2]
     o.num_points2D_without_point3D = 0
     o.sensor_from_rig_translation_stddev = o.sensor_from_rig_rotation_stddev = 0.0
     pycolmap.set_random_seed(0)

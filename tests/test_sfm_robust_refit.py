@@ -97,15 +97,7 @@ def _turntable_truth(focal: float = 1400.0, steps_deg: float = 5.0, num_points: 
     alike. Built by moving the points and cameras of a synthetic dataset and projecting again."""
     from scipy.spatial.transform import Rotation
 
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_cameras_per_rig, o.num_frames_per_rig, o.num_points3D = 1, 1, 12, num_points
-    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
-    o.camera_width = o.camera_height = 224
-    o.camera_params = [focal, focal, 112.0, 112.0]
-    o.num_points2D_without_point3D = 0
-    o.sensor_from_rig_translation_stddev = o.sensor_from_rig_rotation_stddev = 0.0
-    pycolmap.set_random_seed(0)
-    model = pycolmap.synthesize_dataset(o)
+    model = synthetic_reconstruction(num_points, focal, pinhole=True)
     for point_id in list(model.point3D_ids()):  # a point the dataset let one view see alone
         if model.point3D(point_id).track.length() < 2:
             model.delete_point3D(point_id)
