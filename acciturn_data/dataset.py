@@ -13,8 +13,11 @@ are read into process memory, never mapped: the bytes checked are the bytes deco
 another process does to the file meanwhile, and a shard cut short is an error, never a SIGBUS.
 
 A dataset's read options live in one :class:`ReadOptions` (``ds.options``); streaming is a
-chain of small generators, as in WebDataset: read runs of adjacent samples → decode each
-sample → mix them in a shuffle buffer.
+chain of small generators, as in WebDataset: read runs of adjacent samples → check each sample
+and open its images (headers only) → decode them → mix them in a shuffle buffer. In a process
+that is not a DataLoader worker the first two stages run a few samples ahead on a helper thread
+(:func:`read_ahead`), while this thread decodes: Pillow decodes without holding the GIL, so on a
+machine with a spare core reading and checking cost the decoding loop next to nothing.
 """
 
 from __future__ import annotations
@@ -23,12 +26,15 @@ import functools
 import inspect
 import io
 import os
+import queue
 import sys
 import tarfile
+import threading
+import time
 import warnings
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import pyarrow as pa
@@ -38,6 +44,7 @@ from .errors import ConfigError, EmptySelectionWarning, ReleaseError, SelectionE
 from .format import (INDEX, INDEX_STORAGE_COLUMNS, MEMBER_SUFFIX, SAMPLE_SHA256, SAMPLE_XXH3_128, SPLITS,
                      index_added_column_problems)
 from .hashing import sample_checksum_matches
+from .jpeg_frame import jpeg_frame
 from .partition import clip_owner, part_number, run_starts, split_part
 from .release import Release, Selection, open_release, unheld_problem
 from .sample_fields import Feature, SampleFields, sample_features
@@ -98,6 +105,7 @@ class ReadOptions:
     partition: str = "sample"
     format: Optional[str] = None
     image_size: int = 224
+    read_ahead: Optional[bool] = None
 
     def __post_init__(self) -> None:
         if self.partition not in ("sample", "video"):
@@ -107,6 +115,8 @@ class ReadOptions:
         if isinstance(self.image_size, bool) or not isinstance(self.image_size, (int, np.integer)) or self.image_size < 1:
             raise ConfigError(f"read options: image_size must be a positive integer, not {self.image_size!r}")
         object.__setattr__(self, "image_size", int(self.image_size))
+        if self.read_ahead not in (None, True, False):
+            raise ConfigError(f"read options: read_ahead must be True, False or None, not {self.read_ahead!r}")
 
     @classmethod
     def names(cls) -> Tuple[str, ...]:
@@ -511,32 +521,62 @@ class AcciTurnDataset:
 
     def _decode(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> Any:
         """Sample ``i`` read (from ``buf``, an already-read region starting at ``base``, when
-        given), checked and decoded: ``ds[i]``, and streaming while a run holds a record not
-        yet read in this process (which is checked and kept first)."""
+        given), checked and decoded: ``ds[i]``."""
+        return self._completed(self._prepared(i, buf, base))
+
+    def _prepared(self, i: int, buf: Optional[bytes] = None, base: int = 0) -> "_Opened":
+        """Sample ``i`` read (from ``buf`` when given) and checked, its record checked and kept
+        when not yet read in this process, and its images opened (:meth:`_opened`)."""
         data = self._sample_bytes(i, buf, base)  # checksum-checked on every read
         fields = self._fields()
         if not fields.parsed[i]:
             self._check_record(i, data, fields, buf, base)
-        return self._finish(i, data, next(fields.samples((i,), self.keys)), fields.image_size(i))
+        return self._opened(i, data, next(fields.samples((i,), self.keys)), fields.image_size(i))
 
-    def _finish(self, i: int, data: memoryview, sample: Dict[str, Any], size: Optional[Tuple[int, int]]) -> Any:
-        """Sample ``i`` from its checked bytes ``data``: the image (and mask) decoded into
-        ``sample`` (its dict from :meth:`SampleFields.samples`; ``size`` is the image size its
-        record gives), then ``transform`` and ``format`` applied."""
-        # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
-        image = self._open_image(i, data, "jpg", "JPEG", size)
+    def _opened(self, i: int, data: memoryview, sample: Dict[str, Any], size: Optional[Tuple[int, int]]) -> "_Opened":
+        """Sample ``i``'s image (and mask, with ``decode_mask``) opened from its checked bytes
+        ``data``: headers read and checked against ``size`` (the record's image size), no pixel
+        decoded; ``sample`` is its dict from :meth:`SampleFields.samples`.
+
+        A crop whose JPEG frame header (:func:`~acciturn_data.jpeg_frame.jpeg_frame`) declares
+        an 8-bit, three-component, Huffman-coded frame of exactly ``size``, within Pillow's
+        decompression-bomb limit, is kept as its bytes and decoded by Pillow's JPEG decoder
+        straight into an image of that size (:meth:`_completed`); any other crop is opened by
+        ``Image.open`` and refused as that finds it."""
+        jpeg = self._member(i, "jpg", data) or b""
+        frame = jpeg_frame(jpeg)
+        limit = Image.MAX_IMAGE_PIXELS
+        image: Any
+        if (size is not None and frame is not None and frame.huffman and frame.components == 3 and frame.precision == 8
+                and (frame.width, frame.height) == size and (limit is None or size[0] * size[1] <= limit)):
+            image = _Jpeg(jpeg, size)
+        else:
+            # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
+            image = self._open_image(i, data, "jpg", "JPEG", size)
+        mask = None
+        if self.options.decode_mask and self._loc["mask"][0][i] is not None:
+            mask = self._open_image(i, data, "mask", "PNG", image.size)
+        return _Opened(i, image, mask, sample)
+
+    def _completed(self, opened: "_Opened") -> Any:
+        """The sample of ``opened``: its image (and mask) decoded into its dict, then
+        ``transform`` and ``format`` applied."""
+        i, image, mask, sample = opened
         try:
-            image = image.convert("RGB") if image.mode != "RGB" else image
-            image.load()
+            if isinstance(image, _Jpeg):
+                image = Image.frombytes("RGB", image.size, image.data, "jpeg", "RGB", "")
+            else:
+                image = image.convert("RGB") if image.mode != "RGB" else image
+                image.load()
         except (OSError, SyntaxError, ValueError) as exc:
             raise ReleaseError(f"{self._where(i, 'jpg')}: unreadable JPEG ({exc})") from None
         sample["image"] = image
-        options = self.options
-        if options.decode_mask and self._loc["mask"][0][i] is not None:
+        if mask is not None:
             try:
-                sample["mask"] = self._open_image(i, data, "mask", "PNG", image.size).convert("L")
+                sample["mask"] = mask.convert("L")
             except (OSError, SyntaxError, ValueError) as exc:
                 raise ReleaseError(f"{self._where(i, 'mask')}: unreadable PNG ({exc})") from None
+        options = self.options
         if options.transform is not None:
             sample = options.transform(sample)
         if options.format == "torch":
@@ -606,26 +646,41 @@ class AcciTurnDataset:
                 scratch = bytearray(max(end - start, self._RUN_BYTES))
             yield self._read_into(shard, start, end - start, scratch), start, run
 
-    def _decode_runs(self, runs: Iterable[Tuple[memoryview, int, List[int]]]) -> Iterator[Any]:
-        """Stage 2 of streaming: every sample of each run, checked and decoded (see ``ds[i]``).
-        Once every record of a run was read in this process, the run's sample dicts are made
-        together (:meth:`SampleFields.samples`: one copy of each matrix column per run)."""
+    def _prepared_runs(self, runs: Iterable[Tuple[memoryview, int, List[int]]]) -> Iterator["_Opened"]:
+        """Stage 2 of streaming: every sample of each run checked and its images opened
+        (:meth:`_prepared`). Once every record of a run was read in this process, the run's
+        sample dicts are made together (:meth:`SampleFields.samples`: one copy of each matrix
+        column per run). Nothing yielded refers to the run's bytes (the images hold copies)."""
         fields = self._fields()
         parsed, keys = fields.parsed, self.keys
         for buf, start, run in runs:
             if all(map(parsed.__getitem__, run)):
                 made = fields.samples(run, keys)
                 for i, size in zip(run, fields.image_sizes(run)):
-                    # no name here holds the dict: a transform's result is then all that is left
-                    yield self._finish(i, self._sample_bytes(i, buf, start), next(made), size)
+                    yield self._opened(i, self._sample_bytes(i, buf, start), next(made), size)
             else:
                 for i in run:
-                    yield self._decode(i, buf, start)
+                    yield self._prepared(i, buf, start)
+
+    def _reads_ahead(self) -> bool:
+        """Whether streaming runs stages 1-2 on a helper thread (``read_ahead``; None: when this
+        process is no DataLoader worker and may run on two CPUs or more)."""
+        if self.options.read_ahead is not None:
+            return self.options.read_ahead
+        data = sys.modules.get("torch.utils.data")
+        if data is not None and data.get_worker_info() is not None:
+            return False
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        return cpus >= 2
 
     def __iter__(self) -> Iterator[Any]:
-        """Stream this process's part of the epoch: read runs → decode → shuffle buffer."""
+        """Stream this process's part of the epoch: read runs → check and open → (read ahead) →
+        decode → shuffle buffer."""
         positions, number = self.part()
-        samples = self._decode_runs(self._read_runs(positions))
+        opened = self._prepared_runs(self._read_runs(positions))
+        if self._reads_ahead():
+            opened = read_ahead(opened)
+        samples = map(self._completed, opened)
         options = self.options
         if options.shuffle and options.shuffle_buffer > 1:
             samples = shuffle_buffer(samples, options.shuffle_buffer,
@@ -653,6 +708,73 @@ class AcciTurnDataset:
 
 
 _TORCH_STREAM_CLASSES: Dict[int, type] = {}
+
+
+class _Jpeg(NamedTuple):
+    """A crop's JPEG bytes whose frame header declares its record's ``size`` (width, height)."""
+
+    data: bytes
+    size: Tuple[int, int]
+
+
+class _Opened(NamedTuple):
+    """A checked sample whose images are opened but not decoded (streaming's stage 2)."""
+
+    position: int
+    image: Any  # a PIL image opened by Image.open, or a _Jpeg decoded straight into its size
+    mask: Any
+    sample: Dict[str, Any]
+
+
+_DONE = object()
+
+
+def read_ahead(items: Iterable[Any], depth: int = 32, chunk: int = 8) -> Iterator[Any]:
+    """``items``, made on a helper thread up to ``depth`` ahead of the consumer (handed over in
+    chunks of ``chunk``); an exception raised making them is raised here, after the items made
+    before it. Closing (or dropping) the iterator stops the thread before it makes another chunk.
+
+    The helper gives up the GIL after each item, so this thread waits for it at most one item's
+    work whenever it needs the GIL back (after a decode, which runs without it)."""
+    handed: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, depth // chunk))
+    stop = threading.Event()
+
+    def make() -> None:
+        made: List[Any] = []
+        try:
+            for item in items:
+                made.append(item)
+                if len(made) == chunk:
+                    handed.put(made)
+                    made = []
+                    if stop.is_set():
+                        return
+                time.sleep(0)  # let the consumer take the GIL back now, not after the switch interval
+            handed.put(made)
+            handed.put(_DONE)
+        except BaseException as exc:  # handed over to the consumer, raised there
+            handed.put(made)
+            handed.put(exc)
+
+    helper = threading.Thread(target=make, name="acciturn-read-ahead", daemon=True)
+    helper.start()
+    try:
+        while True:
+            got = handed.get()
+            if got is _DONE:
+                return
+            if isinstance(got, BaseException):
+                raise got
+            got.reverse()
+            while got:  # popped, so that no list here holds a sample once it is handed on
+                yield got.pop()
+    finally:
+        stop.set()
+        while helper.is_alive():  # unblock a helper waiting to hand over a chunk
+            try:
+                handed.get(timeout=0.01)
+            except queue.Empty:
+                pass
 
 
 def shuffle_buffer(samples: Iterable[Any], size: int, rng: np.random.Generator) -> Iterator[Any]:
@@ -811,7 +933,7 @@ def load(
     ``transform``.
     The read options are the fields of :class:`ReadOptions` (``shuffle``, ``seed``,
     ``shuffle_buffer``, ``decode_mask``, ``transform``, ``validate_records``, ``rank``,
-    ``world_size``, ``partition``, ``format``, ``image_size``), given as keywords, as
+    ``world_size``, ``partition``, ``format``, ``image_size``, ``read_ahead``), given as keywords, as
     ``options=ReadOptions(...)``, or both (the keywords replace those fields); this function's
     signature lists them with ReadOptions' defaults.
     """

@@ -12,6 +12,13 @@ ceiling's time over the reader's, summed over shards (a second estimate, on chun
 fit the CPU caches, where the whole-release rounds do not). Every acciturn_data read is checked: against ``sample_xxh3_128`` in the
 release written by this library, and against ``sample_sha256`` in the same release with that
 column removed (what a release written before schema 1.3.0 holds), measured next to it.
+The loader decodes a crop whose JPEG frame header declares its record's size with Pillow's JPEG
+decoder straight into an image of that size, skipping ``Image.open``'s header parse; that decode
+alone, in a loop over the same bytes (``Image.frombytes(..., "jpeg")``), is measured as a second
+reference, the ceiling of the loader's own way of decoding.
+Single-process streaming reads ahead on a helper thread (``read_ahead``, the default with two
+CPUs or more); the same streaming read inline (``read_ahead=False``) is measured next to it.
+DataLoader workers read inline (the default there).
 Bytes read (``rchar`` of /proc/self/io, everything from opening the release to the last
 sample) for ``max_cali_err=7`` against the bytes of the qualifying samples' members.
 
@@ -140,6 +147,7 @@ def throughput(root: Path, old_root: Path, repeats: int) -> Dict[str, float]:
 
     ds = acciturn_data.load(split=None, source=root, transform=_size)
     old = acciturn_data.load(split=None, source=old_root, transform=_size)
+    inline = acciturn_data.load(split=None, source=root, transform=_size, read_ahead=False)
     assert ds.rows[SAMPLE_XXH3_128].null_count == 0 and SAMPLE_XXH3_128 not in old.rows.column_names
     blobs = [ds.raw(i)["jpg"] for i in range(len(ds))]
     shards = sorted(str(p) for p in (root / "shards").glob("*.tar"))
@@ -148,6 +156,13 @@ def throughput(root: Path, old_root: Path, repeats: int) -> Dict[str, float]:
         for b in blobs:
             im = Image.open(io.BytesIO(b))
             im.load()
+        return len(blobs)
+
+    sizes = [Image.open(io.BytesIO(b)).size for b in blobs]
+
+    def decoder() -> int:
+        for b, size in zip(blobs, sizes):
+            Image.frombytes("RGB", size, b, "jpeg", "RGB", "")
         return len(blobs)
 
     def hf() -> int:
@@ -163,10 +178,12 @@ def throughput(root: Path, old_root: Path, repeats: int) -> Dict[str, float]:
     hf_ds = _hf_stream(shards).map(lambda s: {"size": list(s["jpg"].size)}, remove_columns=["jpg", "json", "mask.png"])
     cold = acciturn_data.load(split=None, source=root, transform=_size)
     r = summary(rounds({"ceiling": ceiling, "stream_first_pass": lambda: _count(cold)}, 1), "ceiling", "_first")
-    _count(ds), _count(old)  # the rounds measure later passes: records parsed and checked once per process
+    _count(ds), _count(old), _count(inline)  # the rounds measure later passes: records checked once per process
     one = rounds({
         "ceiling": ceiling,
+        "decoder": decoder,
         "stream": lambda: _count(ds),
+        "stream_inline": lambda: _count(inline),
         "map": lambda: _count(ds[i] for i in range(len(ds))),
         "stream_sha256": lambda: _count(old),
         "hf": hf,
@@ -202,6 +219,9 @@ def throughput(root: Path, old_root: Path, repeats: int) -> Dict[str, float]:
     r["shards"] = len(by_shard)
     r.update(summary(one, "ceiling", "_1p"))
     r.update(summary(two, "ceiling", "_2w"))
+    for name in ("stream", "stream_inline"):
+        own = np.asarray(one[name]) / np.asarray(one["decoder"])
+        r[f"{name}_over_decoder_1p_min"], r[f"{name}_over_decoder_1p_median"] = float(own.min()), float(np.median(own))
     for key, rates in (("1p", one), ("2w", two)):
         lead = np.asarray(rates["stream"]) / np.asarray(rates["hf"])
         r[f"stream_over_hf_{key}_min"], r[f"stream_over_hf_{key}_median"] = float(lead.min()), float(np.median(lead))
@@ -254,7 +274,10 @@ def main() -> int:
         "2 workers (samples/s) | ratio to ceiling: median per round, lowest round, of bests |",
         "|---|---|---|---|---|",
     ]
-    for name, key in [("Pillow decode loop (ceiling)", "ceiling"), ("acciturn_data streaming (xxh3-128 per read)", "stream"),
+    for name, key in [("Pillow decode loop (ceiling)", "ceiling"),
+                      ("Pillow's JPEG decoder alone, at the record's size (the loader's decode)", "decoder"),
+                      ("acciturn_data streaming (xxh3-128 per read; read ahead in 1 process)", "stream"),
+                      ("acciturn_data streaming, read inline (read_ahead=False)", "stream_inline"),
                       ("acciturn_data map-style (xxh3-128 per read)", "map"),
                       ("acciturn_data streaming, release without xxh3 (sha256 per read)", "stream_sha256"),
                       ("HF datasets streaming", "hf")]:
@@ -273,6 +296,9 @@ def main() -> int:
                  f"lowest round: " + "; ".join(f"{label} {tp[f'{key}_1p_paired']:.3f}, {tp[f'{key}_1p_paired_min']:.3f}"
                                                for label, key in (("streaming", "stream"), ("map-style", "map"),
                                                                   ("streaming, sha256 per read", "stream_sha256"))))
+    lines.append(f"streaming over the loader's own decode loop, median per round, lowest round: 1 process "
+                 f"{tp['stream_over_decoder_1p_median']:.3f}, {tp['stream_over_decoder_1p_min']:.3f}; read inline "
+                 f"{tp['stream_inline_over_decoder_1p_median']:.3f}, {tp['stream_inline_over_decoder_1p_min']:.3f}")
     lines.append(f"acciturn streaming over HF datasets streaming, per round: 1 process lowest {tp['stream_over_hf_1p_min']:.2f}x "
                  f"(median {tp['stream_over_hf_1p_median']:.2f}x); 2 workers lowest {tp['stream_over_hf_2w_min']:.2f}x "
                  f"(median {tp['stream_over_hf_2w_median']:.2f}x)")

@@ -187,6 +187,24 @@ def test_a_crop_larger_than_its_record_is_never_decoded(fresh_release, pixels):
         ds[_position(ds, row["key"])]
 
 
+def test_a_crop_cut_short_is_unreadable_not_padded(fresh_release):
+    """A crop cut inside its scan, index and manifest made to agree: the loader (which decodes
+    such a crop straight into its record's size) refuses it rather than padding it."""
+    root = fresh_release
+    row = _first(root)
+    with open(root / row["shard"], "rb") as f:
+        f.seek(row["jpg_offset"])
+        jpeg = f.read(row["jpg_size"])
+    _repack(root, row["shard"], {f"{row['key']}.jpg": jpeg[: len(jpeg) // 2]})
+    name = f"{row['key']}.jpg"
+    for ahead in (True, False):
+        ds = acciturn_data.load(root, split=None, read_ahead=ahead)
+        with pytest.raises(ReleaseError, match=f"{row['shard']}: member {name}: unreadable JPEG"):
+            ds[_position(ds, row["key"])]
+        with pytest.raises(ReleaseError, match=f"{row['shard']}: member {name}: unreadable JPEG"):
+            list(ds)
+
+
 # -- 8: hostile JSON -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("body, expected", [
