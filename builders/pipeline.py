@@ -194,8 +194,12 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         T = {r["name"]: crop_transform(r["bbox_xyxy"], cfg.crop_size) for r in kept}  # source → crop pixels
         to_source = {r["name"]: (side / (r["bbox_xyxy"][2] - r["bbox_xyxy"][0]), r["bbox_xyxy"][0],
                                  r["bbox_xyxy"][1]) for r in kept}  # SfM crop → source pixels
+        # QA counts steps in the frames as sampled: with a stride or max_frames the source frame
+        # numbers of neighbours differ by more than QA's largest judged gap
+        position = {int(idx): k for k, idx in enumerate(indices)}
         sfm = run_sfm_isolated(SfmJob(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
-                                      folder / "sfm_masks", to_source, cfg.qa))
+                                      folder / "sfm_masks", to_source, cfg.qa,
+                                      [position[r["frame_index"]] for r in kept]))
         base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera")}
         base["camera"] = sfm.camera or camera.to_dict()
         base["timings_s"]["sfm"] = sum(sfm.timings_s.values())
@@ -210,7 +214,8 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         base["frames_unregistered"] = unregistered
         if unregistered:  # a partial clip ships only its registered frames (when QA passes them)
             base["dropped"]["not registered by SfM"] = unregistered
-        verdict = judge(np.asarray([r["R_sfm"] for r in registered]), np.asarray([r["frame_index"] for r in registered]),
+        verdict = judge(np.asarray([r["R_sfm"] for r in registered]),
+                        np.asarray([position[r["frame_index"]] for r in registered]),
                         len(kept), sfm.mean_reproj_error_px, cfg.qa, CameraFit.from_record(sfm.camera))
         registered = [r for r, ok in zip(registered, verdict.keep) if ok]
         base["frames_inconsistent"] = verdict.frames_inconsistent

@@ -592,7 +592,9 @@ def judge(R: np.ndarray, frame_indices: np.ndarray, total: int, reproj_px: Optio
           opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None) -> Judgement:
     """:func:`consistent_frames`, then :func:`check` on the run kept: what a clip's model ships as.
     ``R``: the registered frames' rotations ``(K, 3, 3)`` in frame order, ``frame_indices`` their
-    frame numbers, ``total`` the clip's usable frames."""
+    positions in the clip's frames as sampled (after ``stride`` and ``max_frames``: a step between
+    neighbours is 1, whatever the source frame numbers are; the frames dropped before SfM still
+    count), ``total`` the clip's usable frames."""
     R, idx = np.asarray(R, dtype=np.float64), np.asarray(frame_indices)
     keep, breaks = consistent_frames(R, idx, opts)
     reason, stats = check(int(keep.sum()), total, reproj_px, R[keep], opts, camera, idx[keep])

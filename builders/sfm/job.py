@@ -62,7 +62,9 @@ class SfmJob:
     source-frame pixels. ``camera`` is the clip's source camera; ``work`` the folder SfM writes
     (database, models, result); ``mask_dir`` COLMAP masks ``<mask_dir>/<name>.png`` (0 = ignore).
     ``qa``: the build's QA settings; SfM judges its camera by them when it decides to restart and
-    where it refits the focal, as QA later judges the clip.
+    where it refits the focal, as QA later judges the clip. ``positions``: each name's position in
+    the clip's frames as sampled, the frame numbers QA judges steps by (:func:`builders.qa.judge`);
+    None: their positions in ``names``.
     """
 
     image_dir: Path
@@ -73,6 +75,7 @@ class SfmJob:
     mask_dir: Optional[Path] = None
     to_source: Optional[Dict[str, CropToSource]] = None
     qa: QAOptions = field(default_factory=QAOptions)
+    positions: Optional[List[int]] = None
 
     def to_dict(self) -> Dict[str, Any]:
         """Plain JSON-able form (paths as strings), for the child process."""
@@ -82,14 +85,14 @@ class SfmJob:
                 "work": str(self.work), "opts": asdict(self.opts),
                 "mask_dir": str(self.mask_dir) if self.mask_dir else None,
                 "to_source": {k: list(v) for k, v in self.to_source.items()} if self.to_source else None,
-                "qa": asdict(self.qa)}
+                "qa": asdict(self.qa), "positions": list(self.positions) if self.positions is not None else None}
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "SfmJob":
         return cls(Path(d["image_dir"]), list(d["names"]), SourceCamera(**d["camera"]), Path(d["work"]),
                    SfmOptions(**d["opts"]), Path(d["mask_dir"]) if d["mask_dir"] else None,
                    {k: tuple(v) for k, v in d["to_source"].items()} if d["to_source"] else None,
-                   QAOptions(**d["qa"]))
+                   QAOptions(**d["qa"]), d.get("positions"))
 
 
 @dataclass

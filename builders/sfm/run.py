@@ -118,13 +118,13 @@ def run_sfm(job: SfmJob) -> SfmResult:
 
 def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
     """QA's reason for rejecting ``model`` as the clip would ship it (:func:`builders.qa.judge`
-    under the build's QA settings; positions in ``job.names`` stand for the frame numbers), or
-    None when it passes."""
+    under the build's QA settings, frames numbered by ``job.positions``), or None when it passes."""
     R = registered_rotations(model)
-    order = [i for i, name in enumerate(job.names) if name in R]
+    positions = job.positions if job.positions is not None else range(len(job.names))
+    order = [(p, name) for p, name in zip(positions, job.names) if name in R]
     if not order:
         return "no registered frames"
-    return judge(np.asarray([R[job.names[i]] for i in order]), np.asarray(order), len(job.names),
+    return judge(np.asarray([R[name] for _, name in order]), np.asarray([p for p, _ in order]), len(job.names),
                  float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera)).reason
 
 
