@@ -38,7 +38,7 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, NamedTuple, Op
 
 import numpy as np
 import pyarrow as pa
-from PIL import Image, UnidentifiedImageError
+from PIL import Image, ImageFile, UnidentifiedImageError
 
 from .errors import ConfigError, EmptySelectionWarning, ReleaseError, SelectionError
 from .format import (INDEX, INDEX_STORAGE_COLUMNS, MEMBER_SUFFIX, SAMPLE_SHA256, SAMPLE_XXH3_128, SPLITS,
@@ -115,7 +115,7 @@ class ReadOptions:
         if isinstance(self.image_size, bool) or not isinstance(self.image_size, (int, np.integer)) or self.image_size < 1:
             raise ConfigError(f"read options: image_size must be a positive integer, not {self.image_size!r}")
         object.__setattr__(self, "image_size", int(self.image_size))
-        if self.read_ahead not in (None, True, False):
+        if self.read_ahead is not None and not isinstance(self.read_ahead, bool):
             raise ConfigError(f"read options: read_ahead must be True, False or None, not {self.read_ahead!r}")
 
     @classmethod
@@ -355,8 +355,11 @@ class AcciTurnDataset:
     def _fd(self, shard: str) -> int:
         key = (os.getpid(), shard)
         fd = self._handles.get(key)
-        if fd is None:
-            fd = self._handles[key] = os.open(self._path(shard), os.O_RDONLY)
+        if fd is None:  # two threads may open it at once (a read-ahead stream and ds[i]): one is kept
+            opened = os.open(self._path(shard), os.O_RDONLY)
+            fd = self._handles.setdefault(key, opened)
+            if fd != opened:
+                os.close(opened)
         return fd
 
     def _forget(self, shard: str) -> None:
@@ -538,17 +541,18 @@ class AcciTurnDataset:
         ``data``: headers read and checked against ``size`` (the record's image size), no pixel
         decoded; ``sample`` is its dict from :meth:`SampleFields.samples`.
 
-        A crop whose JPEG frame header (:func:`~acciturn_data.jpeg_frame.jpeg_frame`) declares
-        an 8-bit, three-component, Huffman-coded frame of exactly ``size``, within Pillow's
-        decompression-bomb limit, is kept as its bytes and decoded by Pillow's JPEG decoder
-        straight into an image of that size (:meth:`_completed`); any other crop is opened by
-        ``Image.open`` and refused as that finds it."""
+        A crop that is a plain JPEG stream (:func:`~acciturn_data.jpeg_frame.jpeg_frame`) with an
+        8-bit, three-component frame of exactly ``size``, within Pillow's decompression-bomb limit,
+        is kept as its bytes and decoded by Pillow's JPEG decoder straight into an image of that
+        size (:meth:`_completed`); any other crop, and every crop while Pillow is told to load
+        truncated images, is opened by ``Image.open`` and accepted or refused as that finds it."""
         jpeg = self._member(i, "jpg", data) or b""
         frame = jpeg_frame(jpeg)
         limit = Image.MAX_IMAGE_PIXELS
         image: Any
-        if (size is not None and frame is not None and frame.huffman and frame.components == 3 and frame.precision == 8
-                and (frame.width, frame.height) == size and (limit is None or size[0] * size[1] <= limit)):
+        if (size is not None and frame is not None and frame.components == 3 and frame.precision == 8
+                and (frame.width, frame.height) == size and (limit is None or size[0] * size[1] <= limit)
+                and not ImageFile.LOAD_TRUNCATED_IMAGES):
             image = _Jpeg(jpeg, size)
         else:
             # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
@@ -685,7 +689,10 @@ class AcciTurnDataset:
         if options.shuffle and options.shuffle_buffer > 1:
             samples = shuffle_buffer(samples, options.shuffle_buffer,
                                      np.random.default_rng([options.seed, self.epoch, number]))
-        yield from samples
+        try:
+            yield from samples
+        finally:  # also when a transform raised here: the helper stops now, not when the traceback goes
+            opened.close()
 
     def stream(self) -> "AcciTurnDataset":
         """This dataset as a ``torch.utils.data.IterableDataset`` when torch is imported.
@@ -727,40 +734,64 @@ class _Opened(NamedTuple):
 
 
 _DONE = object()
+_HAND_OVER_POLL_S = 0.05  # how often a blocked hand-over looks at the stop flag (and the consumer at the helper)
 
 
 def read_ahead(items: Iterable[Any], depth: int = 32, chunk: int = 8) -> Iterator[Any]:
-    """``items``, made on a helper thread up to ``depth`` ahead of the consumer (handed over in
-    chunks of ``chunk``); an exception raised making them is raised here, after the items made
-    before it. Closing (or dropping) the iterator stops the thread before it makes another chunk.
+    """``items``, made on a helper thread and handed over in chunks of ``chunk``; at most about
+    ``depth`` items are made and not yet taken (the chunks waiting, the one being filled and the
+    one being taken). An exception raised making them is raised here, after the items made
+    before it. Closing, dropping or leaving the iterator with an exception stops the helper after
+    the item it is making; nothing here waits for it, so the iterator may be finalised anywhere,
+    the helper thread included. An iterator carried across ``os.fork`` raises ``RuntimeError`` in
+    the child (its helper is not there): start a new one.
 
     The helper gives up the GIL after each item, so this thread waits for it at most one item's
     work whenever it needs the GIL back (after a decode, which runs without it)."""
-    handed: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, depth // chunk))
+    if chunk < 1 or depth < chunk:
+        raise ValueError(f"read_ahead: chunk must be at least 1 and depth at least chunk, not {chunk} and {depth}")
+    handed: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, depth // chunk - 2))
     stop = threading.Event()
+
+    def hand_over(value: Any) -> bool:
+        while not stop.is_set():
+            try:
+                handed.put(value, timeout=_HAND_OVER_POLL_S)
+                return True
+            except queue.Full:
+                pass
+        return False
 
     def make() -> None:
         made: List[Any] = []
         try:
             for item in items:
+                if stop.is_set():
+                    return
                 made.append(item)
                 if len(made) == chunk:
-                    handed.put(made)
-                    made = []
-                    if stop.is_set():
+                    if not hand_over(made):
                         return
+                    made = []
                 time.sleep(0)  # let the consumer take the GIL back now, not after the switch interval
-            handed.put(made)
-            handed.put(_DONE)
+            if hand_over(made):
+                hand_over(_DONE)
         except BaseException as exc:  # handed over to the consumer, raised there
-            handed.put(made)
-            handed.put(exc)
+            if hand_over(made):
+                hand_over(exc)
 
     helper = threading.Thread(target=make, name="acciturn-read-ahead", daemon=True)
-    helper.start()
+    pid = os.getpid()
     try:
+        helper.start()
         while True:
-            got = handed.get()
+            try:
+                got = handed.get(timeout=_HAND_OVER_POLL_S)
+            except queue.Empty:
+                if os.getpid() != pid or not helper.is_alive():
+                    raise RuntimeError("read_ahead: the stream's helper thread is not running in this process "
+                                       "(an iterator carried across os.fork?); start a new iterator here") from None
+                continue
             if got is _DONE:
                 return
             if isinstance(got, BaseException):
@@ -770,11 +801,6 @@ def read_ahead(items: Iterable[Any], depth: int = 32, chunk: int = 8) -> Iterato
                 yield got.pop()
     finally:
         stop.set()
-        while helper.is_alive():  # unblock a helper waiting to hand over a chunk
-            try:
-                handed.get(timeout=0.01)
-            except queue.Empty:
-                pass
 
 
 def shuffle_buffer(samples: Iterable[Any], size: int, rng: np.random.Generator) -> Iterator[Any]:

@@ -3,9 +3,13 @@ thread decodes. It must give the samples reading inline gives, in the same order
 corrupt sample's error after the samples before it, stop when the iterator is closed, stay off in
 DataLoader workers by default, and never run more than its depth ahead."""
 
+import gc
 import os
+import subprocess
+import sys
 import threading
 import time
+import weakref
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -113,8 +117,10 @@ def test_read_ahead_is_bounded_and_hands_over_errors_in_order():
     stream = read_ahead(items(), depth=16, chunk=4)
     assert next(stream) == 0
     time.sleep(0.3)  # the helper runs until the hand-over queue is full
-    assert len(made) <= 16 + 2 * 4
+    assert len(made) <= 16
     assert list(stream) == list(range(1, 1000))
+    with pytest.raises(ValueError, match="chunk must be at least 1"):
+        next(read_ahead(iter(range(3)), depth=4, chunk=0))
 
     def failing():
         yield from range(5)
@@ -128,5 +134,94 @@ def test_read_ahead_is_bounded_and_hands_over_errors_in_order():
 
 
 def test_read_ahead_takes_only_booleans_or_none(release):
-    with pytest.raises(ConfigError, match="read_ahead must be True, False or None, not 'yes'"):
-        acciturn_data.load(release, read_ahead="yes")
+    for value in ("yes", 1, 0.0, np.True_):
+        with pytest.raises(ConfigError, match="read_ahead must be True, False or None, not "):
+            acciturn_data.load(release, read_ahead=value)
+
+
+def _wait_for_no_helpers(before: int) -> int:
+    deadline = time.monotonic() + 10
+    while _helpers() > before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return _helpers()
+
+
+def test_streams_dropped_in_reference_cycles_are_freed_and_their_helpers_end(release):
+    """The cyclic GC may finalise a half-read stream on any thread, its own helper's included:
+    nothing there may wait for the helper, and the garbage must be freed."""
+    before = _helpers()
+    ds = acciturn_data.load(release, split=None, read_ahead=True)
+    for _ in range(20):
+        stream = iter(ds)
+        next(stream)
+        box = [stream]
+        box.append(box)  # garbage only the cyclic GC can free
+        del stream, box
+    time.sleep(0.3)
+    gc.collect()
+    assert _wait_for_no_helpers(before) == before
+    # the collector still works afterwards: a fresh cycle is freed
+    class Node:
+        pass
+
+    node = Node()
+    node.self = node
+    ref = weakref.ref(node)
+    del node
+    gc.collect()
+    assert ref() is None
+
+
+def test_an_error_in_a_transform_stops_the_helper_while_the_error_is_kept(release):
+    before = _helpers()
+
+    def failing(sample):
+        if sample["frame_index"] >= 10:
+            raise ValueError("bad sample")
+        return sample
+
+    kept = []
+    try:
+        for _ in acciturn_data.load(release, split=None, read_ahead=True, transform=failing):
+            pass
+    except ValueError as exc:
+        kept.append(exc)  # the traceback, and so the stream's frames, stay referenced
+    assert kept and _wait_for_no_helpers(before) == before
+
+
+def test_a_stream_carried_across_fork_raises_in_the_child(release):
+    code = f"""
+import os, sys
+import acciturn_data
+stream = iter(acciturn_data.load({str(release)!r}, split=None, read_ahead=True))
+next(stream)
+pid = os.fork()
+if pid == 0:
+    try:
+        for _ in stream:
+            pass
+    except RuntimeError as exc:
+        os._exit(0 if "os.fork" in str(exc) else 2)
+    os._exit(1)
+_, status = os.waitpid(pid, 0)
+print(os.waitstatus_to_exitcode(status))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "0", (done.stdout, done.stderr)
+
+
+def test_iterators_read_at_once_open_each_shard_once(tmp_path):
+    """Three streams of one dataset, zipped: their helpers may open a shard at the same moment;
+    one descriptor per shard is kept and the others closed, and each stream keeps its order."""
+    root = make_release(tmp_path / "release", videos=6, frames=8, seed=3, shard_target_bytes=32 * 1024)
+    ds = acciturn_data.load(root, split=None, read_ahead=True)
+    want = [s["key"] for s in acciturn_data.load(root, split=None, read_ahead=False)]
+    fds = lambda: len(os.listdir("/proc/self/fd"))  # noqa: E731
+    start = fds()
+    for _ in range(40):
+        for shard in list(ds.shards):
+            ds._forget(shard)
+        for a, b, c in zip(iter(ds), iter(ds), iter(ds)):
+            assert a["key"] == b["key"] == c["key"]
+    assert [s["key"] for s in ds] == want
+    assert fds() <= start + len(ds.shards)
