@@ -6,13 +6,16 @@ import io
 
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, ImageFile
 
 import acciturn_data
 from acciturn_data.dataset import _Jpeg
 from acciturn_data.errors import ReleaseError
 from acciturn_data.jpeg_frame import JpegFrame, jpeg_frame
+from acciturn_data.testing import make_release
+from acciturn_data.verify import verify_release
 from acciturn_data.writer import FrameSample, VideoEntry, write_release
+from test_reliability_hostile_releases import _first, _repack  # the hostile-release tools (index and manifest re-sealed)
 
 
 def _photo(size=(48, 40), seed=0):
@@ -127,15 +130,6 @@ def test_every_kind_of_jpeg_crop_gives_pillows_pixels(tmp_path):
 def test_a_crop_image_open_refuses_is_refused_as_verify_refuses_it(tmp_path):
     """Streams libjpeg would decode but Image.open (and so ``acciturn verify``) refuses: the
     loader refuses them too."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_reliability_hostile_releases import _first, _repack
-
-    from acciturn_data.testing import make_release
-    from acciturn_data.verify import verify_release
-
     edits = {"tem": lambda j: _after_soi(j, b"\xff\x01"),
              "short-jfif": lambda j: _after_soi(j, _segment(0xE0, b"JFIF\x00"))}
     for name, edit in edits.items():
@@ -154,8 +148,6 @@ def test_a_crop_image_open_refuses_is_refused_as_verify_refuses_it(tmp_path):
 
 
 def test_while_pillow_loads_truncated_images_every_crop_goes_to_image_open(tmp_path, monkeypatch):
-    from PIL import ImageFile
-
     root = _release(tmp_path, [_jpeg(_photo())])
     ds = acciturn_data.load(root, split=None)
     assert isinstance(ds._prepared(0).image, _Jpeg)
