@@ -161,7 +161,8 @@ def cost_rows(tmp: Path, threads: int, frames: int = 100) -> list:
         stages = {k: v * 100 / n for k, v in r.get("sfm", {}).get("timings_s", {}).items()}
         row = {"kind": kind, "clip": clip.clip_id, "frames": n, "status": r["status"], "reason": r.get("reason"),
                "registered": len(r["frames"]), "median_deg": err, "sfm_s_per_100": r["timings_s"].get("sfm", 0.0) * 100 / n,
-               "stages_s_per_100": stages}
+               "stages_s_per_100": stages,
+               "cut_refit_change_deg": ((r.get("camera") or {}).get("checks") or {}).get("cut_refit_change_deg")}
         rows.append(row)
         print(json.dumps(row))
     return rows

@@ -36,6 +36,9 @@ smooth, consistent turn of the wrong size that the checks above accept):
   away explains the images as well (``fixed_focal_chi2`` ≤ ``max_ambiguous_chi2``, a
   likelihood-ratio test over the model's observations) with a turn per frame at least
   ``min_ambiguous_turn_change`` different: the images do not determine the rotations;
+* a model cut at breaks: adjusted again without the cut frames, the kept frames' relative
+  rotations move by at most ``max_cut_refit_change_deg`` (median over pairs,
+  ``cut_refit_change_deg``); a larger move means wrong frames held the kept ones where they are;
 * given camera: with its focal set free, bundle adjustment keeps it within
   ``max_given_focal_disagreement`` (relative) of the given value; or the move explains the images
   hardly better (the relative drop of the reprojection error per unit of ``|ln(focal ratio)|``
@@ -98,6 +101,10 @@ class QAOptions:
     fixed_focal_factor: float = 1.5
     max_ambiguous_chi2: float = 6.63
     min_ambiguous_turn_change: float = 0.05
+    # a model cut at breaks, adjusted again without the cut frames: the kept frames' relative
+    # rotations may move by at most this (degrees, median over pairs), the order of a right
+    # clip's median error; frames the data pin down move by 0.1-0.2° (docs/benchmarks.md)
+    max_cut_refit_change_deg: float = 2.0
     # steps between registered frames further apart than this many frames are not steps
     max_step_gap: int = 3
     # direct over summed turn between frames whose summed turn is 20-150°: the 5th percentile must reach 0.85
@@ -394,6 +401,9 @@ class CameraChecks:
       means the images do not pin the rotations down, however well the refined focal came back
       from ±20%. A ratio alone would not say it: the same ratio is decisive over 5000
       observations and noise over 300.
+    * a model QA cuts at breaks: ``cut_refit_change_deg``, the median change of the kept frames'
+      relative rotations when the model is adjusted again without the cut frames
+      (:func:`builders.sfm.checks.cut_refit_change_deg`); None when nothing was cut.
 
     Statistics not measured are None and left out of :meth:`to_dict`.
     """
@@ -410,6 +420,7 @@ class CameraChecks:
     fixed_focal_error_ratio: Optional[float] = None
     fixed_focal_turn_change: Optional[float] = None
     num_observations: Optional[int] = None
+    cut_refit_change_deg: Optional[float] = None
 
     @property
     def fixed_focal_chi2(self) -> Optional[float]:
@@ -476,6 +487,11 @@ def camera_problem(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional
             f"(refined {focal:.0f} px) bundle adjustment explains them as well (reprojection error "
             f"x{c.fixed_focal_error_ratio:.4f} over {c.num_observations} observations: χ² {chi2:.1f} ≤ "
             f"{opts.max_ambiguous_chi2:g}) with a turn per frame {fixed_change:.0%} different")
+    moved = c.cut_refit_change_deg
+    if moved is not None and moved > opts.max_cut_refit_change_deg:
+        return "cut_refit_change_deg", (
+            f"the frames kept depend on the frames cut at breaks: adjusted without them, their relative "
+            f"rotations move by {moved:.1f}° (median over pairs; > {opts.max_cut_refit_change_deg:g}°)")
     ratio = c.given_focal_free_ratio
     gain = c.given_focal_free_error_gain if c.given_focal_free_error_gain is not None else 1.0
     if ratio is not None and gain < -0.5:
@@ -513,7 +529,7 @@ def camera_stats(camera: CameraFit) -> Dict[str, Any]:
             "focal_perturb_focal_change": c.focal_perturb_focal_change,
             "given_focal_free_ratio": c.given_focal_free_ratio, "given_focal_free_error_gain": c.given_focal_free_error_gain,
             "fixed_focal_error_ratio": c.fixed_focal_error_ratio, "fixed_focal_turn_change": c.fixed_focal_turn_change,
-            "fixed_focal_chi2": c.fixed_focal_chi2}
+            "fixed_focal_chi2": c.fixed_focal_chi2, "cut_refit_change_deg": c.cut_refit_change_deg}
 
 
 def _failed(stat: str, message: str, stats: Dict[str, Any]) -> Tuple[str, Dict[str, Any]]:

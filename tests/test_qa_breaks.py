@@ -17,6 +17,7 @@ pytest.importorskip("pybullet")
 
 from acciturn_data import so3  # noqa: E402
 from builders.build import build  # noqa: E402
+from builders.qa import CameraFit, QAOptions, judge  # noqa: E402
 
 # car_0017 of the synthetic-cars recipe (generator seed 0, 36 instances of 48 frames at 224 px)
 CAR = {"clip_id": "car_0017_562590", "mesh": "car:562590", "texture": "instance",
@@ -26,14 +27,23 @@ CAR = {"clip_id": "car_0017_562590", "mesh": "car:562590", "texture": "instance"
        "seed": 198286026, "category": "car", "radius": 0.778, "heading": 90.0, "split": "train"}
 
 
-def _build(root, **sfm):
+# car_0005 of the seed-1 recipe: under the robust loss, mapped with 10 wrong frames whose cut
+# leaves 38 frames 5.5° off, held there by the cut frames (the focal 0.79x the truth)
+HELD_CAR = {"clip_id": "car_0005_644056", "mesh": "car:644056", "texture": "instance",
+            "background": "photo:coffee:696567832", "frames": 48, "deg_per_frame": -5.2624, "start_azimuth": -68.01,
+            "elevation": 18.15, "wobble": 1.64, "motion": "roundabout", "image_size": 224, "fov_deg": 41.89,
+            "distance": 5.653, "travel": 1.6, "blur": 0.63, "noise": 2.33, "jpeg_quality": 79, "seed": 535716980,
+            "category": "car", "radius": 0.885, "heading": -90.0, "split": "train"}
+
+
+def _build(root, car=CAR, **sfm):
     recipe = root / "recipe.json"
     recipe.write_text(json.dumps({
-        "name": "break", "version": "0.1.0", "license": "CC0-1.0", "intrinsics": "withheld", "synthetic": [CAR],
+        "name": "break", "version": "0.1.0", "license": "CC0-1.0", "intrinsics": "withheld", "synthetic": [car],
         "config": {"segmenter": "static-background", "crop_size": 224,
                    "sfm": {"features": "sift", "overlap": 10, "num_threads": 1, **sfm}}}))
     rel = build(str(recipe), root / "out", workers=1)
-    result = json.loads((root / "out.work" / CAR["clip_id"] / "result.json").read_text())
+    result = json.loads((root / "out.work" / car["clip_id"] / "result.json").read_text())
     report = json.loads((root / "out.work" / "report" / "build_report.json").read_text())
     return rel, result, report
 
@@ -47,6 +57,7 @@ def test_the_robust_last_adjustment_removes_the_break(tmp_path):
     _, r, _ = _build(tmp_path)
     assert r["status"] == "ok", r["reason"]
     assert r["qa"]["break_steps"] == 0 and r["frames_inconsistent"] == 0 and len(r["frames"]) == 48, r["qa"]
+    assert "cut_refit_change_deg" not in r["camera"]["checks"]  # nothing cut, nothing measured
     assert r["gt_error_deg"]["median"] <= 3.0, r["gt_error_deg"]
     # benchmarks/score_build.py scores the same build against the renders' truth
     spec = importlib.util.spec_from_file_location("score_build", Path(__file__).parents[1] / "benchmarks" / "score_build.py")
@@ -73,6 +84,31 @@ def test_the_clip_is_cut_at_the_break_and_the_larger_run_ships_right(broken_buil
     assert idx == list(range(idx[0], idx[0] + len(idx)))
     R = np.asarray([f["R_sfm"] for f in r["frames"]])
     assert so3.angle_of(so3.relative(R[1:], R[:-1])).max() < 3 * r["qa"]["median_step_deg"]
+    # both runs are right: the kept one, adjusted without the cut frames, stays where it was
+    moved = r["camera"]["checks"]["cut_refit_change_deg"]
+    assert 0.0 < moved <= QAOptions().max_cut_refit_change_deg and r["qa"]["cut_refit_change_deg"] == moved
+
+
+def test_a_stricter_limit_on_the_kept_frames_moving_rejects_the_cut_clip_naming_it(broken_build):
+    _, r, _ = broken_build
+    R = np.asarray([f["R_sfm"] for f in r["frames"]])
+    idx = np.asarray([f["frame_index"] for f in r["frames"]])
+    strict = QAOptions(max_cut_refit_change_deg=r["camera"]["checks"]["cut_refit_change_deg"] / 2)
+    verdict = judge(R, idx, 48, r["qa"]["mean_reproj_error_px"], strict, CameraFit.from_record(r["camera"]))
+    assert verdict.stats["failed_check"] == "cut_refit_change_deg"
+    assert "depend on the frames cut at breaks" in verdict.reason
+
+
+@pytest.mark.slow
+def test_a_cut_clip_held_in_place_by_its_wrong_frames_is_rejected(tmp_path):
+    import acciturn_data
+
+    rel, r, _ = _build(tmp_path, car=HELD_CAR)
+    assert r["frames_inconsistent"] > 0 and r["status"] == "rejected", (r["status"], r["gt_error_deg"])
+    assert r["qa"]["failed_check"] == "cut_refit_change_deg", r["reason"]
+    assert r["camera"]["checks"]["cut_refit_change_deg"] > QAOptions().max_cut_refit_change_deg
+    (row,) = acciturn_data.open_release(rel).videos.to_pylist()
+    assert row["status"] == "rejected" and row["qa_failed_check"] == "cut_refit_change_deg"
 
 
 def test_the_cut_frames_are_counted_in_the_video_row_and_the_report(broken_build):

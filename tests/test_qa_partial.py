@@ -248,3 +248,20 @@ def test_a_still_clip_has_no_rate_jumps():
     R = _jittered_turn(48, 0.0, 0.1)  # steps of pure noise (about 0.25 degrees): their ratios mean nothing
     keep, stats = consistent_frames(R)
     assert keep.all() and stats["max_rate_ratio"] == 1.0
+
+
+def test_kept_frames_that_move_without_the_cut_ones_are_rejected_naming_the_statistic():
+    # seed-1 synthetic car_0005 (K withheld): cut to 38 of 48 frames, 5.5° off; adjusted without
+    # the 10 cut frames its kept ones moved by 2.7°; a right clip cut by one frame moved 0.2°
+    moved = _fit(cut_refit_change_deg=2.7)
+    assert "depend on the frames cut at breaks" in camera_reason(moved) and "2.7°" in camera_reason(moved)
+    reason, stats = check(30, 30, 0.5, _turn(np.arange(30), 5.0), camera=moved)
+    assert stats["failed_check"] == "cut_refit_change_deg" and stats["cut_refit_change_deg"] == 2.7
+    assert camera_reason(_fit(cut_refit_change_deg=0.2)) is None
+    assert camera_reason(moved, QAOptions(max_cut_refit_change_deg=3.0)) is None
+    # a given camera is judged alike: the kept frames' dependence is not the focal's
+    given = _fit(cut_refit_change_deg=2.7)
+    given.given = True
+    assert "depend on the frames cut at breaks" in camera_reason(given)
+    # nothing cut: not measured, judges nothing
+    assert _fit().checks.cut_refit_change_deg is None and camera_reason(_fit()) is None

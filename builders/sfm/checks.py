@@ -17,14 +17,17 @@ subset's.
 from __future__ import annotations
 
 import math
+from typing import Optional
 
 import numpy as np
+
+from acciturn_data import so3
 
 from ..intrinsics import SourceCamera, focal_from_fov, fov_from_focal
 from ..qa import CameraChecks, QAOptions, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
-from .refine import bundle_options, fit_error_px, point_subset, refocused
+from .refine import adjust, bundle_options, fit_error_px, point_subset, refocused
 
 
 def _ordered_rotations(model) -> np.ndarray:
@@ -106,3 +109,36 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, q
     checks.num_observations = int(model.compute_num_observations())
     _fixed_focal_refit(model, camera, opts, sigma, turn, checks, qa)
     return checks
+
+
+def cut_refit_change_deg(model, kept_names, opts: SfmOptions, refine_focal: bool, distortion: bool) -> Optional[float]:
+    """How much the rotations of the frames QA keeps depend on the frames it cut at breaks
+    (:func:`builders.qa.consistent_frames`): the model (its :func:`point_subset` when large)
+    adjusted again without the cut frames, under the same loss and with the focal free when it
+    was, against the model; the median over pairs of kept frames of the change of their relative
+    rotation, degrees. None when nothing was cut or fewer than three frames are kept.
+
+    The cut frames were judged wrong, yet the model's last adjustment fitted the camera and the
+    points to them as well; where the images pin the kept frames down, leaving them out moves
+    those frames little (0.1-0.2° on the synthetic-cars clips cut by a frame or two). A larger
+    move means the kept rotations were held where they are partly by wrong frames, and which of
+    the two fits is right the images do not say (docs/benchmarks.md, "Frames cut at breaks")."""
+    import pycolmap
+
+    kept = set(kept_names)
+    registered = {image.name for image in model.images.values() if image.has_pose}
+    if len(kept & registered) < 3 or registered <= kept:
+        return None
+    joint = point_subset(model, opts, refine_focal, distortion)
+    alone = pycolmap.Reconstruction(joint)
+    for image in list(alone.images.values()):
+        if image.has_pose and image.name not in kept:
+            alone.deregister_frame(image.frame_id)
+    adjust(alone, bundle_options(opts, refine_focal, distortion))
+    R_joint, R_alone = registered_rotations(joint), registered_rotations(alone)
+    names = sorted(n for n in kept if n in R_joint and n in R_alone)
+    if len(names) < 3:
+        return None
+    changes = so3.pairwise_relative_errors_deg(np.asarray([R_alone[n] for n in names]),
+                                               np.asarray([R_joint[n] for n in names]))
+    return float(np.median(changes))

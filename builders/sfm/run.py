@@ -1,6 +1,7 @@
 """One clip's SfM in this process: features → matching and mapping → robust last adjustment and
 the depth-reversed twin → camera checks → restarts (when doubtful) → leftovers registered → for a
-given camera whose model QA rejects, a mapping with the focal freed.
+given camera whose model QA rejects, a mapping with the focal freed → for a model QA cuts at
+breaks, the kept frames adjusted without the cut ones.
 
 Use :func:`builders.sfm.isolated.run_sfm_isolated` from a builder.
 """
@@ -14,7 +15,7 @@ import numpy as np
 
 from ..intrinsics import SourceCamera
 from ..qa import CameraChecks, CameraFit, QAOptions, camera_problem, judge
-from .checks import camera_checks
+from .checks import camera_checks, cut_refit_change_deg
 from .database import camera_model, clear_matches, fresh_database
 from .features import extract_features
 from .frames import attempts_in_source_frame, work_frame
@@ -48,7 +49,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
     and mapped again from other priors (:func:`builders.sfm.mapping.restart`) only when it is
     doubtful: no model, an implausible focal, or checks that QA would reject. A given camera whose
     model QA rejects is mapped once more with its focal free, then brought back to it
-    (:func:`_given_focal_freed`).
+    (:func:`_given_focal_freed`). When QA cuts the final model at breaks, the kept frames'
+    dependence on the cut ones is measured (:func:`_with_cut_refit`).
     """
     from PIL import Image  # noqa: F401  (Pillow before pycolmap)
     import pycolmap
@@ -109,6 +111,7 @@ def run_sfm(job: SfmJob) -> SfmResult:
     if best is None:
         return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
                          verified_pairs=chosen.verified, timings_s=timings, camera=cam_record)
+    refined = _with_cut_refit(best, refined, job, timings)
     cam_record.update(refined, depth_reversal=twins)
     R = registered_rotations(best)
     return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
@@ -116,16 +119,43 @@ def run_sfm(job: SfmJob) -> SfmResult:
                      verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record)
 
 
-def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
-    """QA's reason for rejecting ``model`` as the clip would ship it (:func:`builders.qa.judge`
-    under the build's QA settings, frames numbered by ``job.positions``), or None when it passes."""
+def _judged(model, refined: Dict[str, Any], job: SfmJob):
+    """``(names, judgement)``: the registered frames' names in clip order and QA's
+    :func:`builders.qa.judge` of ``model`` as the clip would ship it (the build's QA settings,
+    frames numbered by ``job.positions``); ``(names, None)`` with no frame registered."""
     R = registered_rotations(model)
     positions = job.positions if job.positions is not None else range(len(job.names))
     order = [(p, name) for p, name in zip(positions, job.names) if name in R]
+    names = [name for _, name in order]
     if not order:
-        return "no registered frames"
-    return judge(np.asarray([R[name] for _, name in order]), np.asarray([p for p, _ in order]), len(job.names),
-                 float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera)).reason
+        return names, None
+    return names, judge(np.asarray([R[name] for name in names]), np.asarray([p for p, _ in order]), len(job.names),
+                        float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera))
+
+
+def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
+    """QA's reason for rejecting ``model`` as the clip would ship it (:func:`_judged`), or None
+    when it passes."""
+    _, judgement = _judged(model, refined, job)
+    return "no registered frames" if judgement is None else judgement.reason
+
+
+def _with_cut_refit(model, refined: Dict[str, Any], job: SfmJob, timings: Dict[str, float]) -> Dict[str, Any]:
+    """``refined`` with ``checks.cut_refit_change_deg`` set when QA cuts ``model`` at breaks
+    (:func:`builders.sfm.checks.cut_refit_change_deg`, the time added to
+    ``timings["camera_checks_s"]``); ``refined`` itself otherwise."""
+    if not refined:
+        return refined
+    names, judgement = _judged(model, refined, job)
+    if judgement is None or judgement.keep.all():
+        return refined
+    t = time.perf_counter()
+    kept = [name for name, k in zip(names, judgement.keep) if k]
+    change = cut_refit_change_deg(model, kept, job.opts, not job.camera.given, job.camera.distortion)
+    timings["camera_checks_s"] = timings.get("camera_checks_s", 0.0) + time.perf_counter() - t
+    if change is None:
+        return refined
+    return dict(refined, checks=dict(refined["checks"], cut_refit_change_deg=change))
 
 
 def _given_focal_freed(db_path, work, job: SfmJob, frame, model, refined: Dict[str, Any],
