@@ -103,7 +103,8 @@ class QAOptions:
     min_ambiguous_turn_change: float = 0.05
     # a model cut at breaks, adjusted again without the cut frames: the kept frames' relative
     # rotations may move by at most this (degrees, median over pairs), the order of a right
-    # clip's median error; frames the data pin down move by 0.1-0.2° (docs/benchmarks.md)
+    # clip's median error; on the synthetic-cars builds 31 of 40 cut clips moved 0.01-1.33°, the
+    # others 1.66° and 2.26-7.55° (docs/benchmarks.md)
     max_cut_refit_change_deg: float = 2.0
     # steps between registered frames further apart than this many frames are not steps
     max_step_gap: int = 3

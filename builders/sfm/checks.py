@@ -120,7 +120,8 @@ def cut_refit_change_deg(model, kept_names, opts: SfmOptions, refine_focal: bool
 
     The cut frames were judged wrong, yet the model's last adjustment fitted the camera and the
     points to them as well; where the images pin the kept frames down, leaving them out moves
-    those frames little (0.1-0.2° on the synthetic-cars clips cut by a frame or two). A larger
+    those frames little (0.01-1.33° on 31 of the 40 cut clips of the synthetic-cars builds; the
+    other nine moved 1.66° and 2.26-7.55°). A larger
     move means the kept rotations were held where they are partly by wrong frames, and which of
     the two fits is right the images do not say (docs/benchmarks.md, "Frames cut at breaks")."""
     import pycolmap
