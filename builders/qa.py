@@ -36,9 +36,6 @@ smooth, consistent turn of the wrong size that the checks above accept):
   away explains the images as well (``fixed_focal_chi2`` ≤ ``max_ambiguous_chi2``, a
   likelihood-ratio test over the model's observations) with a turn per frame at least
   ``min_ambiguous_turn_change`` different: the images do not determine the rotations;
-* a model cut at breaks: adjusted again without the cut frames, the kept frames' relative
-  rotations move by at most ``max_cut_refit_change_deg`` (median over pairs,
-  ``cut_refit_change_deg``); a larger move means wrong frames held the kept ones where they are;
 * given camera: with its focal set free, bundle adjustment keeps it within
   ``max_given_focal_disagreement`` (relative) of the given value; or the move explains the images
   hardly better (the relative drop of the reprojection error per unit of ``|ln(focal ratio)|``
@@ -53,6 +50,10 @@ smooth, consistent turn of the wrong size that the checks above accept):
   and templeSparseRing: true focals that drift when freed gave error drops of 0.2-2.8%, slopes
   0.005-0.03 and, where the drop exceeded 1%, turn changes of 1%; focals given at half the truth
   gave drops of 2.8-65%, slopes 0.04-1.0 and turn changes of 5.4-26%.
+* a model cut at breaks: adjusted again without the cut frames, the kept frames' relative
+  rotations move by at most ``max_cut_refit_change_deg`` (median over pairs,
+  ``cut_refit_change_deg``); a larger move means wrong frames held the kept ones where they are.
+  Judged last: a camera that disagrees with the images moves them too, and is named instead.
 """
 
 from __future__ import annotations
@@ -488,11 +489,6 @@ def camera_problem(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional
             f"(refined {focal:.0f} px) bundle adjustment explains them as well (reprojection error "
             f"x{c.fixed_focal_error_ratio:.4f} over {c.num_observations} observations: χ² {chi2:.1f} ≤ "
             f"{opts.max_ambiguous_chi2:g}) with a turn per frame {fixed_change:.0%} different")
-    moved = c.cut_refit_change_deg
-    if moved is not None and moved > opts.max_cut_refit_change_deg:
-        return "cut_refit_change_deg", (
-            f"the frames kept depend on the frames cut at breaks: adjusted without them, their relative "
-            f"rotations move by {moved:.1f}° (median over pairs; > {opts.max_cut_refit_change_deg:g}°)")
     ratio = c.given_focal_free_ratio
     gain = c.given_focal_free_error_gain if c.given_focal_free_error_gain is not None else 1.0
     if ratio is not None and gain < -0.5:
@@ -513,6 +509,12 @@ def camera_problem(camera: CameraFit, opts: QAOptions = QAOptions()) -> Optional
             f"from {focal:.0f} px to {ratio * focal:.0f} px "
             f"(x{ratio:.2f}; limit ±{opts.max_given_focal_disagreement:.0%}), the reprojection error "
             f"drops by {gain:.1%} and the turn per frame changes by {turn_change:.1%}")
+    # last: a camera that disagrees with the images also moves the kept frames, and is the cause
+    moved = c.cut_refit_change_deg
+    if moved is not None and moved > opts.max_cut_refit_change_deg:
+        return "cut_refit_change_deg", (
+            f"the frames kept depend on the frames cut at breaks: adjusted without them, their relative "
+            f"rotations move by {moved:.1f}° (median over pairs; > {opts.max_cut_refit_change_deg:g}°)")
     return None
 
 

@@ -263,5 +263,10 @@ def test_kept_frames_that_move_without_the_cut_ones_are_rejected_naming_the_stat
     given = _fit(cut_refit_change_deg=2.7)
     given.given = True
     assert "depend on the frames cut at breaks" in camera_reason(given)
+    # a given focal the images disagree with moves the kept frames too: the cause is named
+    both = CameraFit(True, 80.0, CameraChecks(fov_deg=45.0, turn_per_frame_deg=3.0, given_focal_free_ratio=1.9,
+                                              given_focal_free_turn_change=0.1, given_focal_free_error_gain=0.2,
+                                              cut_refit_change_deg=4.8))
+    assert "given intrinsics disagree" in camera_reason(both)
     # nothing cut: not measured, judges nothing
     assert _fit().checks.cut_refit_change_deg is None and camera_reason(_fit()) is None
