@@ -186,6 +186,7 @@ class AcciTurnDataset:
         self._checked = bytearray(len(self.keys))  # records already validated in this process
         self._paths: Dict[str, Path] = {}
         self._handles: Dict[Tuple[int, str], int] = {}
+        self._retired: List[int] = []  # descriptors of shards fetched again, never closed under a reader
         self._repaired: set = set()
 
     # -- basics ---------------------------------------------------------------------------
@@ -332,7 +333,7 @@ class AcciTurnDataset:
 
     def __getstate__(self) -> Dict[str, Any]:
         state = dict(self.__dict__)
-        state["_handles"] = {}
+        state["_handles"], state["_retired"] = {}, []
         state.pop("_sample_fields", None)  # rebuilt where it is needed, not shipped to workers
         return state
 
@@ -363,11 +364,15 @@ class AcciTurnDataset:
         return fd
 
     def _forget(self, shard: str) -> None:
-        """Drop the cached path and open descriptor of ``shard`` (after it was fetched again)."""
+        """Drop the cached path and open descriptor of ``shard`` (after it was fetched again), so
+        that the next read opens the new file. The old descriptor stays open: another thread may
+        be reading through it, and a closed number can be reused by the next ``open`` (a read
+        would then land in another file). At most one per shard is kept (a shard is repaired
+        once per dataset)."""
         self._paths.pop(shard, None)
         fd = self._handles.pop((os.getpid(), shard), None)
         if fd is not None:
-            os.close(fd)
+            self._retired.append(fd)
 
     def _read(self, shard: str, offset: int, size: int) -> bytes:
         data = os.pread(self._fd(shard), size, offset)

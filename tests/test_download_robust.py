@@ -315,6 +315,28 @@ def test_a_corrupt_cached_blob_is_fetched_again(env, rel):
         assert _sha(out / shard) == e["sha256"]
 
 
+def test_a_descriptor_in_use_survives_the_repair_of_its_shard(env, rel):
+    """A thread still reading through a shard's descriptor when another thread repairs the shard
+    keeps reading the file it opened: the descriptor is neither closed nor its number reused."""
+    shard = "shards/train-000000.tar"
+    e = manifest_entry(rel, shard)
+    with FileServer(rel) as srv:
+        ds = acciturn_data.load(split=None, source=srv.url)
+        fd = ds._fd(shard)  # as held by a read-ahead thread
+        blob = blob_path(e["sha256"])
+        middle = e["size"] // 2  # the byte _corrupt flips
+        i = next(j for j in range(len(ds)) if ds._shard[j] == shard
+                 and ds._span[0][j] <= middle < ds._span[0][j] + ds._span[1][j])
+        key = ds[i]["key"]
+        inode = os.fstat(fd).st_ino
+        _corrupt(blob)
+        assert ds[i]["key"] == key  # the corruption is found and the shard fetched again
+        assert _sha(blob) == e["sha256"] and os.stat(blob).st_ino != inode
+        assert os.fstat(fd).st_ino == inode  # still open, still the file it was opened on
+        assert len(os.pread(fd, 512, 0)) == 512
+        assert ds._fd(shard) != fd
+
+
 # -- concurrent downloads of different clips of one shard into one --dest -----------------------
 
 def _download_clip(url, dest, video_id, cache, barrier, q):
