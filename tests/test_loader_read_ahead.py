@@ -219,8 +219,9 @@ def test_iterators_read_at_once_open_each_shard_once(tmp_path):
     fds = lambda: len(os.listdir("/proc/self/fd"))  # noqa: E731
     start = fds()
     for _ in range(40):
-        for shard in list(ds.shards):
-            ds._forget(shard)
+        for fd in ds._handles.values():  # no stream is reading now: every shard is opened afresh
+            os.close(fd)
+        ds._handles.clear()
         for a, b, c in zip(iter(ds), iter(ds), iter(ds)):
             assert a["key"] == b["key"] == c["key"]
     assert [s["key"] for s in ds] == want
