@@ -61,3 +61,25 @@ def test_a_small_model_is_checked_whole():
     model = _noisy_model(300)
     assert model.compute_num_observations() <= refine.MAX_COMPARED_OBSERVATIONS
     assert refine.point_subset(model, SfmOptions(), refine_focal=True, distortion=False) is model
+
+
+def test_one_subset_per_model_is_shared_by_the_twin_comparison_checks_and_cut_refit():
+    model = _noisy_model(2600)
+    opts = SfmOptions(num_threads=2)
+    subsets = refine.PointSubsets(opts, refine_focal=True, distortion=False)
+    subset = subsets(model)
+    assert subset is not model and subsets(model) is subset  # built once
+    other = pycolmap.Reconstruction(model)
+    assert subsets(other) is not subset  # a model of its own, told apart by identity
+    assert sorted(subsets(other).point3D_ids()) == sorted(subset.point3D_ids())
+    alone = checks.camera_checks(model, _camera(), opts, 1.0, QAOptions())
+    shared = checks.camera_checks(model, _camera(), opts, 1.0, QAOptions(), subsets)
+    assert shared.num_observations == alone.num_observations == int(subset.compute_num_observations())
+    assert shared.fixed_focal_error_ratio == pytest.approx(alone.fixed_focal_error_ratio, rel=1e-6)
+    chosen, ratio = refine.better_of_twins(model, opts, True, False, subsets)
+    assert chosen is model and ratio > 1.0
+    names = sorted(image.name for image in model.images.values())
+    kept = names[: len(names) - 3]
+    assert checks.cut_refit_change_deg(model, kept, opts, True, False, subsets) == pytest.approx(
+        checks.cut_refit_change_deg(model, kept, opts, True, False), abs=1e-6)
+    assert subsets(model) is subset and len(subsets._built) == 2

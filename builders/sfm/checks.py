@@ -27,7 +27,7 @@ from ..intrinsics import SourceCamera, focal_from_fov, fov_from_focal
 from ..qa import CameraChecks, QAOptions, per_frame_turn_deg
 from .job import SfmOptions
 from .mapping import at_bound, model_focal, registered_rotations
-from .refine import adjust, bundle_options, fit_error_px, point_subset, refocused
+from .refine import PointSubsets, adjust, bundle_options, fit_error_px, refocused
 
 
 def _ordered_rotations(model) -> np.ndarray:
@@ -78,18 +78,20 @@ def _fixed_focal_refit(model, camera: SourceCamera, opts: SfmOptions, sigma: flo
         checks.fixed_focal_px, checks.fixed_focal_error_ratio, checks.fixed_focal_turn_change = best
 
 
-def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, qa: QAOptions) -> CameraChecks:
+def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, qa: QAOptions,
+                  subsets: Optional[PointSubsets] = None) -> CameraChecks:
     """The statistics of :class:`builders.qa.CameraChecks` for ``model``, whose camera is in
     work-frame pixels (``sigma`` work pixels per source pixel); ``camera`` is the source camera,
     ``qa`` the build's QA settings that will judge them. The field of view, the bound and the
-    turn are the model's; the refits run on :func:`builders.sfm.refine.point_subset`."""
+    turn are the model's; the refits run on :func:`builders.sfm.refine.point_subset` (taken from
+    ``subsets``, the clip's, when given)."""
     f = model_focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
     checks = CameraChecks(fov_deg=fov_from_focal(camera.width, f / sigma),
                           focal_at_bound=at_bound(f / sigma, camera), turn_per_frame_deg=turn)
     if model.num_reg_images() < 3 or turn <= 0:
         return checks
-    model = point_subset(model, opts, not camera.given, camera.distortion)
+    model = (subsets or PointSubsets(opts, not camera.given, camera.distortion))(model)
     f = model_focal(model)
     turn = per_frame_turn_deg(_ordered_rotations(model))
     if camera.given:
@@ -111,9 +113,11 @@ def camera_checks(model, camera: SourceCamera, opts: SfmOptions, sigma: float, q
     return checks
 
 
-def cut_refit_change_deg(model, kept_names, opts: SfmOptions, refine_focal: bool, distortion: bool) -> Optional[float]:
+def cut_refit_change_deg(model, kept_names, opts: SfmOptions, refine_focal: bool, distortion: bool,
+                         subsets: Optional[PointSubsets] = None) -> Optional[float]:
     """How much the rotations of the frames QA keeps depend on the frames it cut at breaks
-    (:func:`builders.qa.consistent_frames`): the model (its :func:`point_subset` when large)
+    (:func:`builders.qa.consistent_frames`): the model (its
+    :func:`builders.sfm.refine.point_subset` when large, from ``subsets`` when given)
     adjusted again without the cut frames, under the same loss and with the focal free when it
     was, against the model; the median over pairs of kept frames of the change of their relative
     rotation, degrees. None when nothing was cut or fewer than three frames are kept.
@@ -130,7 +134,7 @@ def cut_refit_change_deg(model, kept_names, opts: SfmOptions, refine_focal: bool
     registered = {image.name for image in model.images.values() if image.has_pose}
     if len(kept & registered) < 3 or registered <= kept:
         return None
-    joint = point_subset(model, opts, refine_focal, distortion)
+    joint = (subsets or PointSubsets(opts, refine_focal, distortion))(model)
     alone = pycolmap.Reconstruction(joint)
     for image in list(alone.images.values()):
         if image.has_pose and image.name not in kept:

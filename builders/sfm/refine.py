@@ -20,6 +20,7 @@ either; the one that fits better ships.
 from __future__ import annotations
 
 import math
+from typing import Any, List, Optional, Tuple
 
 import numpy as np
 
@@ -126,6 +127,25 @@ def point_subset(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
     return subset
 
 
+class PointSubsets:
+    """:func:`point_subset` of each model of one clip, built once per model: the twin comparison,
+    the camera checks and the cut refit of the same model share it. Models are told apart by
+    identity and must not be changed after their subset is built; the cache holds them."""
+
+    def __init__(self, opts: SfmOptions, refine_focal: bool, distortion: bool) -> None:
+        self._settings = (opts, refine_focal, distortion)
+        self._built: List[Tuple[Any, Any]] = []
+
+    def __call__(self, model):
+        """``point_subset(model, ...)`` under the clip's settings, built on the first call."""
+        for seen, subset in self._built:
+            if seen is model:
+                return subset
+        subset = point_subset(model, *self._settings)
+        self._built.append((model, subset))
+        return subset
+
+
 def refocused(model, opts: SfmOptions, focal_params, distortion: bool, steps: int = 2):
     """A copy of ``model`` whose camera's focal parameters (``f``, or ``fx, fy``; work-frame
     pixels) are moved to ``focal_params`` in ``steps`` geometric steps, each followed by bundle
@@ -173,12 +193,14 @@ def depth_reversed(model):
     return twin
 
 
-def better_of_twins(model, opts: SfmOptions, refine_focal: bool, distortion: bool):
+def better_of_twins(model, opts: SfmOptions, refine_focal: bool, distortion: bool,
+                    subsets: Optional[PointSubsets] = None):
     """``(model or its twin, twin_error_ratio)``: the :func:`depth_reversed` twin of ``model``
     bundle-adjusted under :func:`bundle_options` (no point dropped), its mean reprojection error
     over the model's (each point's capped, :func:`fit_error_px`), compared on
     :func:`point_subset` for a large model; when the twin fits better it replaces the model,
-    adjusted whole as :func:`adjust` does. ``model`` is not changed. On the synthetic-cars
+    adjusted whole as :func:`adjust` does (``subsets``: the clip's, when its subsets are shared).
+    ``model`` is not changed. On the synthetic-cars
     builds the right models' twins fit x1.04-2.03 worse, and the twin of a depth-reversed model
     80° off fits 1% better and ships 4.9° off (docs/benchmarks.md)."""
     import pycolmap
@@ -186,7 +208,7 @@ def better_of_twins(model, opts: SfmOptions, refine_focal: bool, distortion: boo
     if model is None or model.num_reg_images() < 3 or model.num_points3D() < 3:
         return model, None
     ba = bundle_options(opts, refine_focal, distortion)
-    probe = point_subset(model, opts, refine_focal, distortion)  # the model itself unless large
+    probe = (subsets or PointSubsets(opts, refine_focal, distortion))(model)  # the model itself unless large
     twin = depth_reversed(probe)
     pycolmap.bundle_adjustment(twin, ba)
     ratio = fit_error_px(twin) / max(fit_error_px(probe), 1e-12)

@@ -9,6 +9,7 @@ Use :func:`builders.sfm.isolated.run_sfm_isolated` from a builder.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
 import numpy as np
@@ -22,7 +23,7 @@ from .frames import attempts_in_source_frame, work_frame
 from .job import SfmJob, SfmOptions, SfmResult
 from .mapping import (BudgetSpent, attempt, map_once, map_sequential_then_exhaustive, model_focal, needs_restart,
                       register_leftovers, registered_rotations, restart)
-from .refine import better_of_twins, refocused, robust_refit
+from .refine import PointSubsets, better_of_twins, refocused, robust_refit
 
 
 # no restart begins after this share of the clip's time budget: the model in hand and its camera
@@ -30,6 +31,19 @@ from .refine import better_of_twins, refocused, robust_refit
 RESTART_SHARE_OF_BUDGET = 0.6
 # seconds of the budget kept for the camera checks after the last mapping
 CHECKS_RESERVE_S = 15.0
+
+
+@dataclass
+class _Run:
+    """One :func:`run_sfm` call: its job, the work frame's scale ``sigma`` (work pixels per
+    source pixel), the point subsets its models share (:class:`builders.sfm.refine.PointSubsets`),
+    and what it records as it goes: stage seconds and the twin comparisons."""
+
+    job: SfmJob
+    sigma: float
+    subsets: PointSubsets
+    timings: Dict[str, float] = field(default_factory=dict)
+    twins: List[Dict[str, Any]] = field(default_factory=list)
 
 
 def run_sfm(job: SfmJob) -> SfmResult:
@@ -59,7 +73,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
     opts, names, work = job.opts, job.names, job.work
     frame = work_frame(job.camera, job.to_source)
     db_path = fresh_database(work)
-    timings: Dict[str, float] = {}
+    run = _Run(job, frame.sigma, PointSubsets(opts, not job.camera.given, job.camera.distortion))
+    timings = run.timings
     t0 = time.perf_counter()
     restart_deadline = t0 + RESTART_SHARE_OF_BUDGET * opts.time_budget_s
     match = extract_features(db_path, job.image_dir, names, frame.camera, opts, job.mask_dir, frame.to_work, work)
@@ -74,9 +89,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
     chosen = max(tried, key=lambda m: (m.registered, m.kind == "sequential"))
     mapped = chosen.model
     attempts = [attempt(mapped, frame.camera.focal_prior_px, frame.camera.focal_source)]
-    twins: List[Dict[str, Any]] = []
-    best = _robust(mapped, job, timings, twins)
-    refined = _checked(best, job, frame.sigma, timings)
+    best = _robust(mapped, run)
+    refined = _checked(best, run)
     if needs_restart(best, frame.camera, job.qa) or _doubtful(refined, job.camera, job.qa):
         t1 = time.perf_counter()
         if chosen.kind != tried[-1].kind:  # the database holds the other matching: redo the winner's
@@ -88,8 +102,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
         attempts += more
         timings["mapping_restarts_s"] = time.perf_counter() - t1
         if winner is not mapped:
-            best = _robust(winner, job, timings, twins)
-            refined = _checked(best, job, frame.sigma, timings)
+            best = _robust(winner, run)
+            refined = _checked(best, run)
     if best is not None and best.num_reg_images() < len(names):
         t3 = time.perf_counter()
         grown = register_leftovers(db_path, job.image_dir, work / "sparse-leftovers", frame.camera, opts, best, len(names),
@@ -97,11 +111,11 @@ def run_sfm(job: SfmJob) -> SfmResult:
         timings["mapping_leftovers_s"] = time.perf_counter() - t3
         if grown is not best:
             attempts.append(dict(attempt(grown, model_focal(best), "leftovers"), registered_before=best.num_reg_images()))
-            best = _robust(grown, job, timings, twins)
-            refined = _checked(best, job, frame.sigma, timings)
+            best = _robust(grown, run)
+            refined = _checked(best, run)
     if job.camera.given and best is not None and _rejected(best, refined, job):
         t4 = time.perf_counter()
-        best, refined = _given_focal_freed(db_path, work, job, frame, best, refined, attempts, deadline, timings, twins)
+        best, refined = _given_focal_freed(db_path, run, frame.camera, best, refined, attempts, deadline)
         timings["mapping_given_focal_freed_s"] = time.perf_counter() - t4
     label = f"sequential-{opts.overlap}"
     if chosen.kind == "exhaustive":
@@ -111,8 +125,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
     if best is None:
         return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
                          verified_pairs=chosen.verified, timings_s=timings, camera=cam_record)
-    refined = _with_cut_refit(best, refined, job, timings)
-    cam_record.update(refined, depth_reversal=twins)
+    refined = _with_cut_refit(best, refined, run)
+    cam_record.update(refined, depth_reversal=run.twins)
     R = registered_rotations(best)
     return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
                      mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
@@ -140,36 +154,38 @@ def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
     return "no registered frames" if judgement is None else judgement.reason
 
 
-def _with_cut_refit(model, refined: Dict[str, Any], job: SfmJob, timings: Dict[str, float]) -> Dict[str, Any]:
+def _with_cut_refit(model, refined: Dict[str, Any], run: _Run) -> Dict[str, Any]:
     """``refined`` with ``checks.cut_refit_change_deg`` set when QA cuts ``model`` at breaks
     (:func:`builders.sfm.checks.cut_refit_change_deg`, the time added to
-    ``timings["camera_checks_s"]``); ``refined`` itself otherwise."""
+    ``run.timings["camera_checks_s"]``); ``refined`` itself otherwise."""
     if not refined:
         return refined
+    job = run.job
     names, judgement = _judged(model, refined, job)
     if judgement is None or judgement.keep.all():
         return refined
     t = time.perf_counter()
     kept = [name for name, k in zip(names, judgement.keep) if k]
-    change = cut_refit_change_deg(model, kept, job.opts, not job.camera.given, job.camera.distortion)
-    timings["camera_checks_s"] = timings.get("camera_checks_s", 0.0) + time.perf_counter() - t
+    change = cut_refit_change_deg(model, kept, job.opts, not job.camera.given, job.camera.distortion, run.subsets)
+    run.timings["camera_checks_s"] = run.timings.get("camera_checks_s", 0.0) + time.perf_counter() - t
     if change is None:
         return refined
     return dict(refined, checks=dict(refined["checks"], cut_refit_change_deg=change))
 
 
-def _given_focal_freed(db_path, work, job: SfmJob, frame, model, refined: Dict[str, Any],
-                       attempts: List[Dict[str, Any]], deadline: float, timings: Dict[str, float],
-                       twins: List[Dict[str, Any]]):
+def _given_focal_freed(db_path, run: _Run, cam, model, refined: Dict[str, Any], attempts: List[Dict[str, Any]],
+                       deadline: float):
     """A given camera whose model QA rejects: map again with the focal free from the given value,
     then bring the focal back to the given one (:func:`builders.sfm.refine.refocused`, then a
     robust adjustment with it fixed). On nearly orthographic views a mapping held at the true
     focal can settle into a wrong model (depth-reversed, folded) that a free focal escapes; the
     rotations shipped are still those of the given camera. Returns the model and its camera record
-    that ship: the new one when QA passes it, else ``model`` and ``refined``."""
-    opts, cam = job.opts, frame.camera
+    that ship: the new one when QA passes it, else ``model`` and ``refined``. ``cam``: the given
+    camera in the work frame."""
+    job = run.job
+    opts = job.opts
     try:
-        freed = map_once(db_path, job.image_dir, work / "sparse-given-focal-freed", opts, True, cam.distortion, deadline)
+        freed = map_once(db_path, job.image_dir, job.work / "sparse-given-focal-freed", opts, True, cam.distortion, deadline)
     except BudgetSpent:
         attempts.append(dict(attempt(None, cam.fx, "given-focal-freed"), skipped="budget"))
         return model, refined
@@ -177,38 +193,40 @@ def _given_focal_freed(db_path, work, job: SfmJob, frame, model, refined: Dict[s
     if freed is None:
         return model, refined
     back = _robust(refocused(robust_refit(freed, opts, True, cam.distortion), opts, [cam.fx, cam.fy], cam.distortion),
-                   job, timings, twins)
-    checked = _checked(back, job, frame.sigma, timings)
+                   run)
+    checked = _checked(back, run)
     if _rejected(back, checked, job):
         return model, refined
     attempts[-1]["shipped"] = True
     return back, checked
 
 
-def _robust(model, job: SfmJob, timings: Dict[str, float], twins: List[Dict[str, Any]]):
-    """:func:`builders.sfm.refine.robust_refit` of ``model`` under ``job``'s camera (focal free
+def _robust(model, run: _Run):
+    """:func:`builders.sfm.refine.robust_refit` of ``model`` under the job's camera (focal free
     when unknown) and options, then the better fitting of it and its depth-reversed twin
-    (:func:`builders.sfm.refine.better_of_twins`, recorded in ``twins``); the time is added to
-    ``timings["robust_adjustment_s"]``."""
+    (:func:`builders.sfm.refine.better_of_twins`, recorded in ``run.twins``); the time is added
+    to ``run.timings["robust_adjustment_s"]``."""
     if model is None:
         return None
+    job = run.job
     t = time.perf_counter()
     refit = robust_refit(model, job.opts, not job.camera.given, job.camera.distortion)
-    chosen, ratio = better_of_twins(refit, job.opts, not job.camera.given, job.camera.distortion)
+    chosen, ratio = better_of_twins(refit, job.opts, not job.camera.given, job.camera.distortion, run.subsets)
     if ratio is not None:
-        twins.append({"twin_error_ratio": ratio, "twin_shipped": chosen is not refit})
-    timings["robust_adjustment_s"] = timings.get("robust_adjustment_s", 0.0) + time.perf_counter() - t
+        run.twins.append({"twin_error_ratio": ratio, "twin_shipped": chosen is not refit})
+    run.timings["robust_adjustment_s"] = run.timings.get("robust_adjustment_s", 0.0) + time.perf_counter() - t
     return chosen
 
 
-def _checked(model, job: SfmJob, sigma: float, timings: Dict[str, float]) -> Dict[str, Any]:
-    """:func:`_refined_camera` of ``model`` (empty without a model) under ``job``'s camera, SfM
-    options and QA settings, its time added to ``timings["camera_checks_s"]``."""
+def _checked(model, run: _Run) -> Dict[str, Any]:
+    """:func:`_refined_camera` of ``model`` (empty without a model) under the job's camera, SfM
+    options and QA settings, its time added to ``run.timings["camera_checks_s"]``."""
     if model is None:
         return {}
     t = time.perf_counter()
-    refined = _refined_camera(model, job.camera, job.opts, sigma, job.qa)
-    timings["camera_checks_s"] = timings.get("camera_checks_s", 0.0) + time.perf_counter() - t
+    job = run.job
+    refined = _refined_camera(model, job.camera, job.opts, run.sigma, job.qa, run.subsets)
+    run.timings["camera_checks_s"] = run.timings.get("camera_checks_s", 0.0) + time.perf_counter() - t
     return refined
 
 
@@ -233,11 +251,13 @@ def _camera_record(source: SourceCamera, sigma: float, attempts: List[Dict[str, 
             "attempts": attempts}
 
 
-def _refined_camera(model, source: SourceCamera, opts: SfmOptions, sigma: float, qa: QAOptions) -> Dict[str, Any]:
+def _refined_camera(model, source: SourceCamera, opts: SfmOptions, sigma: float, qa: QAOptions,
+                    subsets: PointSubsets) -> Dict[str, Any]:
     """The model's camera in source-frame pixels (``focal_refined_px``, ``K``, ``extra_params``)
-    and its camera checks (fixed-focal refits placed by ``qa``)."""
+    and its camera checks (fixed-focal refits placed by ``qa``, on the point subset from
+    ``subsets``)."""
     (cam,) = model.cameras.values()
     K_source = np.diag([1 / sigma, 1 / sigma, 1.0]) @ np.asarray(cam.calibration_matrix())
     return {"focal_refined_px": model_focal(model) / sigma, "K": K_source.tolist(),
             "extra_params": [float(cam.params[i]) for i in cam.extra_params_idxs()],
-            "checks": camera_checks(model, source, opts, sigma, qa).to_dict()}
+            "checks": camera_checks(model, source, opts, sigma, qa, subsets).to_dict()}
