@@ -506,12 +506,12 @@ class AcciTurnDataset:
                 raise ReleaseError(f"{self._path(shard)}: member {name} {problem}; only regular tar members are read")
             prev_end = off + -(-size // BLOCK) * BLOCK
 
-    def _open_image(self, i: int, data: memoryview, member: str, fmt: str, size: Optional[Tuple[int, int]]) -> Any:
-        """Member ``member`` of sample ``i`` opened as a ``fmt`` image (header only), refused
+    def _open_image(self, i: int, blob: bytes, member: str, fmt: str, size: Optional[Tuple[int, int]]) -> Any:
+        """``blob``, member ``member`` of sample ``i``, opened as a ``fmt`` image (header only), refused
         before any pixel is decoded when it is not that format or its size is not ``size``
         (the record's), and beyond Pillow's decompression-bomb limit whatever the record says."""
         try:
-            image = Image.open(io.BytesIO(self._member(i, member, data) or b""), formats=(fmt,))
+            image = Image.open(io.BytesIO(blob), formats=(fmt,))
         except UnidentifiedImageError:
             raise ReleaseError(f"{self._where(i, member)} is not a {fmt} image") from None
         except Image.DecompressionBombError as exc:
@@ -561,10 +561,10 @@ class AcciTurnDataset:
             image = _Jpeg(jpeg, size)
         else:
             # only the JPEG and PNG decoders may run on shard bytes (never EPS, TIFF, ...)
-            image = self._open_image(i, data, "jpg", "JPEG", size)
+            image = self._open_image(i, jpeg, "jpg", "JPEG", size)
         mask = None
         if self.options.decode_mask and self._loc["mask"][0][i] is not None:
-            mask = self._open_image(i, data, "mask", "PNG", image.size)
+            mask = self._open_image(i, self._member(i, "mask", data) or b"", "mask", "PNG", image.size)
         return _Opened(i, image, mask, sample)
 
     def _completed(self, opened: "_Opened") -> Any:
