@@ -6,6 +6,8 @@ ground truth, written by one seeded generator (``write_hard_cases``).
 * ``small_car``: a textured procedural car in 128-pixel frames;
 * ``blurred_car``: a textured car whose frames from 55% of the turn on are blurred: SfM registers
   only the sharp part, which is right (a partial clip that should ship);
+* ``stopping_car``: the same car standing still for a quarter of the clip's frames at 40% of
+  its turn (a car yielding at a roundabout): a stop is no break, and the clip ships whole;
 * ``cropped_duck`` / ``cropped_bottle``: every view cropped to the object and resized to one size,
   as in cropped photo sets or digital zoom: each view has its own intrinsics (focal and principal
   point), which no one-camera model fits exactly.
@@ -18,6 +20,7 @@ for cropped clips). ``clips.csv`` lists the clips without intrinsics, as a web v
 from __future__ import annotations
 
 import csv
+import io
 import json
 import shutil
 from dataclasses import dataclass
@@ -43,6 +46,8 @@ class HardCase:
     crop_margin: float = 0.15
     blur_from: Optional[float] = None  # frames from this share of the clip on are blurred (radius blur_px)
     blur_px: float = 6.0
+    stop_at: Optional[float] = None  # the object stands still for stop_frames frames from this share of the turn on
+    stop_frames: int = 0
 
 
 def default_cases(frames: int = 60, deg_per_frame: float = 6.0) -> List[HardCase]:
@@ -59,6 +64,8 @@ def default_cases(frames: int = 60, deg_per_frame: float = 6.0) -> List[HardCase
                                    distance=2.2, **common), crop_size=160),
         HardCase(SyntheticClipSpec("blurred_car", mesh="car:8", texture="instance", image_size=256, **common),
                  blur_from=0.55),
+        HardCase(SyntheticClipSpec("stopping_car", mesh="car:8", texture="instance", image_size=256, **common),
+                 stop_at=0.4, stop_frames=frames // 4),
     ]
 
 
@@ -101,6 +108,32 @@ def blur_views(clip: Path, share: float, radius_px: float) -> None:
         Image.open(path).filter(ImageFilter.GaussianBlur(radius_px)).save(path, quality=95)
 
 
+def stop_views(clip: Path, share: float, frames: int, noise: float = 2.0, seed: int = 0) -> None:
+    """Hold the clip at ``clip`` still for ``frames`` more frames at ``share`` of it, in place:
+    the frame there (and its mask and pose) is repeated, each copy with its own sensor noise
+    (Gaussian, ``noise`` grey levels), as a car yielding at a roundabout or a plane at a holding
+    point fills a fixed camera's frames; the frames after it are renumbered."""
+    meta = json.loads((clip / "meta.json").read_text())
+    names = meta["frames"]
+    at = int(round(share * (len(names) - 1)))
+    source = list(range(at + 1)) + [at] * frames + list(range(at + 1, len(names)))
+    rng = np.random.default_rng(seed)
+    jpegs = [(clip / "frames" / n).read_bytes() for n in names]
+    masks = [(clip / "masks" / f"{Path(n).stem}.png").read_bytes() for n in names]
+    out = [f"{i:06d}.jpg" for i in range(len(source))]
+    for i, j in enumerate(source):
+        if at < i <= at + frames:  # a held frame: the same view, the sensor's own noise
+            pixels = np.asarray(Image.open(io.BytesIO(jpegs[j])).convert("RGB"), dtype=np.float32)
+            pixels += rng.normal(0.0, noise, pixels.shape)
+            Image.fromarray(np.clip(pixels, 0, 255).astype(np.uint8)).save(clip / "frames" / out[i], quality=95)
+        else:
+            (clip / "frames" / out[i]).write_bytes(jpegs[j])
+        (clip / "masks" / f"{Path(out[i]).stem}.png").write_bytes(masks[j])
+    meta.update(frames=out, R_gt=[meta["R_gt"][j] for j in source], t_gt=[meta["t_gt"][j] for j in source],
+                stop={"at": at, "frames": frames})
+    write_atomic(clip / "meta.json", json.dumps(meta))
+
+
 def write_hard_cases(root: "str | Path", cases: Optional[List[HardCase]] = None) -> Path:
     """Render (or reuse) every case under ``root`` and write ``root/clips.csv`` (no intrinsics);
     returns the clip list's path."""
@@ -114,6 +147,8 @@ def write_hard_cases(root: "str | Path", cases: Optional[List[HardCase]] = None)
                 render_clip(case.spec, folder.with_name(f"{cid}.tmp"))
                 if case.blur_from is not None:
                     blur_views(folder.with_name(f"{cid}.tmp"), case.blur_from, case.blur_px)
+                if case.stop_at is not None:
+                    stop_views(folder.with_name(f"{cid}.tmp"), case.stop_at, case.stop_frames)
                 folder.with_name(f"{cid}.tmp").rename(folder)
             else:
                 full = root / f"{cid}.full"

@@ -200,7 +200,7 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         sfm = run_sfm_isolated(SfmJob(folder / "sfm_images", [r["name"] for r in kept], camera, folder / "sfm", cfg.sfm,
                                       folder / "sfm_masks", to_source, cfg.qa,
                                       [position[r["frame_index"]] for r in kept]))
-        base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera")}
+        base["sfm"] = {k: v for k, v in asdict(sfm).items() if k not in ("R", "camera", "motion_px")}
         base["camera"] = sfm.camera or camera.to_dict()
         base["timings_s"]["sfm"] = sum(sfm.timings_s.values())
         if not sfm.ok:
@@ -216,7 +216,8 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
             base["dropped"]["not registered by SfM"] = unregistered
         verdict = judge(np.asarray([r["R_sfm"] for r in registered]),
                         np.asarray([position[r["frame_index"]] for r in registered]),
-                        len(kept), sfm.mean_reproj_error_px, cfg.qa, CameraFit.from_record(sfm.camera))
+                        len(kept), sfm.mean_reproj_error_px, cfg.qa, CameraFit.from_record(sfm.camera),
+                        np.asarray([sfm.motion_px.get(r["name"]) for r in registered], dtype=np.float64))
         registered = [r for r, ok in zip(registered, verdict.keep) if ok]
         base["frames_inconsistent"] = verdict.frames_inconsistent
         if verdict.frames_inconsistent:  # ... and only the largest run of poses that hang together

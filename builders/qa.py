@@ -4,7 +4,10 @@ wrong poses).
 Before the checks, :func:`consistent_frames` cuts the registered rotations at every *break*: a
 step whose rotation vector fits none of its neighbours' (two right runs of poses joined by a
 wrong relative pose, which would put an error into every relative rotation across it); only the
-largest run goes on, the other frames are dropped and counted. Then:
+largest run goes on, the other frames are dropped and counted. A stop (the object standing
+still for a while: a car yielding, a plane at a holding point) is no break: its *still steps*
+(:func:`still_steps`: turning less than ``still_step_share`` of the clip's rate while the images
+barely move) are left out of the rate comparison and of the turn statistics below. Then:
 
 * registered share (of the run kept) ≥ ``min_registered_share``, or else a turn of at least
   ``min_partial_turn_deg`` (a partial clip);
@@ -130,6 +133,54 @@ class QAOptions:
     # rate from one step on joined a right run to a wrong one (see consistent_frames)
     break_rate_ratio: float = 2.0
     break_rate_window: int = 5
+    # a step turning less than this share of the clip's turn per frame is *still* (see still_steps):
+    # the object stopped. A wrong model's far side turns at half the rate or more; a stop measures
+    # only the poses' jitter
+    still_step_share: float = 0.25
+
+
+# a clip whose steps turn less than this per frame (degrees) is not turning: its steps are noise
+MIN_TURN_DEG = 0.5
+
+
+def still_steps(R: np.ndarray, frame_indices: np.ndarray, pair: np.ndarray,
+                opts: QAOptions = QAOptions(), motion_px: Optional[np.ndarray] = None) -> np.ndarray:
+    """Which steps ``pair`` (the earlier registered frame of each, as :func:`_steps` gives them)
+    of the rotations ``R`` ``(K, 3, 3)`` at ``frame_indices`` are *still*, as a boolean mask over
+    ``pair``: the object stopped (a car yielding at a roundabout, a plane at a holding point).
+
+    A still step turns less than ``still_step_share`` of the clip's turn per frame (the median
+    turn per frame of the steps turning at least :data:`MIN_TURN_DEG`), by its own turn or by the
+    turn per frame from the frame before it to the frame after (steps of ``pair`` both; the
+    three-step chord averages the poses' jitter down), *and* its images moved less than
+    ``still_step_share`` of the turning steps' median per frame. ``motion_px`` ``(K,)``: how far
+    the object moved in the images from the registered frame before each (the median
+    displacement of their shared points, :func:`builders.sfm.mapping.image_motion_px`, any
+    pixel unit; NaN where not measured). The rotations alone cannot tell a stop from a model
+    whose far side collapsed onto nearly one pose while the object turned on: the images can.
+    So none is still without ``motion_px``, where it is NaN, or when no step turns
+    :data:`MIN_TURN_DEG`; the turn statistics, the rate comparison and the turn span leave still
+    steps out, so that a stop neither lowers the clip's turn per frame nor reads as a change of
+    its rate."""
+    pair, idx = np.asarray(pair, dtype=int), np.asarray(frame_indices)
+    if not len(pair) or motion_px is None:
+        return np.zeros(len(pair), dtype=bool)
+    gap = idx[pair + 1] - idx[pair]
+    own = so3.angle_of(so3.relative(R[pair + 1], R[pair])) / gap
+    moved = np.asarray(motion_px, dtype=np.float64)[pair + 1] / gap
+    moving = (own >= MIN_TURN_DEG) & np.isfinite(moved)
+    if not moving.any():
+        return np.zeros(len(pair), dtype=bool)
+    linked = np.zeros(len(R), dtype=bool)
+    linked[pair] = True
+    a = np.where(linked[np.maximum(pair - 1, 0)] & (pair > 0), pair - 1, pair)
+    b = np.where(linked[np.minimum(pair + 1, len(R) - 1)] & (pair + 2 < len(R)), pair + 2, pair + 1)
+    chord = so3.angle_of(so3.relative(R[b], R[a])) / (idx[b] - idx[a])
+    share = opts.still_step_share
+    with np.errstate(invalid="ignore"):
+        image_still = moved < share * float(np.median(moved[moving]))  # NaN: not measured, not still
+    still = (np.minimum(own, chord) < share * float(np.median(own[moving]))) & image_still
+    return still if not still.all() else np.zeros(len(pair), dtype=bool)
 
 
 def per_frame_turn_deg(R: np.ndarray) -> float:
@@ -167,7 +218,8 @@ def _local_median(v: np.ndarray, k: int, usable: np.ndarray, half_window: int = 
 
 
 def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
-                      opts: QAOptions = QAOptions()) -> Tuple[np.ndarray, Dict[str, Any]]:
+                      opts: QAOptions = QAOptions(),
+                      motion_px: Optional[np.ndarray] = None) -> Tuple[np.ndarray, Dict[str, Any]]:
     """``(keep, stats)``: which of the registered rotations ``(K, 3, 3)`` (frame order) form the
     clip's largest run of poses that hang together, as a boolean mask ``(K,)``.
 
@@ -185,9 +237,12 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     A *rate jump* breaks the chain too (:func:`_rate_jumps`): in a turning clip, the step where
     the turn per frame over the ``break_rate_window`` judged steps before it and over as many
     after it differ by more than ``break_rate_ratio`` (placed where the steps around it split
-    into two runs of the most uniform rates; a cut across it is never bridged). A car's rate of turn changes over many frames; a model whose far side
-    turns at half the rate from one step on, each side smooth, has no single step out of line
-    with its neighbours, yet joins a right run to a wrong one.
+    into two runs of the most uniform rates; a cut across it is never bridged). A car's rate of
+    turn changes over many frames; a model whose far side turns at half the rate from one step
+    on, each side smooth, has no single step out of line with its neighbours, yet joins a right
+    run to a wrong one. Still steps (:func:`still_steps`: the object stopped, by its rotations and
+    by ``motion_px``, the images' motion per registered frame) are left out of the windows, so a
+    clip that stops and turns on at its rate is not cut at the stop.
 
     The rotations are cut at every break into runs. A run of at most
     ``break_max_bridged_frames`` frames between two others is dropped when the step from the run
@@ -223,7 +278,9 @@ def consistent_frames(R: np.ndarray, frame_indices: Optional[np.ndarray] = None,
     norms = np.linalg.norm(per_frame[calm if calm.any() else judged], axis=1) if judged.any() else np.zeros(1)
     tol = max(opts.break_step_deg, opts.break_step_ratio * float(np.median(norms)))
     broken = judged & (res > tol)
-    jumps, max_rate_ratio = _rate_jumps(np.linalg.norm(per_frame, axis=1), judged & ~broken, opts)
+    rate, usable = np.linalg.norm(per_frame, axis=1), judged & ~broken
+    usable[usable] = ~still_steps(R, idx, np.flatnonzero(usable), opts, motion_px)  # a stop is no change of the rate
+    jumps, max_rate_ratio = _rate_jumps(rate, usable, opts)
     broken |= jumps
     stats.update(break_steps=int(broken.sum()), max_step_residual_deg=float(res.max()), max_rate_ratio=max_rate_ratio)
     if not broken.any():
@@ -276,7 +333,7 @@ def _rate_jumps(rate: np.ndarray, usable: np.ndarray, opts: "QAOptions") -> Tupl
     whose steps are noise) have none."""
     jumps = np.zeros(len(rate), dtype=bool)
     u, w = np.flatnonzero(usable), opts.break_rate_window
-    if w < 1 or len(u) < 2 * w + 1 or float(np.median(rate[u])) < 0.5:  # no window, or not turning
+    if w < 1 or len(u) < 2 * w + 1 or float(np.median(rate[u])) < MIN_TURN_DEG:  # no window, or not turning
         return jumps, 1.0
     ratios = np.ones(len(u))
     for p in range(w, len(u) - w):
@@ -302,17 +359,20 @@ def _rate_jumps(rate: np.ndarray, usable: np.ndarray, opts: "QAOptions") -> Tupl
     return jumps, float(ratios.max())
 
 
-def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts: "QAOptions") -> Optional[float]:
+def turn_path_ratio(R: np.ndarray, pair: np.ndarray, step_deg: float, opts: "QAOptions",
+                    still: Optional[np.ndarray] = None) -> Optional[float]:
     """How well the turn adds up along the clip: for pairs of registered frames joined by a chain
-    of the steps of :func:`_steps` (``pair``, ``angle_deg``) whose path lies in
+    of the steps of :func:`_steps` (``pair``; ``step_deg`` their typical angle) whose path lies in
     [``path_ratio_min_deg``, 150°], the direct relative angle over the path; the
     ``path_ratio_quantile`` of that ratio. About 1 for an object turning about one axis (the
     relative angle grows with frame distance until the turn's half); well below 1 when the
     reconstruction drifts or folds back. None when no pair qualifies.
 
     The path is summed over chords of about ``path_ratio_chord_deg`` (``s`` registered steps,
-    from the median step), each counted per step: the angle from registered frame ``k`` to
-    ``k + s`` (within its chain), over ``s``.
+    from ``step_deg``), each counted per step: the angle from registered frame ``k`` to
+    the frame ``s`` turning steps on (within its chain), over ``s``. Still steps (``still``,
+    boolean over ``pair``; see :func:`still_steps`) add nothing to the path and count for nothing
+    in a chord: a stop is time without a turn, and its jitter would lengthen the path.
     Summing single steps instead lets every pose's jitter lengthen its two steps, so a right clip
     of 4-6° steps with 1-2° of jitter sums to 10-25% more than it turned and scores like a
     folded one; along a chord the jitter is a small part of the angle."""
@@ -322,13 +382,16 @@ def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts
     linked = np.zeros(K - 1, dtype=bool)
     linked[pair] = True
     chain = np.concatenate([[0], np.cumsum(~linked)])  # frames with the same chain id are linked
-    s = max(1, int(round(opts.path_ratio_chord_deg / max(float(np.median(angle_deg)), 1e-6))))
-    per_step = np.zeros(K - 1)  # the turn per registered step of the chord starting at each linked frame
-    for k in pair:
-        end = min(k + s, K - 1)
-        while end > k + 1 and chain[end] != chain[k]:  # a chord stays within its chain
-            end -= 1
-        per_step[k] = so3.angle_of(so3.relative(R[end], R[k])) / (end - k)
+    s = max(1, int(round(opts.path_ratio_chord_deg / max(step_deg, 1e-6))))
+    turning = np.zeros(K - 1, dtype=bool)
+    turning[pair if still is None else pair[~still]] = True
+    per_step = np.zeros(K - 1)  # the turn per turning step of the chord starting at each turning step
+    for k in np.flatnonzero(turning):
+        end, n = k, 0
+        while n < s and end < K - 1 and linked[end]:  # a chord stays within its chain
+            n += int(turning[end])
+            end += 1
+        per_step[k] = so3.angle_of(so3.relative(R[end], R[k])) / n
     path = np.concatenate([[0.0], np.cumsum(per_step)])
     ratios = []
     for a in range(K):
@@ -342,13 +405,22 @@ def turn_path_ratio(R: np.ndarray, pair: np.ndarray, angle_deg: np.ndarray, opts
     return float(np.quantile(np.concatenate(ratios), opts.path_ratio_quantile))
 
 
-def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions(),
-                   frame_indices: Optional[np.ndarray] = None) -> Dict[str, float]:
+def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions(), frame_indices: Optional[np.ndarray] = None,
+                   motion_px: Optional[np.ndarray] = None) -> Dict[str, float]:
     """Step angles, axis consistency and turn statistics of registered rotations ``(K, 3, 3)``
     in frame order; ``frame_indices`` (default ``0..K-1``) let a partial registration be judged
-    per frame of the clip (see :func:`_steps`)."""
+    per frame of the clip (see :func:`_steps`). The statistics of the turn (median step, step
+    outliers, axes, halves, span, path) are those of the steps that are not still
+    (:func:`still_steps` with the images' motion ``motion_px``, counted in ``still_steps``): a
+    stop is time without a turn."""
     idx = np.arange(len(R)) if frame_indices is None else np.asarray(frame_indices)
     pair, angle, gap, rel = _steps(R, idx, opts.max_step_gap)
+    still = still_steps(R, idx, pair, opts, motion_px)
+    max_step = float((angle / gap).max()) if len(angle) else 0.0
+    turn_span = float(angle[~still].sum())
+    step_angle = float(np.median(angle[~still])) if len(angle) else 0.0
+    path_ratio = turn_path_ratio(R, pair, step_angle, opts, still)
+    angle, gap, rel = angle[~still], gap[~still], rel[~still]
     steps = angle / gap  # degrees per frame
     med = float(np.median(steps)) if len(steps) else 0.0
     outliers = 0.0
@@ -370,9 +442,9 @@ def geometry_stats(R: np.ndarray, opts: QAOptions = QAOptions(),
     if len(steps) >= 6:
         m1, m2 = float(np.median(steps[: len(steps) // 2])), float(np.median(steps[len(steps) // 2:]))
         half_ratio = max(m1, m2) / max(min(m1, m2), 1e-9)
-    return {"median_step_deg": med, "max_step_deg": float(steps.max()) if len(steps) else 0.0,
-            "step_outlier_share": outliers, "axis_consistency": consistency, "step_half_ratio": half_ratio,
-            "turn_span_deg": float(angle.sum()), "turn_path_ratio": turn_path_ratio(R, pair, angle, opts)}
+    return {"median_step_deg": med, "max_step_deg": max_step, "step_outlier_share": outliers,
+            "axis_consistency": consistency, "step_half_ratio": half_ratio, "turn_span_deg": turn_span,
+            "turn_path_ratio": path_ratio, "still_steps": int(still.sum())}
 
 
 @dataclass
@@ -543,7 +615,8 @@ def _failed(stat: str, message: str, stats: Dict[str, Any]) -> Tuple[str, Dict[s
 
 def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray,
           opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None,
-          frame_indices: Optional[np.ndarray] = None) -> Tuple[Optional[str], Dict[str, Any]]:
+          frame_indices: Optional[np.ndarray] = None,
+          motion_px: Optional[np.ndarray] = None) -> Tuple[Optional[str], Dict[str, Any]]:
     """``(reason or None, stats)``: the first failed check's reason, with every statistic;
     ``stats["failed_check"]`` names the statistic that failed.
 
@@ -556,7 +629,7 @@ def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray
     stats: Dict[str, Any] = {"registered_share": share,
                              "mean_reproj_error_px": reproj_px if reproj_px is not None else float("nan")}
     if len(R) >= 3:
-        stats.update(geometry_stats(R, opts, frame_indices))
+        stats.update(geometry_stats(R, opts, frame_indices, motion_px))
     if camera is not None:
         stats.update(camera_stats(camera))
     partial = share < opts.min_registered_share
@@ -574,7 +647,7 @@ def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray
     if stats.get("step_outlier_share", 0.0) > opts.max_step_outlier_share:
         return _failed("step_outlier_share", f"{stats['step_outlier_share']:.0%} of rotation steps disagree with their "
                        f"neighbours (> {opts.max_step_outlier_share:.0%})", stats)
-    turning = stats.get("median_step_deg", 0.0) >= 0.5
+    turning = stats.get("median_step_deg", 0.0) >= MIN_TURN_DEG
     if turning and stats.get("axis_consistency", 1.0) < opts.min_axis_consistency:
         return _failed("axis_consistency", f"rotation axes inconsistent (consistency {stats['axis_consistency']:.2f} "
                        f"< {opts.min_axis_consistency})", stats)
@@ -608,15 +681,20 @@ class Judgement:
 
 
 def judge(R: np.ndarray, frame_indices: np.ndarray, total: int, reproj_px: Optional[float],
-          opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None) -> Judgement:
+          opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None,
+          motion_px: Optional[np.ndarray] = None) -> Judgement:
     """:func:`consistent_frames`, then :func:`check` on the run kept: what a clip's model ships as.
     ``R``: the registered frames' rotations ``(K, 3, 3)`` in frame order, ``frame_indices`` their
     positions in the clip's frames as sampled (after ``stride`` and ``max_frames``: a step between
     neighbours is 1, whatever the source frame numbers are; the frames dropped before SfM still
-    count), ``total`` the clip's usable frames."""
+    count), ``total`` the clip's usable frames, ``motion_px`` ``(K,)`` the images' motion from the
+    registered frame before each (see :func:`still_steps`; without it no step is still)."""
     R, idx = np.asarray(R, dtype=np.float64), np.asarray(frame_indices)
-    keep, breaks = consistent_frames(R, idx, opts)
-    reason, stats = check(int(keep.sum()), total, reproj_px, R[keep], opts, camera, idx[keep])
+    motion = None if motion_px is None else np.asarray(motion_px, dtype=np.float64)
+    keep, breaks = consistent_frames(R, idx, opts, motion)
+    if motion is not None:  # a kept frame's motion was measured from the frame before it: not kept, not known
+        motion = np.where(np.concatenate([[False], keep[:-1]]), motion, np.nan)[keep]
+    reason, stats = check(int(keep.sum()), total, reproj_px, R[keep], opts, camera, idx[keep], motion)
     stats.update(break_steps=breaks["break_steps"], max_step_residual_deg=breaks["max_step_residual_deg"],
                  max_rate_ratio=breaks["max_rate_ratio"])
     return Judgement(keep, breaks["frames_inconsistent"], reason, stats)

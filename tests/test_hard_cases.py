@@ -1,6 +1,7 @@
 """Clips that look like the failures on real photo turntables (builders.hard_cases), through
 ``acciturn build`` without intrinsics and with ``segmenter: none``: low-texture near-symmetric
-objects, small frames, views cropped and resized one by one, and a clip half blurred.
+objects, small frames, views cropped and resized one by one, a clip half blurred and a car that
+stops for a while.
 
 Nothing ships with a median pairwise error above 5°, every rejection names its statistic in the
 video row, and the partial clip ships its right frames."""
@@ -33,7 +34,15 @@ def test_no_wrong_clip_ships(hard_build):
     assert len(results) == len(default_cases())
     shipped = {cid: r["gt_error_deg"]["median"] for cid, r in results.items() if r["status"] == "ok"}
     assert all(err <= 5.0 for err in shipped.values()), shipped
-    assert {"small_car", "blurred_car"} <= set(shipped), {c: r["reason"] for c, r in results.items()}
+    assert {"small_car", "blurred_car", "stopping_car"} <= set(shipped), {c: r["reason"] for c, r in results.items()}
+
+
+def test_a_car_that_stops_ships_every_frame(hard_build):
+    # 10 of its 50 frames hold one view: still steps, not a rate jump that cuts the clip
+    _, results = hard_build
+    r = results["stopping_car"]
+    assert r["status"] == "ok" and r["frames_inconsistent"] == 0 and r["frames_unregistered"] == 0, r["dropped"]
+    assert r["qa"]["break_steps"] == 0 and 9 <= r["qa"]["still_steps"] <= 11, r["qa"]
 
 
 def test_every_rejection_names_its_statistic_in_the_video_row(hard_build):

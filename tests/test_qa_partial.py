@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from acciturn_data import so3
-from builders.qa import CameraChecks, CameraFit, QAOptions, camera_reason, check, consistent_frames, geometry_stats
+from builders.qa import CameraChecks, CameraFit, QAOptions, camera_reason, check, consistent_frames, geometry_stats, judge
 
 
 def _turn(frames, deg_per_frame=6.0, elevation=20.0):
@@ -248,6 +248,68 @@ def test_a_still_clip_has_no_rate_jumps():
     R = _jittered_turn(48, 0.0, 0.1)  # steps of pure noise (about 0.25 degrees): their ratios mean nothing
     keep, stats = consistent_frames(R)
     assert keep.all() and stats["max_rate_ratio"] == 1.0
+
+
+def _stopping_turn(n, deg_per_frame, stop_at, stop_frames, jitter_deg=0.3, seed=0):
+    """``(R, motion_px)``: a turn of ``deg_per_frame`` that stands still for ``stop_frames``
+    frames from frame ``stop_at`` on (a car yielding at a roundabout), each pose jittered by
+    ``jitter_deg``; the images' motion from each frame to the next is 2 px per degree turned
+    plus 0.2 px of keypoint noise."""
+    rates = np.full(n - 1, deg_per_frame)
+    rates[stop_at:stop_at + stop_frames] = 0.0
+    R = so3.euler_to_matrix(np.concatenate([[0.0], np.cumsum(rates)]), np.full(n, 20.0), np.zeros(n), degrees=True)
+    rng = np.random.default_rng(seed)
+    noise = so3.matrix_from_axis_angle(np.radians(rng.normal(0.0, jitter_deg, size=(n, 3))))
+    return noise @ R, _image_motion(rates, rng)
+
+
+def _image_motion(true_rates_deg, rng, px_per_deg=2.0):
+    """The images' motion ``(K,)`` from the frame before each (NaN for the first) of a clip whose
+    object truly turned ``true_rates_deg`` per step."""
+    return np.concatenate([[np.nan], px_per_deg * np.asarray(true_rates_deg) + np.abs(rng.normal(0.0, 0.2, len(true_rates_deg)))])
+
+
+@pytest.mark.parametrize("deg_per_frame", [3.0, 5.0])
+@pytest.mark.parametrize("stop_frames", [3, 10, 20])
+def test_an_object_that_stops_and_turns_on_ships_whole(deg_per_frame, stop_frames):
+    # the stop's steps measure only the jitter: they are neither a change of the rate nor part of
+    # the turn per frame, the halves' rates, the span or the path
+    n = 40 + stop_frames
+    R, motion = _stopping_turn(n, deg_per_frame, 18, stop_frames)
+    verdict = judge(R, np.arange(n), n, 0.5, motion_px=motion)
+    assert verdict.keep.all() and verdict.stats["break_steps"] == 0 and verdict.stats["max_rate_ratio"] < 1.5, verdict.stats
+    assert verdict.reason is None, verdict.reason
+    qa = verdict.stats
+    assert qa["median_step_deg"] == pytest.approx(deg_per_frame, rel=0.1)
+    assert qa["turn_span_deg"] == pytest.approx(deg_per_frame * 39, rel=0.1)
+    assert stop_frames - 1 <= qa["still_steps"] <= stop_frames + 1
+
+
+def test_a_stop_is_time_without_a_turn_not_a_change_of_rate_nor_a_fold():
+    R, motion = _stopping_turn(60, 3.0, 18, 20)
+    still = geometry_stats(R, motion_px=motion)
+    # without the images' motion no step is still: the stop's jitter reads as a rate jump, a fold
+    # and wandering axes (as with the share at 0)
+    for moving in (geometry_stats(R), geometry_stats(R, QAOptions(still_step_share=0.0), motion_px=motion)):
+        assert moving["still_steps"] == 0 and still["still_steps"] >= 18
+        assert moving["turn_path_ratio"] < QAOptions().min_turn_path_ratio < still["turn_path_ratio"]
+        assert moving["axis_consistency"] < still["axis_consistency"]
+    assert not consistent_frames(R)[0].all() and consistent_frames(R, motion_px=motion)[0].all()
+    assert judge(R, np.arange(60), 60, 0.5).reason is not None and judge(R, np.arange(60), 60, 0.5, motion_px=motion).reason is None
+
+
+@pytest.mark.parametrize("slow_deg, at", [(0.3, 24), (0.6, 32), (1.0, 40)])
+def test_a_far_side_that_collapses_while_the_images_move_is_no_stop(slow_deg, at):
+    # the model's poses from frame `at` on turn at a fifth of the rate or less while the object
+    # turns on at 5 degrees per frame: by the rotations alone a stop, by the images a wrong model
+    R = _rate_change_turn(48, 5.0, slow_deg, at, jitter_deg=0.3)
+    motion = _image_motion(np.full(47, 5.0), np.random.default_rng(1))
+    verdict = judge(R, np.arange(48), 48, 0.5, motion_px=motion)
+    assert verdict.stats["still_steps"] == 0 and verdict.stats["break_steps"] == 1
+    assert verdict.keep[:at].all() and not verdict.keep[at + 2:].any(), np.flatnonzero(verdict.keep)
+    # the images that stop with the poses make it a stop: the frames ship whole
+    stopped = _image_motion(np.where(np.arange(1, 48) <= at, 5.0, slow_deg), np.random.default_rng(1))
+    assert judge(R, np.arange(48), 48, 0.5, motion_px=stopped).keep.all()
 
 
 def test_kept_frames_that_move_without_the_cut_ones_are_rejected_naming_the_statistic():

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Any, Dict, List, NamedTuple
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -227,6 +227,32 @@ def register_leftovers(db_path: Path, image_dir: Path, out: Path, camera: WorkCa
     except BudgetSpent:
         return model
     return grown if grown is not None and grown.num_reg_images() > model.num_reg_images() else model
+
+
+# fewer shared points than this say nothing of how far the object moved between two frames
+MIN_SHARED_POINTS = 8
+
+
+def image_motion_px(model, names: Sequence[str]) -> Dict[str, Optional[float]]:
+    """How far the object moved in the images from one registered frame to the next: for each
+    registered image of ``names`` (clip order) after the first, the median displacement (pixels
+    of the model's images, the work frame) of the 3D points it observes with the registered image
+    before it; None when they share fewer than :data:`MIN_SHARED_POINTS`. About 0 where the
+    object stopped in front of the camera (QA's still steps, :func:`builders.qa.still_steps`)."""
+    by_name = {image.name: image for image in model.images.values() if image.has_pose}
+    motion: Dict[str, Optional[float]] = {}
+    before: Optional[Dict[int, np.ndarray]] = None
+    for name in names:
+        image = by_name.get(name)
+        if image is None:
+            continue
+        seen = {int(p.point3D_id): np.asarray(p.xy, dtype=np.float64) for p in image.get_observation_points2D()}
+        if before is not None:
+            shared = sorted(seen.keys() & before.keys())
+            motion[name] = (float(np.median([np.linalg.norm(seen[i] - before[i]) for i in shared]))
+                            if len(shared) >= MIN_SHARED_POINTS else None)
+        before = seen
+    return motion
 
 
 def registered_rotations(model) -> Dict[str, List[List[float]]]:

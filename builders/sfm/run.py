@@ -21,8 +21,8 @@ from .database import camera_model, clear_matches, fresh_database
 from .features import extract_features
 from .frames import attempts_in_source_frame, work_frame
 from .job import SfmJob, SfmOptions, SfmResult
-from .mapping import (BudgetSpent, attempt, map_once, map_sequential_then_exhaustive, model_focal, needs_restart,
-                      register_leftovers, registered_rotations, restart)
+from .mapping import (BudgetSpent, attempt, image_motion_px, map_once, map_sequential_then_exhaustive, model_focal,
+                      needs_restart, register_leftovers, registered_rotations, restart)
 from .refine import PointSubsets, better_of_twins, refocused, robust_refit
 
 
@@ -130,7 +130,8 @@ def run_sfm(job: SfmJob) -> SfmResult:
     R = registered_rotations(best)
     return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
                      mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
-                     verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record)
+                     verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record,
+                     motion_px=image_motion_px(best, job.names))
 
 
 def _judged(model, refined: Dict[str, Any], job: SfmJob):
@@ -143,8 +144,10 @@ def _judged(model, refined: Dict[str, Any], job: SfmJob):
     names = [name for _, name in order]
     if not order:
         return names, None
+    motion = image_motion_px(model, names)
     return names, judge(np.asarray([R[name] for name in names]), np.asarray([p for p, _ in order]), len(job.names),
-                        float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera))
+                        float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera),
+                        np.asarray([motion.get(name) for name in names], dtype=np.float64))
 
 
 def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
