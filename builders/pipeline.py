@@ -32,7 +32,7 @@ from . import segment
 from .clips import IMAGE_SUFFIXES, Clip, iter_frames
 from .crops import crop_transform, drop_reason, make_crop
 from .intrinsics import SourceCamera, image_focal_35mm, source_camera, video_focal_35mm
-from .qa import CameraFit, QAOptions, judge
+from .qa import CameraFit, QAOptions, judge, motion_matrix
 from .sfm import SfmJob, SfmOptions, run_sfm_isolated
 
 
@@ -217,7 +217,7 @@ def process_clip(clip: Clip, work_root: "str | Path", cfg: BuildConfig) -> Dict[
         verdict = judge(np.asarray([r["R_sfm"] for r in registered]),
                         np.asarray([position[r["frame_index"]] for r in registered]),
                         len(kept), sfm.mean_reproj_error_px, cfg.qa, CameraFit.from_record(sfm.camera),
-                        np.asarray([sfm.motion_px.get(r["name"]) for r in registered], dtype=np.float64))
+                        motion_matrix([sfm.motion_px.get(r["name"]) for r in registered]))
         registered = [r for r, ok in zip(registered, verdict.keep) if ok]
         base["frames_inconsistent"] = verdict.frames_inconsistent
         if verdict.frames_inconsistent:  # ... and only the largest run of poses that hang together

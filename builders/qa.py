@@ -7,7 +7,8 @@ wrong relative pose, which would put an error into every relative rotation acros
 largest run goes on, the other frames are dropped and counted. A stop (the object standing
 still for a while: a car yielding, a plane at a holding point) is no break: its *still steps*
 (:func:`still_steps`: turning less than ``still_step_share`` of the clip's rate while the images
-barely move) are left out of the rate comparison and of the turn statistics below. Then:
+barely move, in runs that hold one pose in the rotations and in the images) are left out of the
+rate comparison and of the turn statistics below. Then:
 
 * registered share (of the run kept) ≥ ``min_registered_share``, or else a turn of at least
   ``min_partial_turn_deg`` (a partial clip);
@@ -63,7 +64,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -149,38 +150,76 @@ def still_steps(R: np.ndarray, frame_indices: np.ndarray, pair: np.ndarray,
     of the rotations ``R`` ``(K, 3, 3)`` at ``frame_indices`` are *still*, as a boolean mask over
     ``pair``: the object stopped (a car yielding at a roundabout, a plane at a holding point).
 
-    A still step turns less than ``still_step_share`` of the clip's turn per frame (the median
-    turn per frame of the steps turning at least :data:`MIN_TURN_DEG`), by its own turn or by the
-    turn per frame from the frame before it to the frame after (steps of ``pair`` both; the
-    three-step chord averages the poses' jitter down), *and* its images moved less than
-    ``still_step_share`` of the turning steps' median per frame. ``motion_px`` ``(K,)``: how far
-    the object moved in the images from the registered frame before each (the median
-    displacement of their shared points, :func:`builders.sfm.mapping.image_motion_px`, any
-    pixel unit; NaN where not measured). The rotations alone cannot tell a stop from a model
-    whose far side collapsed onto nearly one pose while the object turned on: the images can.
-    So none is still without ``motion_px``, where it is NaN, or when no step turns
-    :data:`MIN_TURN_DEG`; the turn statistics, the rate comparison and the turn span leave still
-    steps out, so that a stop neither lowers the clip's turn per frame nor reads as a change of
-    its rate."""
+    ``motion_px`` ``(K, W)``: how far the object moved in the images, ``motion_px[k, d]`` from
+    registered frame ``k - 1 - d`` to ``k`` (the median displacement of their shared points,
+    :func:`builders.sfm.mapping.image_motion_px`, any pixel unit; NaN where not measured). With
+    ``m`` the clip's turn per frame (the median of the steps turning at least
+    :data:`MIN_TURN_DEG`), ``s = still_step_share`` and ``p`` the median image motion per frame
+    of those steps, a step is still when it turns less than ``2 s m`` and less than ``s m`` by
+    its own turn or by the turn per frame from the frame before it to the frame after (the
+    three-step chord averages the poses' jitter down), and its images moved less than ``s p``
+    per frame; and the run of still steps it belongs to, from its first frame to its last,
+    turns at most ``max(step_abs_tol_deg, s m)`` and moves in the images less than ``s p`` over
+    every stretch of at most ``W`` frames. A stop is one pose held: small steps that add up,
+    in the rotations (a drift) or in the images (a model frozen while the object turned on), are
+    no stop.
+
+    The rotations alone cannot tell a stop from a model whose far side collapsed onto nearly one
+    pose while the object turned: the images can. So none is still without ``motion_px``, where
+    it is NaN, or when no step turns :data:`MIN_TURN_DEG`; the turn statistics, the rate
+    comparison and the turn span leave still steps out, so that a stop neither lowers the
+    clip's turn per frame nor reads as a change of its rate."""
     pair, idx = np.asarray(pair, dtype=int), np.asarray(frame_indices)
+    none = np.zeros(len(pair), dtype=bool)
     if not len(pair) or motion_px is None:
-        return np.zeros(len(pair), dtype=bool)
+        return none
+    motion = np.asarray(motion_px, dtype=np.float64)
+    if motion.ndim != 2 or len(motion) != len(R) or motion.shape[1] < 1:
+        raise ValueError(f"motion_px must be ({len(R)}, W), one row per registered frame; got {motion.shape}")
     gap = idx[pair + 1] - idx[pair]
     own = so3.angle_of(so3.relative(R[pair + 1], R[pair])) / gap
-    moved = np.asarray(motion_px, dtype=np.float64)[pair + 1] / gap
-    moving = (own >= MIN_TURN_DEG) & np.isfinite(moved)
+    moved = motion[pair + 1, 0] / gap
+    moving = (own >= MIN_TURN_DEG) & np.isfinite(moved) & np.isfinite(own)
     if not moving.any():
-        return np.zeros(len(pair), dtype=bool)
+        return none
     linked = np.zeros(len(R), dtype=bool)
     linked[pair] = True
     a = np.where(linked[np.maximum(pair - 1, 0)] & (pair > 0), pair - 1, pair)
     b = np.where(linked[np.minimum(pair + 1, len(R) - 1)] & (pair + 2 < len(R)), pair + 2, pair + 1)
     chord = so3.angle_of(so3.relative(R[b], R[a])) / (idx[b] - idx[a])
-    share = opts.still_step_share
-    with np.errstate(invalid="ignore"):
-        image_still = moved < share * float(np.median(moved[moving]))  # NaN: not measured, not still
-    still = (np.minimum(own, chord) < share * float(np.median(own[moving]))) & image_still
-    return still if not still.all() else np.zeros(len(pair), dtype=bool)
+    share, rate, pixels = opts.still_step_share, float(np.median(own[moving])), float(np.median(moved[moving]))
+    with np.errstate(invalid="ignore"):  # NaN: not measured, not still
+        still = (own < 2 * share * rate) & (np.minimum(own, chord) < share * rate) & (moved < share * pixels)
+    held_deg = max(opts.step_abs_tol_deg, share * rate)
+    k = 0
+    while k < len(pair):  # every run of still steps: one pose held, in the rotations and the images
+        if not still[k]:
+            k += 1
+            continue
+        end = k
+        while end + 1 < len(pair) and still[end + 1] and pair[end + 1] == pair[end] + 1:
+            end += 1
+        first, last = pair[k], pair[end] + 1  # registered frames
+        held = so3.angle_of(so3.relative(R[last], R[first])) <= held_deg
+        for start in range(first, last, motion.shape[1]):  # stretches of at most W frames
+            stop = min(start + motion.shape[1], last)
+            held = held and bool(motion[stop, stop - start - 1] < share * pixels)
+        if not held:
+            still[k:end + 1] = False
+        k = end + 1
+    return still if not still.all() else none
+
+
+def motion_matrix(rows: Sequence[Optional[Sequence[Optional[float]]]]) -> np.ndarray:
+    """The ``motion_px`` ``(K, W)`` of :func:`still_steps` from one row per registered frame as
+    :func:`builders.sfm.mapping.image_motion_px` gives them (nearest earlier frame first, None or
+    a missing row where not measured), NaN-padded to the longest row."""
+    width = max([1] + [len(r) for r in rows if r])
+    out = np.full((len(rows), width), np.nan)
+    for k, row in enumerate(rows):
+        if row:
+            out[k, : len(row)] = [np.nan if v is None else v for v in row]
+    return out
 
 
 def per_frame_turn_deg(R: np.ndarray) -> float:
@@ -680,6 +719,19 @@ class Judgement:
     stats: Dict[str, Any]
 
 
+def _motion_among(motion_px: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """The images' motion ``(K, W)`` of :func:`still_steps` restricted to the frames ``keep``
+    (boolean ``(K,)``): entry ``[k, d]`` of the result is from the ``d + 1``-th kept frame
+    before kept frame ``k``, NaN where that lies more than ``W`` registered frames back."""
+    rows = np.flatnonzero(keep)
+    out = np.full((len(rows), motion_px.shape[1]), np.nan)
+    for k, row in enumerate(rows):
+        for d, earlier in enumerate(rows[:k][::-1][: motion_px.shape[1]]):
+            if row - earlier - 1 < motion_px.shape[1]:
+                out[k, d] = motion_px[row, row - earlier - 1]
+    return out
+
+
 def judge(R: np.ndarray, frame_indices: np.ndarray, total: int, reproj_px: Optional[float],
           opts: QAOptions = QAOptions(), camera: Optional[CameraFit] = None,
           motion_px: Optional[np.ndarray] = None) -> Judgement:
@@ -687,13 +739,13 @@ def judge(R: np.ndarray, frame_indices: np.ndarray, total: int, reproj_px: Optio
     ``R``: the registered frames' rotations ``(K, 3, 3)`` in frame order, ``frame_indices`` their
     positions in the clip's frames as sampled (after ``stride`` and ``max_frames``: a step between
     neighbours is 1, whatever the source frame numbers are; the frames dropped before SfM still
-    count), ``total`` the clip's usable frames, ``motion_px`` ``(K,)`` the images' motion from the
-    registered frame before each (see :func:`still_steps`; without it no step is still)."""
+    count), ``total`` the clip's usable frames, ``motion_px`` ``(K, W)`` the images' motion from
+    the ``W`` registered frames before each (see :func:`still_steps`; without it no step is still)."""
     R, idx = np.asarray(R, dtype=np.float64), np.asarray(frame_indices)
     motion = None if motion_px is None else np.asarray(motion_px, dtype=np.float64)
     keep, breaks = consistent_frames(R, idx, opts, motion)
-    if motion is not None:  # a kept frame's motion was measured from the frame before it: not kept, not known
-        motion = np.where(np.concatenate([[False], keep[:-1]]), motion, np.nan)[keep]
+    if motion is not None:
+        motion = _motion_among(motion, keep)
     reason, stats = check(int(keep.sum()), total, reproj_px, R[keep], opts, camera, idx[keep], motion)
     stats.update(break_steps=breaks["break_steps"], max_step_residual_deg=breaks["max_step_residual_deg"],
                  max_rate_ratio=breaks["max_rate_ratio"])

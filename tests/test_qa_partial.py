@@ -253,8 +253,7 @@ def test_a_still_clip_has_no_rate_jumps():
 def _stopping_turn(n, deg_per_frame, stop_at, stop_frames, jitter_deg=0.3, seed=0):
     """``(R, motion_px)``: a turn of ``deg_per_frame`` that stands still for ``stop_frames``
     frames from frame ``stop_at`` on (a car yielding at a roundabout), each pose jittered by
-    ``jitter_deg``; the images' motion from each frame to the next is 2 px per degree turned
-    plus 0.2 px of keypoint noise."""
+    ``jitter_deg``; the images' motion as :func:`_image_motion` of the true turn."""
     rates = np.full(n - 1, deg_per_frame)
     rates[stop_at:stop_at + stop_frames] = 0.0
     R = so3.euler_to_matrix(np.concatenate([[0.0], np.cumsum(rates)]), np.full(n, 20.0), np.zeros(n), degrees=True)
@@ -263,10 +262,16 @@ def _stopping_turn(n, deg_per_frame, stop_at, stop_frames, jitter_deg=0.3, seed=
     return noise @ R, _image_motion(rates, rng)
 
 
-def _image_motion(true_rates_deg, rng, px_per_deg=2.0):
-    """The images' motion ``(K,)`` from the frame before each (NaN for the first) of a clip whose
-    object truly turned ``true_rates_deg`` per step."""
-    return np.concatenate([[np.nan], px_per_deg * np.asarray(true_rates_deg) + np.abs(rng.normal(0.0, 0.2, len(true_rates_deg)))])
+def _image_motion(true_rates_deg, rng, px_per_deg=2.0, window=30):
+    """The images' motion ``(K, window)`` of a clip whose object truly turned ``true_rates_deg``
+    per step: from frame ``k - 1 - d`` to ``k``, 2 px per degree turned between them plus 0.2 px
+    of keypoint noise; NaN before the first frame and past 60 degrees (no point seen in both)."""
+    turned = np.concatenate([[0.0], np.cumsum(true_rates_deg)])
+    k, d = np.meshgrid(np.arange(len(turned)), np.arange(window), indexing="ij")
+    before = k - 1 - d
+    angle = np.abs(turned[k] - turned[np.maximum(before, 0)])
+    motion = px_per_deg * angle + np.abs(rng.normal(0.0, 0.2, angle.shape))
+    return np.where((before >= 0) & (angle <= 60.0), motion, np.nan)
 
 
 @pytest.mark.parametrize("deg_per_frame", [3.0, 5.0])
@@ -307,9 +312,56 @@ def test_a_far_side_that_collapses_while_the_images_move_is_no_stop(slow_deg, at
     verdict = judge(R, np.arange(48), 48, 0.5, motion_px=motion)
     assert verdict.stats["still_steps"] == 0 and verdict.stats["break_steps"] == 1
     assert verdict.keep[:at].all() and not verdict.keep[at + 2:].any(), np.flatnonzero(verdict.keep)
-    # the images that stop with the poses make it a stop: the frames ship whole
-    stopped = _image_motion(np.where(np.arange(1, 48) <= at, 5.0, slow_deg), np.random.default_rng(1))
-    assert judge(R, np.arange(48), 48, 0.5, motion_px=stopped).keep.all()
+    # poses and images that both hold still are a stop: the frames ship whole; poses and images
+    # that creep on together add up to a turn over the run, and are no stop
+    rates = np.where(np.arange(1, 48) <= at, 5.0, slow_deg)
+    held = _rate_change_turn(48, 5.0, 0.0, at, jitter_deg=0.3)
+    assert judge(held, np.arange(48), 48, 0.5, motion_px=_image_motion(np.where(rates == 5.0, 5.0, 0.0), np.random.default_rng(1))).keep.all()
+    assert judge(R, np.arange(48), 48, 0.5, motion_px=_image_motion(rates, np.random.default_rng(1))).stats["still_steps"] == 0
+
+
+def _poses(rates, jitter_deg=0.3, seed=0):
+    n = len(rates) + 1
+    R = so3.euler_to_matrix(np.concatenate([[0.0], np.cumsum(rates)]), np.full(n, 20.0), np.zeros(n), degrees=True)
+    return so3.matrix_from_axis_angle(np.radians(np.random.default_rng(seed).normal(0.0, jitter_deg, (n, 3)))) @ R
+
+
+def test_a_model_frozen_while_its_images_creep_on_is_no_stop():
+    # the model's last 17 poses hold one pose while the object turns on at 5 degrees per frame;
+    # its weakly textured far side moves 1 px per frame in the images (a fifth of the turning
+    # steps' 10 px): every step looks still, but the images add up to 17 px over the run
+    R = _poses(np.r_[np.full(30, 5.0), np.zeros(17)])
+    creeping = _image_motion(np.r_[np.full(30, 5.0), np.full(17, 0.5)], np.random.default_rng(1))
+    verdict = judge(R, np.arange(48), 48, 0.5, motion_px=creeping)
+    assert verdict.stats["still_steps"] == 0 and verdict.keep[:30].all() and not verdict.keep[33:].any()
+
+
+@pytest.mark.parametrize("drift_deg", [0.5, 1.0, 1.8])
+def test_a_model_that_drifts_through_a_stop_is_cut_there(drift_deg):
+    # the object stands still for 20 frames; the model's poses turn on by drift_deg per frame
+    true = np.r_[np.full(18, 8.0), np.zeros(20), np.full(20, 8.0)]
+    R = _poses(true + np.r_[np.zeros(18), np.full(20, drift_deg), np.zeros(20)])
+    verdict = judge(R, np.arange(59), 59, 0.5, motion_px=_image_motion(true, np.random.default_rng(1)))
+    assert verdict.stats.get("still_steps", 0) == 0 and not verdict.keep.all()
+    # the same stop without the drift ships whole
+    assert judge(_poses(true), np.arange(59), 59, 0.5, motion_px=_image_motion(true, np.random.default_rng(1))).keep.all()
+
+
+def test_misregistered_frames_inside_a_stop_are_not_hidden_by_it():
+    # every third frame of a 20-frame stop is 5 degrees off: its steps turn 5 degrees each way,
+    # which the three-step chord would average away
+    true = np.r_[np.full(18, 5.0), np.zeros(20), np.full(20, 5.0)]
+    R = _poses(true)
+    bad = np.arange(19, 38, 3)
+    R[bad] = so3.rot_x(np.full(len(bad), np.radians(5.0))) @ R[bad]
+    verdict = judge(R, np.arange(59), 59, 0.5, motion_px=_image_motion(true, np.random.default_rng(1)))
+    assert verdict.reason is not None or not verdict.keep[bad].any(), verdict.stats
+
+
+def test_the_images_motion_must_have_one_row_per_registered_frame():
+    R, motion = _stopping_turn(50, 5.0, 18, 10)
+    with pytest.raises(ValueError, match="one row per registered frame"):
+        judge(R, np.arange(50), 50, 0.5, motion_px=motion[:-1])
 
 
 def test_kept_frames_that_move_without_the_cut_ones_are_rejected_naming_the_statistic():

@@ -103,8 +103,8 @@ class SfmResult:
     ``focal_refined_px`` (the focal of the returned model, = the given ``fx`` when fixed),
     ``K`` (3×3, source-frame pixels), ``attempts`` (one entry per mapping start) and ``checks``
     (:class:`builders.sfm.checks.CameraChecks` as a dict). ``motion_px`` maps each registered
-    image but the first to how far the object moved in the images since the registered frame
-    before it (work-frame pixels, None where not measured; :func:`builders.sfm.mapping.image_motion_px`).
+    image to how far the object moved in the images since each of the registered frames before
+    it, nearest first (work-frame pixels, None where not measured; :func:`builders.sfm.mapping.image_motion_px`).
     """
 
     ok: bool
@@ -118,7 +118,7 @@ class SfmResult:
     R: Dict[str, List[List[float]]] = field(default_factory=dict)
     timings_s: Dict[str, float] = field(default_factory=dict)
     camera: Dict[str, Any] = field(default_factory=dict)
-    motion_px: Dict[str, Optional[float]] = field(default_factory=dict)
+    motion_px: Dict[str, List[Optional[float]]] = field(default_factory=dict)
 
     def rotations(self, names: Sequence[str]) -> np.ndarray:
         return np.asarray([self.R[n] for n in names], dtype=np.float64)

@@ -231,27 +231,35 @@ def register_leftovers(db_path: Path, image_dir: Path, out: Path, camera: WorkCa
 
 # fewer shared points than this say nothing of how far the object moved between two frames
 MIN_SHARED_POINTS = 8
+# how many registered frames back the images' motion is measured (QA's still runs are judged
+# over stretches of this many frames)
+MOTION_WINDOW = 30
 
 
-def image_motion_px(model, names: Sequence[str]) -> Dict[str, Optional[float]]:
-    """How far the object moved in the images from one registered frame to the next: for each
-    registered image of ``names`` (clip order) after the first, the median displacement (pixels
-    of the model's images, the work frame) of the 3D points it observes with the registered image
-    before it; None when they share fewer than :data:`MIN_SHARED_POINTS`. About 0 where the
-    object stopped in front of the camera (QA's still steps, :func:`builders.qa.still_steps`)."""
+def image_motion_px(model, names: Sequence[str], window: int = MOTION_WINDOW) -> Dict[str, List[Optional[float]]]:
+    """How far the object moved in the images between registered frames: for each registered
+    image of ``names`` (clip order), entry ``d`` is from the registered image ``d + 1`` before it
+    (at most ``window``; the first image has none): the median displacement (pixels of the
+    model's images, the work frame) of the 3D points both observe, None when they share fewer
+    than :data:`MIN_SHARED_POINTS`. About 0 between frames where the object stood still in front
+    of the camera (QA's still steps, :func:`builders.qa.still_steps`)."""
     by_name = {image.name: image for image in model.images.values() if image.has_pose}
-    motion: Dict[str, Optional[float]] = {}
-    before: Optional[Dict[int, np.ndarray]] = None
+    seen = []  # (point ids, their xy) of the registered images so far, in clip order
+    motion: Dict[str, List[Optional[float]]] = {}
     for name in names:
         image = by_name.get(name)
         if image is None:
             continue
-        seen = {int(p.point3D_id): np.asarray(p.xy, dtype=np.float64) for p in image.get_observation_points2D()}
-        if before is not None:
-            shared = sorted(seen.keys() & before.keys())
-            motion[name] = (float(np.median([np.linalg.norm(seen[i] - before[i]) for i in shared]))
-                            if len(shared) >= MIN_SHARED_POINTS else None)
-        before = seen
+        observed = image.get_observation_points2D()
+        ids = np.asarray([int(p.point3D_id) for p in observed], dtype=np.int64)
+        xy = np.asarray([np.asarray(p.xy, dtype=np.float64) for p in observed], dtype=np.float64).reshape(-1, 2)
+        row: List[Optional[float]] = []
+        for before_ids, before_xy in reversed(seen[-window:]):
+            _, i, j = np.intersect1d(ids, before_ids, assume_unique=False, return_indices=True)
+            row.append(float(np.median(np.linalg.norm(xy[i] - before_xy[j], axis=1))) if len(i) >= MIN_SHARED_POINTS
+                       else None)
+        motion[name] = row
+        seen.append((ids, xy))
     return motion
 
 

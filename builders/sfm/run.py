@@ -15,7 +15,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from ..intrinsics import SourceCamera
-from ..qa import CameraChecks, CameraFit, QAOptions, camera_problem, judge
+from ..qa import CameraChecks, CameraFit, QAOptions, camera_problem, judge, motion_matrix
 from .checks import camera_checks, cut_refit_change_deg
 from .database import camera_model, clear_matches, fresh_database
 from .features import extract_features
@@ -147,7 +147,7 @@ def _judged(model, refined: Dict[str, Any], job: SfmJob):
     motion = image_motion_px(model, names)
     return names, judge(np.asarray([R[name] for name in names]), np.asarray([p for p, _ in order]), len(job.names),
                         float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera),
-                        np.asarray([motion.get(name) for name in names], dtype=np.float64))
+                        motion_matrix([motion.get(name) for name in names]))
 
 
 def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
