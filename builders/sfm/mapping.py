@@ -232,8 +232,9 @@ def register_leftovers(db_path: Path, image_dir: Path, out: Path, camera: WorkCa
 # fewer shared points than this say nothing of how far the object moved between two frames
 MIN_SHARED_POINTS = 8
 # how many registered frames back the images' motion is measured (QA's still runs are judged
-# over stretches of this many frames)
+# over stretches of this many frames), and over about how many points per image
 MOTION_WINDOW = 30
+MOTION_POINTS = 300
 
 
 def image_motion_px(model, names: Sequence[str], window: int = MOTION_WINDOW) -> Dict[str, List[Optional[float]]]:
@@ -242,25 +243,38 @@ def image_motion_px(model, names: Sequence[str], window: int = MOTION_WINDOW) ->
     (at most ``window``; the first image has none): the median displacement (pixels of the
     model's images, the work frame) of the 3D points both observe, None when they share fewer
     than :data:`MIN_SHARED_POINTS`. About 0 between frames where the object stood still in front
-    of the camera (QA's still steps, :func:`builders.qa.still_steps`)."""
+    of the camera (QA's still steps, :func:`builders.qa.still_steps`). Medians are taken over at
+    most about :data:`MOTION_POINTS` points per image, the same points in every image."""
     by_name = {image.name: image for image in model.images.values() if image.has_pose}
-    seen = []  # (point ids, their xy) of the registered images so far, in clip order
-    motion: Dict[str, List[Optional[float]]] = {}
-    for name in names:
-        image = by_name.get(name)
-        if image is None:
-            continue
-        observed = image.get_observation_points2D()
-        ids = np.asarray([int(p.point3D_id) for p in observed], dtype=np.int64)
-        xy = np.asarray([np.asarray(p.xy, dtype=np.float64) for p in observed], dtype=np.float64).reshape(-1, 2)
+    order = [name for name in names if name in by_name]
+    observed = [by_name[name].get_observation_points2D() for name in order]
+    per_image = sum(len(o) for o in observed) / max(len(observed), 1)
+    every = max(1, int(math.ceil(per_image / MOTION_POINTS)))  # points with id = 0 mod every: a sample all images share
+    tracks = []
+    for points in observed:
+        ids = np.asarray([int(p.point3D_id) for p in points], dtype=np.int64)
+        xy = np.asarray([p.xy for p in points], dtype=np.float64).reshape(-1, 2)
+        take = ids % every == 0
+        ids, xy = ids[take], xy[take]
+        first = np.argsort(ids, kind="stable")
+        tracks.append((ids[first], xy[first]))
+    return dict(zip(order, _displacements(tracks, window)))
+
+
+def _displacements(tracks: Sequence[tuple], window: int) -> List[List[Optional[float]]]:
+    """For each image's ``(sorted point ids, their xy)``, the median displacement of the points it
+    shares with each of the ``window`` images before it, nearest first (None: too few shared)."""
+    rows: List[List[Optional[float]]] = []
+    for k, (ids, xy) in enumerate(tracks):
         row: List[Optional[float]] = []
-        for before_ids, before_xy in reversed(seen[-window:]):
-            _, i, j = np.intersect1d(ids, before_ids, assume_unique=False, return_indices=True)
-            row.append(float(np.median(np.linalg.norm(xy[i] - before_xy[j], axis=1))) if len(i) >= MIN_SHARED_POINTS
-                       else None)
-        motion[name] = row
-        seen.append((ids, xy))
-    return motion
+        for before_ids, before_xy in reversed(tracks[max(0, k - window):k]):
+            at = np.searchsorted(before_ids, ids)
+            shared = at < len(before_ids)
+            shared[shared] = before_ids[at[shared]] == ids[shared]
+            row.append(float(np.median(np.linalg.norm(xy[shared] - before_xy[at[shared]], axis=1)))
+                       if shared.sum() >= MIN_SHARED_POINTS else None)
+        rows.append(row)
+    return rows
 
 
 def registered_rotations(model) -> Dict[str, List[List[float]]]:
