@@ -134,9 +134,9 @@ class QAOptions:
     # rate from one step on joined a right run to a wrong one (see consistent_frames)
     break_rate_ratio: float = 2.0
     break_rate_window: int = 5
-    # a step turning less than this share of the clip's turn per frame is *still* (see still_steps):
-    # the object stopped. A wrong model's far side turns at half the rate or more; a stop measures
-    # only the poses' jitter
+    # a step turning less than this share of the clip's turn per frame, while its images move less
+    # than this share of the turning steps', is *still* (see still_steps): the object stopped. A
+    # wrong model's far side turns at half the rate or more; a stop measures only the poses' jitter
     still_step_share: float = 0.25
 
 

@@ -125,26 +125,30 @@ def run_sfm(job: SfmJob) -> SfmResult:
     if best is None:
         return SfmResult(False, "no SfM model (too few matches)", num_images=len(names), matching=label,
                          verified_pairs=chosen.verified, timings_s=timings, camera=cam_record)
-    refined = _with_cut_refit(best, refined, run)
+    motion = image_motion_px(best, job.names)
+    refined = _with_cut_refit(best, refined, run, motion)
     cam_record.update(refined, depth_reversal=run.twins)
     R = registered_rotations(best)
     return SfmResult(True, None, registered=len(R), num_images=len(names), num_points3d=best.num_points3D(),
                      mean_reproj_error_px=float(best.compute_mean_reprojection_error()), matching=label,
                      verified_pairs=chosen.verified, R=R, timings_s=timings, camera=cam_record,
-                     motion_px=image_motion_px(best, job.names))
+                     motion_px=motion)
 
 
-def _judged(model, refined: Dict[str, Any], job: SfmJob):
+def _judged(model, refined: Dict[str, Any], job: SfmJob, motion: Optional[Dict[str, Any]] = None):
     """``(names, judgement)``: the registered frames' names in clip order and QA's
     :func:`builders.qa.judge` of ``model`` as the clip would ship it (the build's QA settings,
-    frames numbered by ``job.positions``); ``(names, None)`` with no frame registered."""
+    frames numbered by ``job.positions``, the images' motion ``motion`` of
+    :func:`builders.sfm.mapping.image_motion_px`, measured here when not given);
+    ``(names, None)`` with no frame registered."""
     R = registered_rotations(model)
     positions = job.positions if job.positions is not None else range(len(job.names))
     order = [(p, name) for p, name in zip(positions, job.names) if name in R]
     names = [name for _, name in order]
     if not order:
         return names, None
-    motion = image_motion_px(model, names)
+    if motion is None:
+        motion = image_motion_px(model, names)
     return names, judge(np.asarray([R[name] for name in names]), np.asarray([p for p, _ in order]), len(job.names),
                         float(model.compute_mean_reprojection_error()), job.qa, _camera_fit(refined, job.camera),
                         motion_matrix([motion.get(name) for name in names]))
@@ -157,14 +161,14 @@ def _rejected(model, refined: Dict[str, Any], job: SfmJob) -> Optional[str]:
     return "no registered frames" if judgement is None else judgement.reason
 
 
-def _with_cut_refit(model, refined: Dict[str, Any], run: _Run) -> Dict[str, Any]:
-    """``refined`` with ``checks.cut_refit_change_deg`` set when QA cuts ``model`` at breaks
-    (:func:`builders.sfm.checks.cut_refit_change_deg`, the time added to
-    ``run.timings["camera_checks_s"]``); ``refined`` itself otherwise."""
+def _with_cut_refit(model, refined: Dict[str, Any], run: _Run, motion: Dict[str, Any]) -> Dict[str, Any]:
+    """``refined`` with ``checks.cut_refit_change_deg`` set when QA (with the images' motion
+    ``motion`` of ``model``) cuts ``model`` at breaks (:func:`builders.sfm.checks.cut_refit_change_deg`,
+    the time added to ``run.timings["camera_checks_s"]``); ``refined`` itself otherwise."""
     if not refined:
         return refined
     job = run.job
-    names, judgement = _judged(model, refined, job)
+    names, judgement = _judged(model, refined, job, motion)
     if judgement is None or judgement.keep.all():
         return refined
     t = time.perf_counter()
