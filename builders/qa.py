@@ -646,6 +646,18 @@ def camera_stats(camera: CameraFit) -> Dict[str, Any]:
             "fixed_focal_chi2": c.fixed_focal_chi2, "cut_refit_change_deg": c.cut_refit_change_deg}
 
 
+def _rotations(R: np.ndarray) -> np.ndarray:
+    """``R`` as a float ``(K, 3, 3)`` array of finite rotations, or a ValueError naming the first
+    registered frame that is not one: a registered frame has a pose, and QA judges poses."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"rotations must be (K, 3, 3); got {R.shape}")
+    bad = np.flatnonzero(~np.isfinite(R).all(axis=(1, 2)))
+    if bad.size:
+        raise ValueError(f"rotation {bad[0]} of {len(R)} (registered frame order) is not finite: {R[bad[0]].tolist()}")
+    return R
+
+
 def _failed(stat: str, message: str, stats: Dict[str, Any]) -> Tuple[str, Dict[str, Any]]:
     """A rejection: ``stats["failed_check"]`` names the statistic, the message starts "QA: "."""
     stats["failed_check"] = stat
@@ -664,6 +676,7 @@ def check(registered: int, total: int, reproj_px: Optional[float], R: np.ndarray
     (share below ``min_registered_share``) passes when its frames pass every check and span at
     least ``min_partial_turn_deg``. ``camera``: the clip's :class:`CameraFit` (omit it to skip the
     camera checks)."""
+    R = _rotations(R)
     share = registered / max(total, 1)
     stats: Dict[str, Any] = {"registered_share": share,
                              "mean_reproj_error_px": reproj_px if reproj_px is not None else float("nan")}
@@ -741,7 +754,7 @@ def judge(R: np.ndarray, frame_indices: np.ndarray, total: int, reproj_px: Optio
     neighbours is 1, whatever the source frame numbers are; the frames dropped before SfM still
     count), ``total`` the clip's usable frames, ``motion_px`` ``(K, W)`` the images' motion from
     the ``W`` registered frames before each (see :func:`still_steps`; without it no step is still)."""
-    R, idx = np.asarray(R, dtype=np.float64), np.asarray(frame_indices)
+    R, idx = _rotations(R), np.asarray(frame_indices)
     motion = None if motion_px is None else np.asarray(motion_px, dtype=np.float64)
     keep, breaks = consistent_frames(R, idx, opts, motion)
     if motion is not None:

@@ -384,3 +384,13 @@ def test_kept_frames_that_move_without_the_cut_ones_are_rejected_naming_the_stat
     assert "given intrinsics disagree" in camera_reason(both)
     # nothing cut: not measured, judges nothing
     assert _fit().checks.cut_refit_change_deg is None and camera_reason(_fit()) is None
+
+
+def test_a_rotation_that_is_not_finite_is_named_not_judged():
+    R, motion = _stopping_turn(50, 5.0, 18, 10)
+    R[30] = np.nan
+    for motion_px in (None, motion):
+        with pytest.raises(ValueError, match="rotation 30 of 50"):
+            judge(R, np.arange(50), 50, 0.5, motion_px=motion_px)
+    with pytest.raises(ValueError, match="rotation 30 of 50"):
+        check(50, 50, 0.5, R)
