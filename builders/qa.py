@@ -177,8 +177,7 @@ def still_steps(R: np.ndarray, frame_indices: np.ndarray, pair: np.ndarray,
     if motion.ndim != 2 or len(motion) != len(R) or motion.shape[1] < 1:
         raise ValueError(f"motion_px must be ({len(R)}, W), one row per registered frame; got {motion.shape}")
     gap = idx[pair + 1] - idx[pair]
-    rel = so3.relative(R[pair + 1], R[pair])
-    own = so3.angle_of(rel) / gap
+    own = so3.angle_of(so3.relative(R[pair + 1], R[pair])) / gap
     moved = motion[pair + 1, 0] / gap
     moving = (own >= MIN_TURN_DEG) & np.isfinite(moved) & np.isfinite(own)
     if not moving.any():
@@ -189,13 +188,9 @@ def still_steps(R: np.ndarray, frame_indices: np.ndarray, pair: np.ndarray,
     b = np.where(linked[np.minimum(pair + 1, len(R) - 1)] & (pair + 2 < len(R)), pair + 2, pair + 1)
     chord = so3.angle_of(so3.relative(R[b], R[a])) / (idx[b] - idx[a])
     share, rate, pixels = opts.still_step_share, float(np.median(own[moving])), float(np.median(moved[moving]))
-    # a held pose's steps measure the poses' jitter: about 4 sigma bounds 95% of them
-    jitter = _pose_jitter_deg(np.degrees(so3.axis_angle_from_matrix(rel)) / gap[:, None], pair,
-                              moved >= share * pixels)
     with np.errstate(invalid="ignore"):  # NaN: not measured, not still
-        still = ((own < max(2 * share * rate, 4 * jitter)) & (np.minimum(own, chord) < share * rate)
-                 & (moved < share * pixels))
-    held_deg = max(opts.step_abs_tol_deg, share * rate, 4 * jitter)
+        still = (own < 2 * share * rate) & (np.minimum(own, chord) < share * rate) & (moved < share * pixels)
+    held_deg = max(opts.step_abs_tol_deg, share * rate)
     k = 0
     while k < len(pair):  # every run of still steps: one pose held, in the rotations and the images
         if not still[k]:
@@ -204,45 +199,15 @@ def still_steps(R: np.ndarray, frame_indices: np.ndarray, pair: np.ndarray,
         end = k
         while end + 1 < len(pair) and still[end + 1] and pair[end + 1] == pair[end] + 1:
             end += 1
-        run_end = end
-        while k <= end and not _holds_one_pose(R, motion, pair[k], pair[end] + 1, held_deg, share * pixels):
-            # a slowdown's last step or a speed-up's first may pass as still: an end step whose
-            # images moved more than twice as far as the run's median is the turn's, not the stop's
-            ends = [j for j in (k, end) if moved[j] > 2 * float(np.median(moved[k:end + 1]))]
-            if not ends or k == end:
-                still[k:end + 1] = False
-                break
-            j = max(ends, key=lambda j: moved[j])
-            still[j] = False
-            k, end = (k + 1, end) if j == k else (k, end - 1)
-        k = run_end + 1
+        first, last = pair[k], pair[end] + 1  # registered frames
+        held = so3.angle_of(so3.relative(R[last], R[first])) <= held_deg
+        for start in range(first, last, motion.shape[1]):  # stretches of at most W frames
+            stop = min(start + motion.shape[1], last)
+            held = held and bool(motion[stop, stop - start - 1] < share * pixels)
+        if not held:
+            still[k:end + 1] = False
+        k = end + 1
     return still if not still.all() else none
-
-
-def _pose_jitter_deg(v: np.ndarray, pair: np.ndarray, turning: np.ndarray) -> float:
-    """The poses' jitter (degrees per axis, as a normal sigma) from the rotation vectors ``v``
-    ``(N, 3)`` (degrees per frame) of the steps ``pair``: between consecutive turning steps
-    of a steady turn the vector changes by three poses' jitter, ``p_{k+1} - 2 p_k + p_{k-1}``
-    (sigma times sqrt 6 per axis; its length's median is 1.54 times that). 0 without two such
-    steps."""
-    both = turning[1:] & turning[:-1] & (pair[1:] == pair[:-1] + 1)
-    if not both.any():
-        return 0.0
-    return float(np.median(np.linalg.norm(v[1:][both] - v[:-1][both], axis=1))) / (1.54 * math.sqrt(6))
-
-
-def _holds_one_pose(R: np.ndarray, motion: np.ndarray, first: int, last: int, held_deg: float,
-                    held_px: float) -> bool:
-    """Whether registered frames ``first..last`` hold one pose: the rotation from the first to the
-    last turns at most ``held_deg`` and the images (``motion`` ``(K, W)``, see :func:`still_steps`)
-    move less than ``held_px`` over every stretch of at most ``W`` frames."""
-    if so3.angle_of(so3.relative(R[last], R[first])) > held_deg:
-        return False
-    for start in range(first, last, motion.shape[1]):
-        stop = min(start + motion.shape[1], last)
-        if not motion[stop, stop - start - 1] < held_px:
-            return False
-    return True
 
 
 def motion_matrix(rows: Sequence[Optional[Sequence[Optional[float]]]]) -> np.ndarray:

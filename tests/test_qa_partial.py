@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from acciturn_data import so3
-from builders.qa import CameraChecks, CameraFit, QAOptions, camera_reason, check, consistent_frames, geometry_stats, judge, still_steps
+from builders.qa import CameraChecks, CameraFit, QAOptions, camera_reason, check, consistent_frames, geometry_stats, judge
 
 
 def _turn(frames, deg_per_frame=6.0, elevation=20.0):
@@ -394,34 +394,3 @@ def test_a_rotation_that_is_not_finite_is_named_not_judged():
             judge(R, np.arange(50), 50, 0.5, motion_px=motion_px)
     with pytest.raises(ValueError, match="rotation 30 of 50"):
         check(50, 50, 0.5, R)
-
-
-@pytest.mark.parametrize("ramp_steps", [6, 10])
-def test_a_stop_reached_by_slowing_down_is_still(ramp_steps):
-    # the turn slows from 5 to about 1 degree per frame before a 12-frame stop and speeds up after
-    # it: the slowdown's last step and the speed-up's first turn little enough to join the stop's
-    # run, and their images' motion must not make the stop's frames read as turning
-    down = np.linspace(5.0, 0.5, ramp_steps + 2)[1:-1]
-    rates = np.r_[np.full(18, 5.0), down, np.zeros(12), down[::-1], np.full(18, 5.0)]
-    for seed in range(6):
-        R, n = _poses(rates, seed=seed), len(rates) + 1
-        pair = np.arange(n - 1)
-        still = still_steps(R, np.arange(n), pair, QAOptions(), _image_motion(rates, np.random.default_rng(seed + 1000)))
-        stop = np.arange(18 + ramp_steps, 18 + ramp_steps + 12)
-        assert still[stop].all(), (seed, np.flatnonzero(still))
-        assert not still[:18 + ramp_steps - 1].any() and not still[stop[-1] + 2:].any(), (seed, np.flatnonzero(still))
-
-
-@pytest.mark.parametrize("stops", [[(20, 30)], [(0, 8)], [(50, 60)], [(12, 18), (35, 45)]])
-def test_stops_in_a_clip_with_a_degree_of_pose_jitter_ship_whole(stops):
-    # 0.8 degrees of jitter per axis: a held pose's steps turn about 1.8 degrees, past a quarter of
-    # the 5-degree turn; the pose's jitter, measured on the turning steps, bounds a still step
-    rates = np.full(60, 5.0)
-    for a, b in stops:
-        rates[a:b] = 0.0
-    whole = 0
-    for seed in range(10):
-        verdict = judge(_poses(rates, jitter_deg=0.8, seed=seed), np.arange(61), 61, 0.5,
-                        motion_px=_image_motion(rates, np.random.default_rng(seed + 1000)))
-        whole += verdict.reason is None and verdict.keep.all()
-    assert whole >= 8, whole
