@@ -242,7 +242,10 @@ def test_middlebury_rings_without_intrinsics(tmp_path, name, min_registered, max
     from builders.sfm import SfmJob, SfmOptions, run_sfm_isolated
 
     root, names, K, Rs = _middlebury(name)
-    res = run_sfm_isolated(SfmJob(root, names, source_camera(640, 480), tmp_path / "sfm", SfmOptions(num_threads=1)))
+    # accuracy, not cost: templeRing takes 200-210 s of the default 240 s budget on one idle core
+    # here, and a busy host must not turn it into "gave up: budget" (cost: benchmarks/bench_sfm.py)
+    opts = SfmOptions(num_threads=1, time_budget_s=900)
+    res = run_sfm_isolated(SfmJob(root, names, source_camera(640, 480), tmp_path / "sfm", opts))
     assert res.ok and res.registered >= min_registered, (res.reason, res.registered)
     reg = [n for n in names if n in res.R]
     err = so3.pairwise_relative_errors_deg(res.rotations(reg), np.stack([Rs[n] for n in reg]))
@@ -251,7 +254,7 @@ def test_middlebury_rings_without_intrinsics(tmp_path, name, min_registered, max
     assert camera_reason(CameraFit.from_record(res.camera)) is None
 
     half = source_camera(640, 480, fx=K[0, 0] / 2, fy=K[1, 1] / 2, cx=K[0, 2], cy=K[1, 2])
-    wrong = run_sfm_isolated(SfmJob(root, names, half, tmp_path / "sfm-half", SfmOptions(num_threads=1)))
+    wrong = run_sfm_isolated(SfmJob(root, names, half, tmp_path / "sfm-half", opts))
     reg = [n for n in names if n in wrong.R]
     err = so3.pairwise_relative_errors_deg(wrong.rotations(reg), np.stack([Rs[n] for n in reg]))
     if np.median(err) > 5.0:
