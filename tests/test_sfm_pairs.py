@@ -42,8 +42,9 @@ def test_the_screen_keeps_every_pair_that_matches_well_and_skips_most_that_do_no
 
     import pycolmap
 
-    src = render_clip(SyntheticClipSpec("duck", mesh="duck", texture="photo:astronaut", frames=24, image_size=192, background="plain:0,0,0",
-                                        deg_per_frame=15.0, seed=1), tmp_path / "duck") / "frames"
+    src = render_clip(SyntheticClipSpec("duck", mesh="duck", texture="photo:astronaut", frames=24, image_size=192,
+                                        background="plain:0,0,0", deg_per_frame=15.0, seed=1),
+                      tmp_path / "duck") / "frames"
     names = sorted(p.name for p in src.iterdir())
     frame = work_frame(source_camera(192, 192), None)
     work = tmp_path / "sfm"

@@ -99,8 +99,8 @@ def _learned_features(db_path: Path, image_dir: Path, names: List[str], camera: 
 
     def match(pairs: List[tuple]) -> List[tuple]:
         """Match the ``pairs`` the database has no matches for yet; returns those."""
+        pairs = _unmatched(db_path, pairs)
         with open_database(db_path) as db:
-            pairs = [(a, b) for a, b in pairs if not db.exists_matches(ids[a], ids[b])]
             for a, b in pairs:
                 with torch.no_grad():
                     m = matcher({"image0": feats[a], "image1": feats[b]})

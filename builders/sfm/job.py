@@ -26,8 +26,8 @@ class SfmOptions:
     # the exhaustive fallback matches in full only the pairs whose samples of this many
     # largest-scale SIFT features agree on pair_screen_min_agreeing mutual nearest neighbours,
     # and each image's pair_screen_keep_per_image best (builders.sfm.pairs; 0 features: every
-    # pair). A pair that verifies with 50 inliers or more agrees on 12 of 512 or more in the
-    # Middlebury rings' exhaustive matches
+    # pair). On templeRing's exhaustive matches every pair that verifies with 50 inliers or
+    # more agrees on 12 of 512 or more
     pair_screen_features: int = 512
     pair_screen_min_agreeing: int = 12
     pair_screen_keep_per_image: int = 5
